@@ -1,0 +1,308 @@
+"""RatSLAM parameters: OpenRatSLAM names, presets, validation and a reader for OpenRatSLAM config files.
+
+Every parameter of thesis Table 1 and of OpenRatSLAM's code is a typed field of :class:`RatSLAMConfig`
+with OpenRatSLAM's code default. Presets:
+
+* ``openratslam``: OpenRatSLAM's code defaults (pose cells 21x21x36).
+* ``irat``, ``stlucia``, ``newcollege``: OpenRatSLAM's dataset configs (``config_irataus.txt.in``,
+  ``config_stlucia.txt.in``, ``config_oxford_newcollege.txt.in``).
+* ``virtual_tour``, ``lab_tour``: thesis Table 2.
+* ``maze``: ours, tuned so that one cell of our rendered mazes becomes one experience.
+
+Example:
+    >>> cfg = RatSLAMConfig.from_preset("irat")
+    >>> cfg.pc_dim_xy, cfg.pc_dim_th
+    (11, 36)
+    >>> cfg.replace(exp_loops=5).exp_loops
+    5
+"""
+
+from __future__ import annotations
+
+import configparser
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+__all__ = ["RatSLAMConfig", "PRESETS"]
+
+
+def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open})
+
+
+@dataclass(frozen=True)
+class RatSLAMConfig:
+    """All RatSLAM parameters (OpenRatSLAM names; thesis Table 1).
+
+    Crop bounds of ``-1`` mean "to the image edge". Use :meth:`from_preset`,
+    :meth:`from_openratslam_file`, :meth:`from_dict` or the constructor; every constructor validates
+    and raises ``ValueError`` naming the offending key.
+
+    Example:
+        >>> RatSLAMConfig(vt_match_threshold=0.05).vt_match_threshold
+        0.05
+        >>> RatSLAMConfig(pc_dim_xy=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: RatSLAMConfig.pc_dim_xy = 0: expected an integer >= 1 ...
+    """
+
+    # --- local view cells -------------------------------------------------------------------------
+    image_crop_x_min: int = _f(0, "first image column used for templates", lo=0)
+    image_crop_x_max: int = _f(-1, "one past the last column (-1: image width)", lo=-1)
+    image_crop_y_min: int = _f(0, "first image row used for templates", lo=0)
+    image_crop_y_max: int = _f(-1, "one past the last row (-1: image height)", lo=-1)
+    template_x_size: int = _f(1, "template width after block-mean resize", lo=1)
+    template_y_size: int = _f(1, "template height after block-mean resize", lo=1)
+    vt_shift_match: int = _f(25, "max column shift S (non-panoramic)", lo=0)
+    vt_step_match: int = _f(5, "column step between compared shifts", lo=1)
+    vt_match_threshold: float = _f(0.03, "mean abs difference under which a template matches", lo=0.0)
+    vt_active_decay: float = _f(1.0, "decay added when a template repeats; floor of all decays", lo=0.0)
+    vt_normalisation: float = _f(0.0, "scale template so its mean equals this (0: off)", lo=0.0, hi=1.0)
+    vt_patch_normalise: int = _f(0, "patch normalisation half width p (0: off)", lo=0)
+    vt_min_patch_normalisation_std: float = _f(0.0, "std under which a patch maps to 0.5", lo=0.0)
+    vt_panoramic: bool = _f(False, "compare with circular column shifts (360 degree images)")
+    # --- pose cell network ------------------------------------------------------------------------
+    pc_dim_xy: int = _f(21, "pose cells along x and y", lo=1)
+    pc_dim_th: int = _f(36, "pose cells along theta", lo=1)
+    pc_w_e_dim: int = _f(7, "excitation kernel width (odd)", lo=1)
+    pc_w_i_dim: int = _f(5, "inhibition kernel width (odd)", lo=1)
+    pc_w_e_var: float = _f(1.0, "excitation kernel standard deviation (cells)", lo=0.0, lo_open=True)
+    pc_w_i_var: float = _f(2.0, "inhibition kernel standard deviation (cells)", lo=0.0, lo_open=True)
+    pc_global_inhib: float = _f(0.00002, "global inhibition subtracted from every cell", lo=0.0)
+    pc_vt_inject_energy: float = _f(0.15, "view-cell injection energy (thesis delta)", lo=0.0)
+    pc_cell_x_size: float = _f(1.0, "metres per pose cell", lo=0.0, lo_open=True)
+    pc_vt_restore: float = _f(0.05, "decay restored per template event", lo=0.0)
+    pc_cells_to_avg: int = _f(3, "half width of the window used to find the packet centre", lo=0)
+    pc_vt_recent_exclusion: int = _f(
+        10, "the most recent N templates do not inject (OpenRatSLAM hard-codes 10)", lo=0
+    )
+    exp_delta_pc_threshold: float = _f(2.0, "pose-cell distance that makes a new experience", lo=0.0)
+    # --- experience map ---------------------------------------------------------------------------
+    exp_correction: float = _f(0.5, "relaxation correction rate alpha (Eq. 2.13)", lo=0.0, hi=1.0)
+    exp_loops: int = _f(10, "relaxation passes per frame", lo=0)
+    exp_initial_em_deg: float = _f(90.0, "heading of the first experience (degrees)")
+    # --- visual odometry --------------------------------------------------------------------------
+    vtrans_image_x_min: int = _f(0, "translation crop first column", lo=0)
+    vtrans_image_x_max: int = _f(-1, "translation crop end column (-1: width)", lo=-1)
+    vtrans_image_y_min: int = _f(0, "translation crop first row", lo=0)
+    vtrans_image_y_max: int = _f(-1, "translation crop end row (-1: height)", lo=-1)
+    vrot_image_x_min: int = _f(0, "rotation crop first column", lo=0)
+    vrot_image_x_max: int = _f(-1, "rotation crop end column (-1: width)", lo=-1)
+    vrot_image_y_min: int = _f(0, "rotation crop first row", lo=0)
+    vrot_image_y_max: int = _f(-1, "rotation crop end row (-1: height)", lo=-1)
+    camera_fov_deg: float = _f(50.0, "horizontal field of view (degrees)", lo=0.0, hi=360.0, lo_open=True)
+    camera_hz: float = _f(10.0, "frame rate used to turn pixel shifts into rates", lo=0.0, lo_open=True)
+    vtrans_scaling: float = _f(100.0, "translation per unit profile difference", lo=0.0)
+    vtrans_max: float = _f(20.0, "cap on estimated translation speed", lo=0.0)
+    vo_max_shift: int = _f(40, "largest profile shift searched (pixels)", lo=1)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("bool", bool):
+                if not isinstance(v, bool):
+                    raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected a bool")
+                continue
+            if f.type in ("int", int):
+                if isinstance(v, bool) or not isinstance(v, int):
+                    raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected an integer")
+            elif isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected a number")
+            if not math.isfinite(v):
+                raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected a finite number")
+            lo, hi, lo_open = f.metadata.get("lo"), f.metadata.get("hi"), f.metadata.get("lo_open")
+            kind = "an integer" if f.type in ("int", int) else "a number"
+            if lo is not None and (v < lo or (lo_open and v == lo)):
+                rel = ">" if lo_open else ">="
+                rng = f" and <= {hi}" if hi is not None else ""
+                raise ValueError(
+                    f"RatSLAMConfig.{f.name} = {v!r}: expected {kind} {rel} {lo}{rng} ({f.metadata['doc']})"
+                )
+            if hi is not None and v > hi:
+                raise ValueError(
+                    f"RatSLAMConfig.{f.name} = {v!r}: expected {kind} <= {hi} ({f.metadata['doc']})"
+                )
+        for name in ("pc_w_e_dim", "pc_w_i_dim"):
+            if getattr(self, name) % 2 != 1:
+                raise ValueError(f"RatSLAMConfig.{name} = {getattr(self, name)}: expected an odd integer")
+        for a, b in (
+            ("image_crop_x_min", "image_crop_x_max"),
+            ("image_crop_y_min", "image_crop_y_max"),
+            ("vtrans_image_x_min", "vtrans_image_x_max"),
+            ("vtrans_image_y_min", "vtrans_image_y_max"),
+            ("vrot_image_x_min", "vrot_image_x_max"),
+            ("vrot_image_y_min", "vrot_image_y_max"),
+        ):
+            hi_v = getattr(self, b)
+            if hi_v != -1 and hi_v <= getattr(self, a):
+                raise ValueError(f"RatSLAMConfig.{b} = {hi_v}: expected -1 or a value > {a} = {getattr(self, a)}")
+        if not self.vt_panoramic and 2 * self.vt_shift_match >= self.template_x_size and self.template_x_size > 1:
+            raise ValueError(
+                f"RatSLAMConfig.vt_shift_match = {self.vt_shift_match}: expected 2*vt_shift_match < "
+                f"template_x_size = {self.template_x_size} (non-panoramic matching needs an overlap)"
+            )
+
+    # ------------------------------------------------------------------------------------------------
+    def replace(self, **changes: Any) -> RatSLAMConfig:
+        """A copy with some fields changed (validated)."""
+        return RatSLAMConfig.from_dict({**self.to_dict(), **changes})
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain ``{name: value}`` of every field (JSON serialisable)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], *, strict: bool = True) -> RatSLAMConfig:
+        """Build from a mapping; unknown keys raise (``strict``) or warn.
+
+        Accepts the thesis spelling ``vt_patch_normalization`` / ``vt_normalization`` as aliases.
+        Integral floats (``4.0``) are accepted for integer fields; numeric strings are parsed.
+        """
+        known = {f.name: f for f in fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in dict(d).items():
+            name = _ALIASES.get(key, key)
+            if name not in known:
+                if strict:
+                    raise ValueError(f"RatSLAMConfig: unknown key {key!r}; known keys: {sorted(known)}")
+                warnings.warn(f"RatSLAMConfig: ignoring unknown key {key!r}", stacklevel=2)
+                continue
+            kwargs[name] = _coerce(name, known[name].type, value)
+        return cls(**kwargs)
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides: Any) -> RatSLAMConfig:
+        """One of :data:`PRESETS` (``openratslam``, ``irat``, ``stlucia``, ``newcollege``,
+        ``virtual_tour``, ``lab_tour``, ``maze``), optionally with overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"RatSLAMConfig.from_preset: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+        return cls.from_dict({**PRESETS[name], **overrides})
+
+    @classmethod
+    def from_openratslam_file(cls, path: str | Path, **overrides: Any) -> RatSLAMConfig:
+        """Read an OpenRatSLAM ``key=value`` config file (e.g. ``config_irataus.txt.in``).
+
+        Sections ``[ratslam]`` and ``[visual_odometry]`` are read; ``[general]`` and ``[draw]``
+        (ROS topics, drawing windows) are ignored; unknown keys in the read sections warn.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"RatSLAMConfig.from_openratslam_file: no such file {str(path)!r}")
+        parser = configparser.ConfigParser(interpolation=None, strict=False, inline_comment_prefixes=("#", ";"))
+        text = path.read_text()
+        if not text.lstrip().startswith("["):
+            text = "[ratslam]\n" + text
+        try:
+            parser.read_string(text, source=str(path))
+        except configparser.Error as e:
+            raise ValueError(f"RatSLAMConfig.from_openratslam_file: cannot parse {str(path)!r}: {e}") from e
+        values: dict[str, Any] = {}
+        known = {f.name for f in fields(cls)} | set(_ALIASES)
+        for section in parser.sections():
+            if section in _ROS_ONLY_SECTIONS:
+                continue
+            for key, value in parser.items(section):
+                if key in _ROS_ONLY_KEYS:
+                    continue
+                if key not in known:
+                    warnings.warn(
+                        f"{path.name}: [{section}] {key}={value} is not a RatSLAM parameter; ignored",
+                        stacklevel=2,
+                    )
+                    continue
+                values[key] = value
+        values.update(overrides)
+        return cls.from_dict(values)
+
+    @property
+    def pc_c_size_th(self) -> float:
+        """Radians per theta cell."""
+        return 2.0 * math.pi / self.pc_dim_th
+
+
+_ALIASES = {"vt_patch_normalization": "vt_patch_normalise", "vt_normalization": "vt_normalisation"}
+_ROS_ONLY_SECTIONS = {"general", "draw"}
+_ROS_ONLY_KEYS = {"topic_root", "media_path", "image_file", "enable"}
+
+
+def _coerce(name: str, typ: Any, value: Any) -> Any:
+    typ = typ if isinstance(typ, str) else getattr(typ, "__name__", str(typ))
+    if isinstance(value, str):
+        s = value.strip()
+        try:
+            value = float(s) if any(c in s for c in ".eE") or typ == "float" else int(s)
+        except ValueError:
+            raise ValueError(f"RatSLAMConfig.{name} = {value!r}: expected a number") from None
+    if typ == "bool":
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, int | float) and value in (0, 1):
+            return bool(value)
+        raise ValueError(f"RatSLAMConfig.{name} = {value!r}: expected 0/1 or a bool")
+    if typ == "int" and isinstance(value, float) and value.is_integer():
+        return int(value)
+    if typ == "float" and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "openratslam": {},
+    # OpenRatSLAM config_irataus.txt.in
+    "irat": dict(
+        image_crop_y_max=150, template_x_size=60, template_y_size=20, vt_shift_match=4, vt_step_match=1,
+        vt_match_threshold=0.03, vt_active_decay=1.0, pc_dim_xy=11, pc_vt_inject_energy=0.1,
+        pc_cell_x_size=0.015, exp_delta_pc_threshold=2.0, exp_loops=20, exp_initial_em_deg=140.0,
+    ),
+    # OpenRatSLAM config_stlucia.txt.in
+    "stlucia": dict(
+        image_crop_x_min=40, image_crop_x_max=600, image_crop_y_min=150, image_crop_y_max=300,
+        vt_match_threshold=0.085, template_x_size=60, template_y_size=10, vt_shift_match=5, vt_step_match=1,
+        vt_normalisation=0.4, pc_vt_restore=0.04, pc_cell_x_size=2.0, pc_dim_xy=30,
+        exp_delta_pc_threshold=1.0, pc_vt_inject_energy=0.15, vt_active_decay=1.0, exp_loops=20,
+        vtrans_image_x_min=195, vtrans_image_x_max=475, vtrans_image_y_min=270, vtrans_image_y_max=430,
+        vrot_image_x_min=195, vrot_image_x_max=475, vrot_image_y_min=75, vrot_image_y_max=240,
+        camera_fov_deg=53.0, camera_hz=10.0, vtrans_scaling=1000.0, vtrans_max=20.0,
+    ),
+    # OpenRatSLAM config_oxford_newcollege.txt.in
+    "newcollege": dict(
+        vt_match_threshold=0.054, template_x_size=60, template_y_size=10, vt_panoramic=True,
+        vt_patch_normalise=2, pc_cell_x_size=1.0, pc_dim_xy=30, exp_delta_pc_threshold=2.0,
+        pc_vt_inject_energy=0.2, vt_active_decay=1.0, exp_loops=100,
+    ),
+    # thesis Table 2, Virtual Tour (256x64 panoramic virtual robot)
+    "virtual_tour": dict(
+        vtrans_image_x_min=0, vtrans_image_x_max=256, vtrans_image_y_min=0, vtrans_image_y_max=64,
+        vtrans_scaling=10.0, vtrans_max=0.1,
+        vrot_image_x_min=0, vrot_image_x_max=256, vrot_image_y_min=0, vrot_image_y_max=64,
+        camera_fov_deg=360.0, camera_hz=1.0,
+        vt_panoramic=False, vt_match_threshold=0.05, vt_shift_match=5, vt_step_match=2, vt_normalisation=0.5,
+        vt_active_decay=1.5, template_x_size=128, template_y_size=32,
+        pc_vt_restore=0.05, pc_dim_xy=80, pc_vt_inject_energy=0.06, pc_dim_th=35,
+        exp_delta_pc_threshold=4.0, pc_cell_x_size=1.0, exp_loops=250, exp_initial_em_deg=140.0,
+    ),
+    # thesis Table 2, Lab Tour (640x480 monocular RoboDeck camera)
+    "lab_tour": dict(
+        vtrans_image_x_min=80, vtrans_image_x_max=560, vtrans_image_y_min=240, vtrans_image_y_max=360,
+        vtrans_scaling=10.0, vtrans_max=0.1,
+        vrot_image_x_min=80, vrot_image_x_max=560, vrot_image_y_min=240, vrot_image_y_max=360,
+        camera_fov_deg=50.0, camera_hz=1.0,
+        vt_panoramic=False, vt_match_threshold=0.04, vt_shift_match=4, vt_step_match=1, vt_normalisation=0.5,
+        vt_active_decay=1.0, template_x_size=80, template_y_size=60,
+        pc_vt_restore=0.05, pc_dim_xy=80, pc_vt_inject_energy=0.5, pc_dim_th=36,
+        exp_delta_pc_threshold=1.0, pc_cell_x_size=1.0, exp_loops=250, exp_initial_em_deg=90.0,
+    ),
+    # ours: rendered 64x256 panoramic maze frames, one maze cell = one experience (see issue 4 notes)
+    "maze": dict(
+        vt_panoramic=True, template_x_size=64, template_y_size=16, vt_step_match=1, vt_shift_match=0,
+        vt_match_threshold=0.06, vt_normalisation=0.5, vt_active_decay=1.0,
+        pc_dim_xy=30, pc_dim_th=36, pc_cell_x_size=0.5, pc_vt_inject_energy=0.3, pc_vt_restore=0.05,
+        exp_delta_pc_threshold=1.0, exp_loops=20, exp_initial_em_deg=0.0,
+        vtrans_scaling=10.0, vtrans_max=1.0, camera_fov_deg=360.0, camera_hz=1.0,
+    ),
+}
