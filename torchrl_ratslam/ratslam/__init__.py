@@ -1,5 +1,27 @@
-"""The RatSLAM core: pure torch, batched over B independent streams, no RL imports."""
+"""The RatSLAM core: pure torch, batched over B independent streams, no RL imports.
+
+Example:
+    >>> import torch
+    >>> from torchrl_ratslam.ratslam import RatSLAM
+    >>> slam = RatSLAM("irat", batch_size=4)
+    >>> out = slam.step(torch.zeros(4, 120, 160, dtype=torch.uint8), vtrans=0.1, vrot=0.0, dt=0.1)
+    >>> out.batch_size
+    torch.Size([4])
+"""
 
 from torchrl_ratslam.ratslam.config import PRESETS, RatSLAMConfig
+from torchrl_ratslam.ratslam.experience_map import ExperienceMap
+from torchrl_ratslam.ratslam.local_view import LocalViewCells
+from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
+from torchrl_ratslam.ratslam.slam import RatSLAM
+from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
 
-__all__ = ["PRESETS", "RatSLAMConfig"]
+__all__ = [
+    "PRESETS",
+    "ExperienceMap",
+    "LocalViewCells",
+    "PoseCellNetwork",
+    "RatSLAM",
+    "RatSLAMConfig",
+    "VisualOdometry",
+]

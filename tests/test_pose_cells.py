@@ -1,0 +1,266 @@
+"""Pose cell network: attractor invariants, path integration, wrap-around, injection, reference conv."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchrl_ratslam.ratslam import PoseCellNetwork, RatSLAMConfig
+from torchrl_ratslam.ratslam.pose_cells import circulant, gaussian_kernel_1d
+
+CFG = RatSLAMConfig()  # OpenRatSLAM defaults: 21 x 21 x 36
+
+
+def _wrapped_delta(a: torch.Tensor, b: torch.Tensor, n: float) -> torch.Tensor:
+    d = torch.remainder(b - a + n / 2, n) - n / 2
+    return d
+
+
+def _drive(pc: PoseCellNetwork, vtrans: float, vrot: float, steps: int) -> torch.Tensor:
+    """Run ``steps`` steps and return the accumulated (unwrapped) centre displacement (B, 3)."""
+    X, _, TH = pc.shape
+    total = torch.zeros(pc.B, 3, dtype=torch.float64)
+    prev = pc.centre.clone().double()
+    for _ in range(steps):
+        c = pc.step(torch.full((pc.B,), vtrans), torch.full((pc.B,), vrot), torch.ones(pc.B)).double()
+        total[:, 0] += _wrapped_delta(prev[:, 0], c[:, 0], X)
+        total[:, 1] += _wrapped_delta(prev[:, 1], c[:, 1], X)
+        total[:, 2] += _wrapped_delta(prev[:, 2], c[:, 2], TH)
+        prev = c
+    return total
+
+
+def test_kernel_constants_match_design():
+    ke = gaussian_kernel_1d(7, 1.0)
+    ki = gaussian_kernel_1d(5, 2.0)
+    assert float(ke[3]) == pytest.approx(0.3990, abs=5e-4)
+    assert float(ki[2]) == pytest.approx(0.2514, abs=5e-4)
+    assert float(ke[3] ** 3) == pytest.approx(0.0635, abs=5e-4)  # centre of the 7^3 kernel
+    assert float(ki[2] ** 3) == pytest.approx(0.0159, abs=5e-4)
+    C = circulant(ke, 9)
+    assert torch.allclose(C.sum(1), torch.ones(9, dtype=torch.float64))
+    assert float(C[0, 8]) == pytest.approx(float(ke[2]))  # left neighbour wraps around
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    vtrans=st.lists(st.floats(-3.0, 3.0), min_size=1, max_size=6),
+    vrot=st.lists(st.floats(-2.0, 2.0), min_size=1, max_size=6),
+)
+def test_activity_sums_to_one_and_non_negative(vtrans, vrot):
+    pc = PoseCellNetwork(RatSLAMConfig.from_preset("irat"), batch_size=1)
+    for i in range(max(len(vtrans), len(vrot))):
+        vt = vtrans[i % len(vtrans)] * 0.015  # cells of 1.5 cm
+        vr = vrot[i % len(vrot)]
+        pc.step(torch.tensor([vt]), torch.tensor([vr]), torch.tensor([1.0]))
+        assert float(pc.activity.min()) >= 0.0
+        assert float(pc.activity.sum()) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_lone_packet_stays_one_packet_for_1000_steps():
+    pc = PoseCellNetwork(CFG, batch_size=1)
+    start = pc.centre.clone()
+    z = torch.zeros(1)
+    for i in range(1000):
+        pc.step(z, z, torch.ones(1))
+        if i % 100 == 99:
+            assert pc.packet_count(0) == 1
+    assert torch.allclose(pc.centre, start, atol=1e-4)  # no drift without input
+
+
+@pytest.mark.parametrize("layer", [0, 4, 9, 13, 18, 22, 27, 31])
+def test_translation_moves_centre_along_layer_heading(layer):
+    pc = PoseCellNetwork(CFG, batch_size=1, dtype=torch.float64)
+    pc.reset(cell=torch.tensor([[10, 10, layer]]))
+    for _ in range(20):  # let the single-cell seed settle into a packet
+        pc.step(torch.zeros(1), torch.zeros(1), torch.ones(1))
+    v, k = 0.5, 24  # cells per step, steps
+    moved = _drive(pc, vtrans=v, vrot=0.0, steps=k)[0]
+    heading = layer * 2 * math.pi / 36
+    expect = torch.tensor([k * v * math.cos(heading), k * v * math.sin(heading)], dtype=torch.float64)
+    err = float(torch.linalg.norm(moved[:2] - expect))
+    assert err <= 0.05 * k * v, (moved, expect)
+    assert abs(float(moved[2])) < 0.2  # heading unchanged (neighbouring layers drift apart slightly)
+
+
+def test_negative_speed_moves_backwards():
+    pc = PoseCellNetwork(CFG, batch_size=1)
+    pc.reset(cell=torch.tensor([[10, 10, 0]]))
+    moved = _drive(pc, vtrans=-0.5, vrot=0.0, steps=10)[0]
+    assert float(moved[0]) == pytest.approx(-5.0, rel=0.05)
+    assert abs(float(moved[1])) < 0.1
+
+
+def test_speed_above_one_cell_is_sub_stepped():
+    pc = PoseCellNetwork(CFG, batch_size=1)
+    pc.reset(cell=torch.tensor([[10, 10, 9]]))  # heading 90 degrees: +y
+    moved = _drive(pc, vtrans=2.5, vrot=0.0, steps=4)[0]
+    assert float(moved[1]) == pytest.approx(10.0, rel=0.05)
+    assert abs(float(moved[0])) < 0.2
+
+
+def test_rotation_by_90_degrees_moves_theta_by_quarter():
+    pc = PoseCellNetwork(CFG, batch_size=1)
+    moved = _drive(pc, vtrans=0.0, vrot=math.pi / 2 / 10, steps=10)[0]  # 90 degrees over 10 steps
+    assert float(moved[2]) == pytest.approx(36 / 4, abs=0.2)
+    assert float(moved[:2].abs().max()) < 1e-3
+
+
+def test_fractional_rotation_conserves_mass_and_blends():
+    pc = PoseCellNetwork(CFG, batch_size=1, dtype=torch.float64)
+    P = torch.zeros(1, 21, 21, 36, dtype=torch.float64)
+    P[0, 3, 4, 5] = 1.0
+    out = pc._rotate(P, torch.tensor([2.25], dtype=torch.float64))
+    assert float(out[0, 3, 4, 7]) == pytest.approx(0.75)
+    assert float(out[0, 3, 4, 8]) == pytest.approx(0.25)
+    assert float(out.sum()) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "axis,layer,vtrans,vrot",
+    [(0, 0, 0.5, 0.0), (0, 18, 0.5, 0.0), (1, 9, 0.5, 0.0), (1, 27, 0.5, 0.0), (2, 0, 0.0, 0.5), (2, 0, 0.0, -0.5)],
+)
+def test_wrap_around_every_face(axis, layer, vtrans, vrot):
+    pc = PoseCellNetwork(CFG, batch_size=1)
+    start = [10, 10, layer]
+    start[axis] = 19 if (vtrans > 0 and layer in (0, 9)) or vrot > 0 else 1
+    if axis == 2:
+        start[2] = 34 if vrot > 0 else 1
+    pc.reset(cell=torch.tensor([start]))
+    rot_cells = vrot / (2 * math.pi / 36)
+    steps = 12
+    moved = _drive(pc, vtrans=vtrans, vrot=vrot, steps=steps)[0]
+    n = 36 if axis == 2 else 21
+    expected = steps * (rot_cells if axis == 2 else vtrans * (1 if layer in (0, 9) else -1))
+    assert float(moved[axis]) == pytest.approx(expected, rel=0.05)
+    end = float(pc.centre[0, axis])
+    crossed = (start[axis] + expected) % n
+    assert abs(_wrapped_delta(torch.tensor(end), torch.tensor(crossed), n)) < 0.3
+    assert pc.packet_count(0) == 1
+
+
+@pytest.mark.parametrize("kicks,wins", [(2, False), (8, True)])
+def test_injection_at_distant_cell_moves_packet_there(kicks, wins):
+    """Kicks of 0.1 at a distant cell, each followed by a normalising step. Neglecting the (weak) global
+    inhibition, the kicked packet's share after k kicks is m_k = 1 - 1.1**-k: a majority needs
+    k >= ln 2 / ln 1.1 = 7.3 kicks. With 8 kicks the packet must end up there (and alone); with 2 kicks
+    (m = 0.17) the old packet must win back."""
+    pc = PoseCellNetwork(RatSLAMConfig(), batch_size=1)
+    old = torch.tensor([3.0, 3.0, 3.0])
+    pc.reset(cell=old.long()[None])
+    z, one = torch.zeros(1), torch.ones(1)
+    for _ in range(10):
+        pc.step(z, z, one)
+    target = torch.tensor([14, 12, 20])
+    for _ in range(kicks):
+        pc.activity[0, target[0], target[1], target[2]] += 0.1
+        pc.step(z, z, one)
+    for _ in range(400):
+        pc.step(z, z, one)
+    assert pc.packet_count(0) == 1
+    where = target.float() if wins else old
+    assert float(torch.linalg.norm(pc.centre[0] - where)) < 0.5
+
+
+def _reference_attractor(P: torch.Tensor, cfg: RatSLAMConfig) -> torch.Tensor:
+    """Dense 3-D circular convolution written out cell offset by cell offset (float64)."""
+
+    def dense(P, width, std):
+        h = width // 2
+        d = torch.arange(-h, h + 1, dtype=torch.float64)
+        w = torch.exp(-(d[:, None, None] ** 2 + d[None, :, None] ** 2 + d[None, None, :] ** 2) / (2 * std**2))
+        w = w / w.sum()
+        out = torch.zeros_like(P)
+        for i in range(width):
+            for j in range(width):
+                for k in range(width):
+                    out += w[i, j, k] * torch.roll(P, shifts=(i - h, j - h, k - h), dims=(1, 2, 3))
+        return out
+
+    Pe = dense(P, cfg.pc_w_e_dim, cfg.pc_w_e_var)
+    Pi = Pe - dense(Pe, cfg.pc_w_i_dim, cfg.pc_w_i_var)
+    Pg = torch.clamp(Pi - cfg.pc_global_inhib, min=0)
+    return Pg / Pg.sum(dim=(1, 2, 3), keepdim=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_separable_update_equals_dense_reference(dtype):
+    cfg = RatSLAMConfig(pc_dim_xy=9, pc_dim_th=12)
+    g = torch.Generator().manual_seed(0)
+    P = torch.rand(2, 9, 9, 12, generator=g, dtype=torch.float64) ** 8  # peaked, non-uniform
+    P = P / P.sum(dim=(1, 2, 3), keepdim=True)
+    ref = _reference_attractor(P, cfg)
+    pc = PoseCellNetwork(cfg, batch_size=2, dtype=dtype, method="full")
+    pc.activity = P.to(dtype)
+    pc.step(torch.zeros(2), torch.zeros(2), torch.ones(2))
+    assert float((pc.activity.double() - ref).abs().max()) < 1e-6
+
+
+def test_sparse_region_update_equals_full_grid():
+    cfg = RatSLAMConfig.from_preset("virtual_tour")  # 80 x 80 x 35: uses the packet sub-torus
+    a = PoseCellNetwork(cfg, batch_size=2, method="auto", dtype=torch.float64)
+    b = PoseCellNetwork(cfg, batch_size=2, method="full", dtype=torch.float64)
+    b.reset(cell=torch.tensor([[79, 0, 34], [40, 40, 0]]))  # packets straddling faces too
+    a.reset(cell=torch.tensor([[79, 0, 34], [40, 40, 0]]))
+    used = []
+    orig = a._packet_region
+    a._packet_region = lambda t, r: used.append(orig(t, r) is not None) or orig(t, r)
+    for i in range(30):
+        vt = torch.tensor([0.7, 1.6]) * (1 if i < 15 else -1)
+        vr = torch.tensor([0.05, -0.12])
+        a.step(vt, vr, torch.ones(2))
+        b.step(vt, vr, torch.ones(2))
+    assert all(used)
+    assert float((a.activity - b.activity).abs().max()) < 1e-9
+    assert torch.allclose(a.centre, b.centre, atol=1e-7)
+
+
+def test_zero_activity_reseeds_at_last_centre():
+    pc = PoseCellNetwork(CFG, batch_size=1)
+    pc.reset(cell=torch.tensor([[4, 5, 6]]))
+    pc.activity = torch.full_like(pc.activity, 1.0 / pc.activity.numel())  # uniform: inhibition kills it
+    pc.step(torch.zeros(1), torch.zeros(1), torch.ones(1))
+    assert float(pc.activity.sum()) == pytest.approx(1.0, abs=1e-5)
+    assert torch.allclose(pc.centre[0], torch.tensor([4.0, 5.0, 6.0]), atol=1e-3)
+
+
+def test_view_template_energy_decay_and_recent_exclusion():
+    cfg = RatSLAMConfig()  # inject 0.15, decay 1.0, restore 0.05
+    pc = PoseCellNetwork(cfg, batch_size=1, dtype=torch.float64)
+    pc.on_view_template(torch.tensor([0]), torch.zeros(1))  # new template: stores the centre (10, 10, 18)
+    assert pc.vt_cell[0, 0].tolist() == [10.0, 10.0, 18.0]
+    assert float(pc.vt_decay[0, 0]) == pytest.approx(1.0)  # 1.0 - 0.05 floored at 1.0
+    before = float(pc.activity.sum())
+    pc.on_view_template(torch.tensor([0]), torch.tensor([math.pi / 2]))  # repeat: decay 2.0
+    energy = 0.15 * (30 - math.exp(1.2 * 2.0)) / 30
+    assert float(pc.activity.sum()) - before == pytest.approx(energy, abs=1e-12)
+    assert float(pc.activity[0, 10, 10, (18 + 9) % 36]) == pytest.approx(energy, abs=1e-12)  # theta + 90 deg
+    assert float(pc.vt_decay[0, 0]) == pytest.approx(1.95)
+    # with more than 10 templates, the 10 most recent never inject
+    for t in range(1, 12):
+        pc.on_view_template(torch.tensor([t]), torch.zeros(1))
+    s0 = float(pc.activity.sum())
+    pc.on_view_template(torch.tensor([5]), torch.zeros(1))  # 12 templates: ids 2..11 are recent
+    assert float(pc.activity.sum()) == pytest.approx(s0)
+    pc.on_view_template(torch.tensor([1]), torch.zeros(1))  # old enough: injects (decay restored to 1)
+    e1 = 0.15 * (30 - math.exp(1.2 * 1.0)) / 30
+    assert float(pc.activity.sum()) - s0 == pytest.approx(e1, abs=1e-12)
+
+
+def test_batched_equals_separate():
+    cfg = RatSLAMConfig.from_preset("irat")
+    speeds = torch.tensor([[0.01, 0.2], [0.03, -0.4], [0.0, 0.0]])
+    batched = PoseCellNetwork(cfg, batch_size=3)
+    singles = [PoseCellNetwork(cfg, batch_size=1) for _ in range(3)]
+    for step in range(25):
+        s = speeds * (1 + 0.1 * step)
+        batched.step(s[:, 0], s[:, 1], torch.ones(3))
+        for i, p in enumerate(singles):
+            p.step(s[i : i + 1, 0], s[i : i + 1, 1], torch.ones(1))
+    for i, p in enumerate(singles):
+        assert float((batched.activity[i] - p.activity[0]).abs().max()) < 1e-6
+        assert torch.allclose(batched.centre[i], p.centre[0], atol=1e-5)

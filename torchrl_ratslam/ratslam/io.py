@@ -1,0 +1,142 @@
+"""Map files: the whole RatSLAM state in one safetensors file with JSON metadata (never pickle).
+
+Layout: every state tensor (``local_view.templates``, ``pose_cells.activity``, ``experience_map.*``,
+...) is a safetensors entry; the header's ``__metadata__`` holds ``format = "torchrl_ratslam.map"``,
+``format_version``, the package version, the config (JSON), batch size, dtype and the frame shape.
+Writes go to a temporary file in the same folder, are flushed to disk, then renamed over the target,
+so a crash or a bad state never leaves a partial or half-updated map behind.
+
+Example:
+    >>> import tempfile, torch
+    >>> from torchrl_ratslam.ratslam import RatSLAM
+    >>> slam = RatSLAM("irat")
+    >>> _ = slam.step(torch.zeros(120, 160, dtype=torch.uint8), vtrans=0.1, vrot=0.0, dt=0.1)
+    >>> path = tempfile.mkdtemp() + "/map.safetensors"
+    >>> _ = slam.save(path)
+    >>> int(RatSLAM.load(path).num_exps)
+    1
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from torchrl_ratslam import __version__
+from torchrl_ratslam.ratslam.config import RatSLAMConfig
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "save_ratslam", "load_ratslam", "read_metadata", "atomic_save_tensors"]
+
+FORMAT = "torchrl_ratslam.map"
+FORMAT_VERSION = 1
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def atomic_save_tensors(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> Path:
+    """Write ``tensors`` + ``metadata`` to ``path`` via a temporary file and an atomic rename."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"path: {str(path)!r} is a directory, expected a file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def save_ratslam(slam: Any, path: str | Path, extra_metadata: dict[str, Any] | None = None) -> Path:
+    """Save a :class:`~torchrl_ratslam.ratslam.RatSLAM` to ``path`` (see the module docstring)."""
+    meta = {
+        "format": FORMAT,
+        "format_version": str(FORMAT_VERSION),
+        "package_version": __version__,
+        "config": json.dumps(slam.config.to_dict(), sort_keys=True),
+        "batch_size": json.dumps(list(slam.batch_size)),
+        "dtype": "float64" if slam.dtype == torch.float64 else "float32",
+        "pose_cell_method": slam.pose_cell_method,
+        "image_shape": json.dumps(list(slam.image_shape) if slam.image_shape is not None else None),
+        "extra": json.dumps(extra_metadata or {}, sort_keys=True),
+    }
+    return atomic_save_tensors(slam.state_dict(), path, meta)
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The JSON metadata of a map file, after checking that it is one of ours and not too new."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"map file {str(path)!r} does not exist")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            raise ValueError(f"map file {str(path)!r} is truncated ({size} bytes): not a safetensors file")
+        n = int.from_bytes(head, "little")
+        if n <= 0 or n > 100_000_000 or 8 + n > size:
+            raise ValueError(f"map file {str(path)!r} is truncated or not a safetensors file (header size {n})")
+        try:
+            header = json.loads(f.read(n))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"map file {str(path)!r} has a corrupt header: {e}") from None
+    meta = header.get("__metadata__") if isinstance(header, dict) else None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(
+            f"map file {str(path)!r} is not a torchrl_ratslam map (metadata 'format' is "
+            f"{None if not isinstance(meta, dict) else meta.get('format')!r}, expected {FORMAT!r})"
+        )
+    try:
+        version = int(meta.get("format_version", "-1"))
+    except ValueError:
+        raise ValueError(f"map file {str(path)!r}: format_version {meta.get('format_version')!r} is not an integer") from None
+    if version > FORMAT_VERSION:
+        raise ValueError(
+            f"map file {str(path)!r} has format_version {version}, newer than this package supports "
+            f"({FORMAT_VERSION}); upgrade torchrl-ratslam"
+        )
+    if version < 1:
+        raise ValueError(f"map file {str(path)!r} has an invalid format_version {version}")
+    ends = [v["data_offsets"][1] for k, v in header.items() if k != "__metadata__" and isinstance(v, dict)]
+    if ends and 8 + n + max(ends) > size:
+        raise ValueError(f"map file {str(path)!r} is truncated: tensor data ends past the end of the file")
+    return meta
+
+
+def load_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """All tensors of a map file (CPU), with safetensors errors turned into ``ValueError``."""
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, RuntimeError, ValueError) as e:
+        raise ValueError(f"map file {str(path)!r} is corrupt: {e}") from None
+
+
+def load_ratslam(path: str | Path, device: torch.device | str | None = None):
+    """Load a map file written by :func:`save_ratslam` into a new ``RatSLAM``."""
+    from torchrl_ratslam.ratslam.slam import RatSLAM
+
+    meta = read_metadata(path)
+    try:
+        config = RatSLAMConfig.from_dict(json.loads(meta["config"]))
+        batch_size = tuple(json.loads(meta["batch_size"]))
+        dtype = _DTYPES[meta["dtype"]]
+        image_shape = json.loads(meta["image_shape"])
+        method = meta.get("pose_cell_method", "auto")
+    except (KeyError, json.JSONDecodeError, TypeError) as e:
+        raise ValueError(f"map file {str(path)!r} has incomplete metadata: {e!r}") from None
+    tensors = load_tensors(path)
+    slam = RatSLAM(config, batch_size=batch_size, device=device, dtype=dtype, pose_cell_method=method)
+    slam.load_state_dict(tensors, image_shape=tuple(image_shape) if image_shape is not None else None)
+    return slam

@@ -1,0 +1,322 @@
+"""Local view cells: image -> template, matching against every stored template, template store.
+
+Batched over B streams; templates live in padded, growable storage ``templates (B, T, ty, tx)`` with
+per-stream counts. Matching is one set of tensor operations over all templates of all streams:
+
+1. Template of the current frame (DESIGN.md section 4): crop, grey (mean of RGB), block-mean resize to
+   ``template_x_size x template_y_size`` (OpenRatSLAM block sizes: ``crop_width // template_x_size``;
+   the remainder columns/rows at the far edge are dropped), scale to [0, 1], then optional
+   ``vt_normalisation`` and ``vt_patch_normalise``.
+2. Candidates: templates whose mean differs from the current one by at most
+   ``vt_match_threshold + 0.005`` (OpenRatSLAM's pre-filter).
+3. A cheap exact lower bound: the mean absolute difference of the column means over the same overlap
+   (triangle inequality per column), for every template and offset at once. Only (template, offset)
+   pairs whose bound is within the threshold can match; the full mean absolute difference is computed
+   for those pairs only. The matched template is therefore the same as an exhaustive search's
+   (ties: lowest template id, then lowest offset).
+
+Non-panoramic offsets ``o = 0..2S`` (step ``vt_step_match``, ``S = vt_shift_match``) compare current
+columns ``[S, X-S)`` with template columns ``[o, o+X-2S)``. Panoramic offsets ``o = 0..X-1`` compare
+``current[(c + o) mod X]`` with ``template[c]``; the best offset gives
+``vt_relative_rad = wrap(o / X * 2 pi)`` in (-pi, pi]: with camera-style panoramas (columns sweep
+clockwise) it is the robot's heading now minus its heading when the template was stored.
+
+Example:
+    >>> import torch
+    >>> from torchrl_ratslam.ratslam import RatSLAMConfig, LocalViewCells
+    >>> cfg = RatSLAMConfig(template_x_size=32, template_y_size=8, vt_shift_match=4, vt_step_match=1)
+    >>> lv = LocalViewCells(cfg, batch_size=1)
+    >>> img = torch.randint(0, 255, (1, 64, 128), dtype=torch.uint8)
+    >>> out = lv.step(img)
+    >>> int(out["template_id"]), bool(out["new_template"])
+    (0, True)
+    >>> out = lv.step(img)
+    >>> int(out["template_id"]), bool(out["new_template"]), float(out["vt_error"])
+    (0, False, 0.0)
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from torchrl_ratslam.ratslam.config import RatSLAMConfig
+
+__all__ = ["LocalViewCells", "image_to_grey"]
+
+_LB_SLACK = 1e-5  # float rounding allowance between the lower bound and the exact error
+
+
+def image_to_grey(images: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``(B, H, W)`` or ``(B, H, W, 3)`` uint8 (0..255) or float (0..1) -> grey ``(B, H, W)`` in [0, 1]."""
+    x = images
+    if x.dtype == torch.uint8:
+        x = x.to(dtype) / 255.0
+    else:
+        x = x.to(dtype)
+    if x.dim() == 4:
+        x = x.mean(dim=-1)
+    return x
+
+
+class LocalViewCells:
+    """Batched view-template store and matcher (see the module docstring for the exact semantics).
+
+    Args:
+        config: RatSLAM parameters (``image_crop_*``, ``template_*_size``, ``vt_*``).
+        batch_size: number of independent streams B.
+        device, dtype: storage device and precision.
+        capacity: initial template capacity per stream (doubles when full).
+
+    State: ``templates (B, T, ty, tx)``, ``means (B, T)``, ``profiles`` (column means of each template:
+    ``(B, T, tx)`` panoramic, or the ``(B, T, n_offsets, tx - 2S)`` compared windows of them otherwise),
+    ``num_templates (B,)``, ``current_id (B,)``.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ratslam.ratslam import RatSLAMConfig, LocalViewCells
+        >>> lv = LocalViewCells(RatSLAMConfig(template_x_size=16, template_y_size=4, vt_shift_match=2), 2)
+        >>> view = lv.preprocess(torch.rand(2, 32, 64))
+        >>> view.shape
+        torch.Size([2, 4, 16])
+    """
+
+    def __init__(
+        self,
+        config: RatSLAMConfig,
+        batch_size: int = 1,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+        capacity: int = 64,
+    ) -> None:
+        if int(batch_size) < 1:
+            raise ValueError(f"LocalViewCells: batch_size={batch_size}, expected >= 1")
+        self.config = config
+        self.B = int(batch_size)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        ty, tx = config.template_y_size, config.template_x_size
+        cap = max(1, int(capacity))
+        self.templates = torch.zeros(self.B, cap, ty, tx, device=self.device, dtype=dtype)
+        self.means = torch.zeros(self.B, cap, device=self.device, dtype=dtype)
+        self.num_templates = torch.zeros(self.B, dtype=torch.long, device=self.device)
+        self.current_id = torch.full((self.B,), -1, dtype=torch.long, device=self.device)
+        if config.vt_panoramic:
+            self.offsets = torch.arange(0, tx, config.vt_step_match, device=self.device)
+        else:
+            self.offsets = torch.arange(0, 2 * config.vt_shift_match + 1, config.vt_step_match, device=self.device)
+        self.profiles = self._profiles(self.templates)
+
+    # ------------------------------------------------------------------------------ preprocessing
+    def crop_bounds(self, height: int, width: int) -> tuple[int, int, int, int]:
+        """Pixel bounds ``(x0, x1, y0, y1)`` of the template crop for an image of this size."""
+        c = self.config
+        x1 = width if c.image_crop_x_max == -1 else min(c.image_crop_x_max, width)
+        y1 = height if c.image_crop_y_max == -1 else min(c.image_crop_y_max, height)
+        return c.image_crop_x_min, x1, c.image_crop_y_min, y1
+
+    def check_image_size(self, height: int, width: int) -> None:
+        """Raise ``ValueError`` if an image of this size cannot produce a template."""
+        c = self.config
+        x0, x1, y0, y1 = self.crop_bounds(height, width)
+        if x1 - x0 < c.template_x_size or y1 - y0 < c.template_y_size:
+            raise ValueError(
+                f"image: a {height}x{width} image cropped to columns [{x0}, {x1}) and rows [{y0}, {y1}) is "
+                f"smaller than the template ({c.template_y_size}x{c.template_x_size}); check image_crop_* "
+                "and template_*_size"
+            )
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """Images ``(B, H, W[, 3])`` -> templates ``(B, ty, tx)`` in [0, 1]."""
+        c = self.config
+        grey = image_to_grey(images.to(self.device), self.dtype)
+        H, W = grey.shape[-2:]
+        self.check_image_size(H, W)
+        x0, x1, y0, y1 = self.crop_bounds(H, W)
+        bx, by = (x1 - x0) // c.template_x_size, (y1 - y0) // c.template_y_size
+        crop = grey[:, y0 : y0 + by * c.template_y_size, x0 : x0 + bx * c.template_x_size]
+        view = crop.reshape(-1, c.template_y_size, by, c.template_x_size, bx).mean(dim=(2, 4))
+        if c.vt_normalisation > 0:
+            mean = view.mean(dim=(1, 2), keepdim=True)
+            scaled = torch.clamp(view * (c.vt_normalisation / mean.clamp(min=1e-12)), 0.0, 1.0)
+            view = torch.where(mean > 0, scaled, view)
+        if c.vt_patch_normalise > 0:
+            view = _patch_normalise(view, c.vt_patch_normalise, c.vt_min_patch_normalisation_std)
+        return view
+
+    # ------------------------------------------------------------------------------------- match
+    def match(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Best stored template for each stream's ``view (B, ty, tx)``.
+
+        Returns ``(best_id, best_error, vt_rad)``, each (B,). ``best_id`` is -1 where no template is
+        within ``vt_match_threshold``; ``best_error`` is then a lower bound of the true best error
+        (``inf`` when no template passes the mean pre-filter), otherwise the exact error.
+        """
+        c = self.config
+        B = self.B
+        T = int(self.num_templates.max())
+        thr = c.vt_match_threshold
+        none = torch.full((B,), -1, dtype=torch.long, device=self.device)
+        inf = torch.full((B,), math.inf, dtype=self.dtype, device=self.device)
+        zero = torch.zeros(B, dtype=self.dtype, device=self.device)
+        if T == 0:
+            return none, inf, zero
+        tx = c.template_x_size
+        offs = self.offsets
+        n_off = offs.numel()
+        valid = torch.arange(T, device=self.device)[None, :] < self.num_templates[:, None]  # (B, T)
+        cur_mean = view.mean(dim=(1, 2))
+        ok = valid & ((self.means[:, :T] - cur_mean[:, None]).abs() <= thr + 0.005)
+        if not bool(ok.any()):
+            return none, inf, zero
+        prof = self.profiles[:, :T]
+        cur_prof = view.mean(dim=1)  # (B, tx)
+        if c.vt_panoramic:
+            cols = (torch.arange(tx, device=self.device)[None, :] + offs[:, None]) % tx  # (n_off, tx)
+            q = cur_prof[:, cols]  # (B, n_off, tx): current shifted by each offset
+            lb = torch.cdist(q, prof, p=1).transpose(1, 2) / tx  # (B, T, n_off)
+        else:
+            S = c.vt_shift_match
+            w = tx - 2 * S
+            q = cur_prof[:, None, S : tx - S]  # (B, 1, w)
+            lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
+        cand = ok[:, :, None] & (lb <= thr + _LB_SLACK)  # (B, T, n_off)
+        lb_best = torch.where(ok[:, :, None], lb, torch.full_like(lb, math.inf)).amin(dim=(1, 2))
+        if not bool(cand.any()):
+            return none, lb_best, zero
+        b_idx, t_idx, o_idx = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
+        tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
+        cur = view[b_idx]
+        o = offs[o_idx]
+        if c.vt_panoramic:
+            cols = (torch.arange(tx, device=self.device)[None, :] + o[:, None]) % tx  # (K, tx)
+            shifted = cur.gather(2, cols[:, None, :].expand_as(cur))
+            err = (shifted - tmpl).abs().mean(dim=(1, 2))
+        else:
+            S = c.vt_shift_match
+            w = tx - 2 * S
+            cols = o[:, None] + torch.arange(w, device=self.device)[None, :]  # (K, w)
+            part = tmpl.gather(2, cols[:, None, :].expand(-1, tmpl.shape[1], -1))
+            err = (cur[:, :, S : tx - S] - part).abs().mean(dim=(1, 2))
+        best = torch.full((B,), math.inf, dtype=err.dtype, device=self.device)
+        best = best.scatter_reduce(0, b_idx, err, reduce="amin")
+        K = err.numel()
+        pos = torch.arange(K, device=self.device)
+        first = torch.full((B,), K, dtype=torch.long, device=self.device)
+        first = first.scatter_reduce(0, b_idx, torch.where(err == best[b_idx], pos, K), reduce="amin")
+        matched = (best <= thr) & (first < K)
+        sel = first.clamp(max=K - 1)
+        best_id = torch.where(matched, t_idx[sel], none)
+        if c.vt_panoramic:
+            rad = offs[o_idx[sel]].to(self.dtype) / tx * (2 * math.pi)
+            rad = torch.where(rad > math.pi, rad - 2 * math.pi, rad)
+            rad = torch.where(matched, rad, zero)
+        else:
+            rad = zero
+        return best_id, torch.where(matched, best, lb_best), rad
+
+    # -------------------------------------------------------------------------------------- step
+    def step(self, images: torch.Tensor, allow_create: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Match this frame (``images (B, H, W[, 3])``) and store a new template where nothing matched.
+
+        ``allow_create (B,)`` False freezes a stream: no template is stored, ``template_id`` is -1
+        where nothing matched. Returns (B,) tensors ``template_id``, ``new_template``, ``vt_rad``,
+        ``vt_error``.
+        """
+        view = self.preprocess(images)
+        return self.step_view(view, allow_create)
+
+    def step_view(self, view: torch.Tensor, allow_create: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """:meth:`step` on an already preprocessed ``view (B, ty, tx)``."""
+        best_id, err, rad = self.match(view)
+        create = best_id < 0
+        if allow_create is not None:
+            create = create & allow_create.to(self.device)
+        new_id = self.num_templates.clone()
+        self._add(view, create)
+        tid = torch.where(create, new_id, best_id)
+        self.current_id = torch.where(tid >= 0, tid, self.current_id)
+        return {"template_id": tid, "new_template": create, "vt_rad": rad, "vt_error": err}
+
+    def _profiles(self, templates: torch.Tensor) -> torch.Tensor:
+        """Lower-bound bank of ``templates (n, T, ty, tx)``: column means (panoramic) or their compared
+        windows ``(n, T, n_offsets, tx - 2S)`` (stored contiguous so matching never copies them)."""
+        prof = templates.mean(dim=2)
+        if self.config.vt_panoramic:
+            return prof
+        S = self.config.vt_shift_match
+        w = self.config.template_x_size - 2 * S
+        return prof.unfold(2, w, 1)[:, :, self.offsets].contiguous()
+
+    def _add(self, view: torch.Tensor, mask: torch.Tensor) -> None:
+        if not bool(mask.any()):
+            return
+        need = int((self.num_templates + mask.long()).max())
+        cap = self.templates.shape[1]
+        if need > cap:
+            new_cap = max(need, 2 * cap)
+            for name in ("templates", "means", "profiles"):
+                old = getattr(self, name)
+                grown = torch.zeros((self.B, new_cap, *old.shape[2:]), device=self.device, dtype=self.dtype)
+                grown[:, :cap] = old
+                setattr(self, name, grown)
+        b = mask.nonzero(as_tuple=True)[0]
+        slot = self.num_templates[b]
+        self.templates[b, slot] = view[b]
+        self.means[b, slot] = view[b].mean(dim=(1, 2))
+        self.profiles[b, slot] = self._profiles(view[b][:, None])[:, 0]
+        self.num_templates = self.num_templates + mask.long()
+
+    # ------------------------------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Templates (trimmed to the largest count), counts and current ids."""
+        t = int(self.num_templates.max())
+        return {
+            "templates": self.templates[:, :t].clone(),
+            "num_templates": self.num_templates.clone(),
+            "current_id": self.current_id.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore from :meth:`state_dict` (validated before anything changes)."""
+        c = self.config
+        for key in ("templates", "num_templates", "current_id"):
+            if key not in state:
+                raise ValueError(f"LocalViewCells: state is missing {key!r}")
+        tm = state["templates"]
+        if tm.dim() != 4 or tm.shape[0] != self.B or tuple(tm.shape[2:]) != (c.template_y_size, c.template_x_size):
+            raise ValueError(
+                f"LocalViewCells: state['templates'] has shape {tuple(tm.shape)}, expected "
+                f"({self.B}, T, {c.template_y_size}, {c.template_x_size})"
+            )
+        if tm.dtype != self.dtype:
+            raise ValueError(f"LocalViewCells: state['templates'] has dtype {tm.dtype}, expected {self.dtype}")
+        for key in ("num_templates", "current_id"):
+            v = state[key]
+            if v.dtype != torch.long or tuple(v.shape) != (self.B,):
+                raise ValueError(f"LocalViewCells: state[{key!r}] must be int64 of shape ({self.B},)")
+        if int(state["num_templates"].max()) > tm.shape[1] or int(state["num_templates"].min()) < 0:
+            raise ValueError("LocalViewCells: state['num_templates'] does not fit the stored templates")
+        t = tm.shape[1]
+        cap = max(1, t)
+        self.templates = torch.zeros(self.B, cap, *tm.shape[2:], device=self.device, dtype=self.dtype)
+        self.templates[:, :t] = tm.to(self.device)
+        self.means = self.templates.mean(dim=(2, 3))
+        self.profiles = self._profiles(self.templates)
+        self.num_templates = state["num_templates"].to(self.device).clone()
+        self.current_id = state["current_id"].to(self.device).clone()
+
+
+def _patch_normalise(view: torch.Tensor, p: int, min_std: float) -> torch.Tensor:
+    """Per pixel over the clamped ``(2p+1)^2`` window: ``clip(((v - mu) / sigma + 3) / 6, 0, 1)``,
+    0.5 where ``sigma <= max(min_std, 1e-6)``."""
+    x = view[:, None]
+    k = 2 * p + 1
+    mu = F.avg_pool2d(x, k, stride=1, padding=p, count_include_pad=False)
+    mu2 = F.avg_pool2d(x * x, k, stride=1, padding=p, count_include_pad=False)
+    sigma = torch.sqrt(torch.clamp(mu2 - mu * mu, min=0.0))
+    flat = sigma <= max(min_std, 1e-6)
+    out = torch.clamp(((x - mu) / torch.where(flat, torch.ones_like(sigma), sigma) + 3.0) / 6.0, 0.0, 1.0)
+    return torch.where(flat, torch.full_like(out, 0.5), out)[:, 0]

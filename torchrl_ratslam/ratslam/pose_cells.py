@@ -1,0 +1,467 @@
+"""Pose cell network: a 3-D continuous attractor network over (x, y, theta), batched over B streams.
+
+Axis convention: ``activity[b, x, y, th]``. Theta layer ``k`` encodes heading ``k * 2*pi / pc_dim_th``
+measured counter-clockwise from the +x axis, and path integration moves layer ``k`` along
+``(cos, sin)`` of that heading in (x, y) index space (OpenRatSLAM mirrors x/y; we do not). All three
+axes wrap around.
+
+One :meth:`PoseCellNetwork.step` is, in this order (DESIGN.md section 4):
+
+1. view-cell injection (:meth:`on_view_template`, called first by :class:`~torchrl_ratslam.ratslam.RatSLAM`),
+2. attractor dynamics: excitation ``P <- K_e * P``, inhibition ``P <- P - K_i * P``, global inhibition
+   ``P <- max(P - pc_global_inhib, 0)``, normalisation to sum 1,
+3. path integration: rotation along theta, then translation of each theta layer along its heading
+   (rotate-then-translate is the order OpenRatSLAM's experience map integrates odometry in; a maze step
+   that turns and drives in one frame is then integrated correctly),
+4. packet centre: argmax, wrapped +-``pc_cells_to_avg`` window, circular mean per axis.
+
+Both Gaussian kernels are exactly separable, so each 3-D circular convolution is three 1-D circular
+convolutions, applied as small banded circulant matrix products along x, y and theta (six matrix
+products per step instead of a dense 7^3 / 5^3 stencil; equal to the dense convolution up to float
+rounding). On large grids
+(``method="auto"`` and more than 40,000 cells) the whole step runs on the sub-torus around the active
+packet whenever all non-zero activity lies inside it (activity outside the packet is exactly zero after
+global inhibition), which gives the same result as the full grid at a fraction of the cost.
+
+Example:
+    >>> import torch
+    >>> from torchrl_ratslam.ratslam import RatSLAMConfig, PoseCellNetwork
+    >>> pc = PoseCellNetwork(RatSLAMConfig.from_preset("irat"), batch_size=2)
+    >>> centre = pc.step(vtrans=torch.tensor([0.015, 0.0]), vrot=torch.zeros(2), dt=torch.ones(2))
+    >>> centre.shape, float(pc.activity[0].sum())
+    (torch.Size([2, 3]), 1.0)
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torchrl_ratslam.ratslam.config import RatSLAMConfig
+
+__all__ = ["PoseCellNetwork", "gaussian_kernel_1d", "circulant"]
+
+_SPARSE_MIN_CELLS = 40_000
+_PACKET_HALF_WIDTH = 8  # cells around the argmax searched for activity in sparse mode
+
+
+def gaussian_kernel_1d(width: int, std: float, dtype=torch.float64) -> torch.Tensor:
+    """Normalised 1-D Gaussian ``exp(-d^2 / (2 std^2))``, ``d = -width//2 .. width//2``: (width,)."""
+    d = torch.arange(width, dtype=torch.float64) - width // 2
+    w = torch.exp(-(d**2) / (2.0 * std**2))
+    return (w / w.sum()).to(dtype)
+
+
+def circulant(kernel: torch.Tensor, n: int) -> torch.Tensor:
+    """``(n, n)`` matrix ``C`` with ``(C @ v)[i] = sum_d kernel[d + h] * v[(i + d) mod n]``, ``h = len//2``:
+    circular correlation with a symmetric kernel (= convolution). Taps that wrap onto the same cell add."""
+    width = kernel.numel()
+    h = width // 2
+    C = torch.zeros(n, n, dtype=torch.float64)
+    rows = torch.arange(n)[:, None].expand(n, width)
+    cols = (torch.arange(n)[:, None] + torch.arange(width)[None, :] - h) % n
+    C.index_put_((rows.reshape(-1), cols.reshape(-1)), kernel.to(torch.float64).repeat(n), accumulate=True)
+    return C
+
+
+class PoseCellNetwork:
+    """Batched 3-D pose cell attractor network with view-cell injection.
+
+    Args:
+        config: RatSLAM parameters (``pc_*``, ``vt_active_decay``, ``pc_vt_restore``).
+        batch_size: number of independent streams B.
+        device, dtype: where and in which precision the activity lives (float32 default).
+        method: ``"full"`` (full grid every step), or ``"auto"`` (sub-torus around the packet on large grids).
+
+    State: ``activity (B, X, Y, TH)``, ``centre (B, 3)`` (x, y, th in cells), view-template associations
+    ``vt_cell (B, T, 3)`` (cell stored at template creation), ``vt_decay (B, T)``, ``num_vt (B,)``,
+    ``current_vt (B,)``.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ratslam.ratslam import RatSLAMConfig, PoseCellNetwork
+        >>> pc = PoseCellNetwork(RatSLAMConfig(), batch_size=1)
+        >>> for _ in range(10):
+        ...     c = pc.step(vtrans=torch.tensor([1.0]), vrot=torch.tensor([0.0]), dt=torch.tensor([1.0]))
+        >>> round(float(c[0, 0]) - 10)  # layer 18 (heading pi) moved 10 cells from x=10 to x=0
+        0
+    """
+
+    def __init__(
+        self,
+        config: RatSLAMConfig,
+        batch_size: int = 1,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+        method: str = "auto",
+        capacity: int = 64,
+    ) -> None:
+        if method not in ("auto", "full"):
+            raise ValueError(f"PoseCellNetwork: method={method!r}, expected 'auto' or 'full'")
+        if int(batch_size) < 1:
+            raise ValueError(f"PoseCellNetwork: batch_size={batch_size}, expected >= 1")
+        self.config = config
+        self.B = int(batch_size)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self.method = method
+        X, TH = config.pc_dim_xy, config.pc_dim_th
+        self.shape = (X, X, TH)
+        self._ke = gaussian_kernel_1d(config.pc_w_e_dim, config.pc_w_e_var)
+        self._ki = gaussian_kernel_1d(config.pc_w_i_dim, config.pc_w_i_var)
+        self._circ_cache: dict[tuple[str, int], torch.Tensor] = {}
+        self.activity = torch.zeros(self.B, X, X, TH, device=self.device, dtype=dtype)
+        self.centre = torch.zeros(self.B, 3, device=self.device, dtype=dtype)
+        cap = max(1, int(capacity))
+        self.vt_cell = torch.zeros(self.B, cap, 3, device=self.device, dtype=dtype)
+        self.vt_decay = torch.zeros(self.B, cap, device=self.device, dtype=dtype)
+        self.num_vt = torch.zeros(self.B, dtype=torch.long, device=self.device)
+        self.current_vt = torch.full((self.B,), -1, dtype=torch.long, device=self.device)
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------ state
+    def reset(self, mask: torch.Tensor | None = None, cell: torch.Tensor | None = None) -> None:
+        """Put a single unit of activity at ``cell (B, 3)`` (default the grid centre) for masked streams."""
+        X, _, TH = self.shape
+        if cell is None:
+            cell = torch.tensor([X // 2, X // 2, TH // 2], device=self.device).expand(self.B, 3)
+        cell = cell.to(self.device).long() % torch.tensor(self.shape, device=self.device)
+        mask = torch.ones(self.B, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
+        fresh = torch.zeros_like(self.activity)
+        fresh[torch.arange(self.B, device=self.device), cell[:, 0], cell[:, 1], cell[:, 2]] = 1.0
+        self.activity = torch.where(mask[:, None, None, None], fresh, self.activity)
+        self.centre = torch.where(mask[:, None], cell.to(self.dtype), self.centre)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """All state as tensors (view-template tables trimmed to the largest count)."""
+        t = int(self.num_vt.max()) if self.B else 0
+        return {
+            "activity": self.activity.clone(),
+            "centre": self.centre.clone(),
+            "vt_cell": self.vt_cell[:, :t].clone(),
+            "vt_decay": self.vt_decay[:, :t].clone(),
+            "num_vt": self.num_vt.clone(),
+            "current_vt": self.current_vt.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore from :meth:`state_dict`; validates every key before changing anything."""
+        X, Y, TH = self.shape
+        expect = {
+            "activity": ((self.B, X, Y, TH), self.dtype),
+            "centre": ((self.B, 3), self.dtype),
+            "num_vt": ((self.B,), torch.long),
+            "current_vt": ((self.B,), torch.long),
+        }
+        for key, (shape, dtype) in expect.items():
+            _check_tensor(state, key, shape, dtype, "PoseCellNetwork")
+        t = state["vt_decay"].shape[1] if "vt_decay" in state and state["vt_decay"].dim() == 2 else -1
+        _check_tensor(state, "vt_decay", (self.B, t), self.dtype, "PoseCellNetwork")
+        _check_tensor(state, "vt_cell", (self.B, t, 3), self.dtype, "PoseCellNetwork")
+        if int(state["num_vt"].max()) > t:
+            raise ValueError(f"PoseCellNetwork: num_vt exceeds the stored vt tables ({t})")
+        cap = max(t, 1)
+        self.activity = state["activity"].to(self.device).clone()
+        self.centre = state["centre"].to(self.device).clone()
+        self.vt_cell = torch.zeros(self.B, cap, 3, device=self.device, dtype=self.dtype)
+        self.vt_decay = torch.zeros(self.B, cap, device=self.device, dtype=self.dtype)
+        self.vt_cell[:, :t] = state["vt_cell"].to(self.device)
+        self.vt_decay[:, :t] = state["vt_decay"].to(self.device)
+        self.num_vt = state["num_vt"].to(self.device).clone()
+        self.current_vt = state["current_vt"].to(self.device).clone()
+
+    # ---------------------------------------------------------------------------------- view cells
+    def _grow_vt(self, needed: int) -> None:
+        cap = self.vt_cell.shape[1]
+        if needed <= cap:
+            return
+        new_cap = max(needed, 2 * cap)
+        cell = torch.zeros(self.B, new_cap, 3, device=self.device, dtype=self.dtype)
+        decay = torch.zeros(self.B, new_cap, device=self.device, dtype=self.dtype)
+        cell[:, :cap] = self.vt_cell
+        decay[:, :cap] = self.vt_decay
+        self.vt_cell, self.vt_decay = cell, decay
+
+    def on_view_template(self, vt_id: torch.Tensor, vt_rad: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        """Register this frame's template ``vt_id (B,)`` seen at relative angle ``vt_rad (B,)``.
+
+        A template id equal to the stream's template count is new: it stores the current centre and
+        decay ``vt_active_decay``. A known template injects
+        ``pc_vt_inject_energy * (30 - exp(1.2 * decay)) / 30`` (if positive) at its cell, theta shifted
+        by ``vt_rad``, unless it is among the ``pc_vt_recent_exclusion`` most recent templates. While a
+        stream has no more templates than that, every known template injects: OpenRatSLAM's unsigned
+        ``size() - 10`` wraps around there, so it injects too, and small maps need the loop closures.
+        The same template twice in a row adds ``vt_active_decay`` to its decay first; then every
+        template's decay drops by ``pc_vt_restore`` (floor ``vt_active_decay``).
+        Streams with ``active`` False are left untouched.
+        """
+        cfg = self.config
+        B = self.B
+        ar = torch.arange(B, device=self.device)
+        active = torch.ones(B, dtype=torch.bool, device=self.device) if active is None else active
+        vt_id = vt_id.to(self.device).long()
+        is_new = active & (vt_id >= self.num_vt)
+        known = active & ~is_new
+        self._grow_vt(int((self.num_vt + is_new.long()).max()))
+        # new template: remember where the packet is
+        safe = vt_id.clamp(min=0, max=self.vt_cell.shape[1] - 1)
+        cell_now = self.vt_cell[ar, safe]
+        self.vt_cell[ar, safe] = torch.where(is_new[:, None], self.centre, cell_now)
+        self.vt_decay[ar, safe] = torch.where(is_new, torch.full_like(self.vt_decay[ar, safe], cfg.vt_active_decay),
+                                              self.vt_decay[ar, safe])
+        self.num_vt = self.num_vt + is_new.long()
+        # known template: decay bookkeeping then injection
+        excl = cfg.pc_vt_recent_exclusion
+        old_enough = (self.num_vt <= excl) | (vt_id < self.num_vt - excl)
+        repeat = known & (vt_id == self.current_vt)
+        dec = self.vt_decay[ar, safe] + torch.where(repeat, cfg.vt_active_decay, 0.0).to(self.dtype)
+        self.vt_decay[ar, safe] = torch.where(known, dec, self.vt_decay[ar, safe])
+        energy = cfg.pc_vt_inject_energy * (30.0 - torch.exp(1.2 * dec)) / 30.0
+        inject = known & old_enough & (energy > 0)
+        cell = self.vt_cell[ar, safe]
+        TH = self.shape[2]
+        th = cell[:, 2] + vt_rad.to(self.dtype) / (2 * math.pi) * TH
+        th = torch.remainder(th, TH)
+        ix = cell[:, 0].long() % self.shape[0]
+        iy = cell[:, 1].long() % self.shape[1]
+        ith = th.long() % TH
+        add = torch.where(inject, energy, torch.zeros_like(energy))
+        self.activity.index_put_((ar, ix, iy, ith), add, accumulate=True)
+        # restore all decays of active streams
+        n = self.vt_decay.shape[1]
+        valid = torch.arange(n, device=self.device)[None, :] < self.num_vt[:, None]
+        restored = torch.clamp(self.vt_decay - cfg.pc_vt_restore, min=cfg.vt_active_decay)
+        self.vt_decay = torch.where(valid & active[:, None], restored, self.vt_decay)
+        self.current_vt = torch.where(active, vt_id, self.current_vt)
+
+    # ---------------------------------------------------------------------------------- dynamics
+    def step(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+        """Attractor dynamics then path integration for speeds ``vtrans`` (m/s), ``vrot`` (rad/s)
+        over ``dt`` (s), each (B,). Returns the new packet centre ``(B, 3)`` in cells."""
+        cfg = self.config
+        trans = (vtrans.to(self.device, torch.float64) * dt.to(self.device, torch.float64)) / cfg.pc_cell_x_size
+        rot = (vrot.to(self.device, torch.float64) * dt.to(self.device, torch.float64)) / cfg.pc_c_size_th
+        region = self._packet_region(trans, rot) if self._use_sparse() else None
+        P = None
+        if region is not None:
+            sub = self._advance(self.activity[region], trans, rot, region[3][:, 0, 0, :], allow_reseed=False)
+            if sub is not None:
+                P = torch.zeros_like(self.activity)
+                P[region] = sub
+        if P is None:
+            th_index = torch.arange(self.shape[2], device=self.device)[None, :].expand(self.B, -1)
+            P = self._advance(self.activity, trans, rot, th_index, allow_reseed=True)
+        self.activity = P
+        self.centre = self._find_centre(self.activity)
+        return self.centre
+
+    def _use_sparse(self) -> bool:
+        X, Y, TH = self.shape
+        return self.method == "auto" and X * Y * TH > _SPARSE_MIN_CELLS
+
+    def _packet_region(self, trans: torch.Tensor, rot: torch.Tensor):
+        """Index tuple of a sub-torus (same extent for every stream) holding all non-zero activity
+        plus the margin the step can spread it by, or ``None`` when the full grid is needed."""
+        B = self.B
+        X, Y, TH = self.shape
+        P = self.activity
+        flat = P.reshape(B, -1).argmax(dim=1)
+        cx, cy, cth = flat // (Y * TH), (flat // TH) % Y, flat % TH
+        h = _PACKET_HALF_WIDTH
+        margin = self.config.pc_w_e_dim // 2 + self.config.pc_w_i_dim // 2
+        shift_xy = int(math.ceil(float(trans.abs().max()))) + 1
+        shift_th = int(math.ceil(float(rot.abs().max()))) + 1
+        half = (h + margin + shift_xy, h + margin + shift_xy, h + margin + shift_th)
+        sizes = []
+        for n, hh in zip(self.shape, half, strict=True):
+            sizes.append(n if 2 * hh + 1 >= n else 2 * hh + 1)
+        if all(s == n for s, n in zip(sizes, self.shape, strict=True)):
+            return None
+        # all non-zero cells must lie within +-h of the argmax on every windowed axis
+        ar = torch.arange(B, device=self.device)
+        offs = [torch.arange(-h, h + 1, device=self.device)] * 3
+        wx = (cx[:, None] + offs[0]) % X
+        wy = (cy[:, None] + offs[1]) % Y
+        wt = (cth[:, None] + offs[2]) % TH
+        inner = P[ar[:, None, None, None], wx[:, :, None, None], wy[:, None, :, None], wt[:, None, None, :]]
+        if not torch.equal((inner > 0).sum(dim=(1, 2, 3)), (P > 0).sum(dim=(1, 2, 3))):
+            return None
+        idx = []
+        for c, n, s in zip((cx, cy, cth), self.shape, sizes, strict=True):
+            if s == n:
+                idx.append(torch.arange(n, device=self.device)[None, :].expand(B, n))
+            else:
+                idx.append((c[:, None] + torch.arange(s, device=self.device) - s // 2) % n)
+        return (
+            ar[:, None, None, None],
+            idx[0][:, :, None, None],
+            idx[1][:, None, :, None],
+            idx[2][:, None, None, :],
+        )
+
+    def _circ(self, which: str, n: int) -> torch.Tensor:
+        key = (which, n)
+        if key not in self._circ_cache:
+            k = self._ke if which == "e" else self._ki
+            self._circ_cache[key] = circulant(k, n).to(self.device, self.dtype)
+        return self._circ_cache[key]
+
+    def _conv3(self, P: torch.Tensor, which: str) -> torch.Tensor:
+        """Separable circular 3-D convolution of ``P (B, x, y, th)`` with kernel ``which`` ('e' or 'i')."""
+        B, nx, ny, nt = P.shape
+        Q = torch.matmul(self._circ(which, nx), P.reshape(B, nx, ny * nt)).reshape(B, nx, ny, nt)
+        Q = torch.matmul(self._circ(which, ny), Q.transpose(1, 2).reshape(B, ny, nx * nt))
+        Q = Q.reshape(B, ny, nx, nt).transpose(1, 2)
+        return torch.matmul(Q, self._circ(which, nt).T)
+
+    def _advance(
+        self, P: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor, th_index: torch.Tensor, allow_reseed: bool
+    ) -> torch.Tensor | None:
+        """Attractor + path integration on a torus-shaped block ``P (B, x, y, th)`` whose theta slots
+        hold layers ``th_index (B, th)``. Returns ``None`` if activity died and ``allow_reseed`` is off."""
+        P = self._conv3(P, "e")
+        P = P - self._conv3(P, "i")
+        P = torch.clamp(P - self.config.pc_global_inhib, min=0.0)
+        total = P.sum(dim=(1, 2, 3))
+        dead = total <= 0
+        if bool(dead.any()):
+            if not allow_reseed:
+                return None
+            P = self._reseed(P, dead)
+            total = P.sum(dim=(1, 2, 3))
+        P = P / total[:, None, None, None]
+        P = self._rotate(P, rot)
+        P = self._translate(P, trans, th_index)
+        return P
+
+    def _reseed(self, P: torch.Tensor, dead: torch.Tensor) -> torch.Tensor:
+        """Streams whose activity died (e.g. a uniform field) get one unit at their last centre."""
+        c = torch.round(self.centre).long() % torch.tensor(self.shape, device=self.device)
+        seed = torch.zeros_like(P)
+        ar = torch.arange(self.B, device=self.device)
+        seed[ar, c[:, 0], c[:, 1], c[:, 2]] = 1.0
+        return torch.where(dead[:, None, None, None], seed, P)
+
+    def _rotate(self, P: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+        """Shift along theta by ``rot (B,)`` cells: blend of floor and floor+1 circular shifts."""
+        if not bool((rot != 0).any()):
+            return P
+        B, _, _, th = P.shape
+        fl = torch.floor(rot)
+        frac = (rot - fl).to(P.dtype)
+        base = torch.arange(th, device=P.device)
+        out = []
+        for s in (fl.long(), fl.long() + 1):
+            idx = (base[None, :] - s[:, None]) % th  # out[k] = P[k - s]
+            out.append(P.gather(3, idx[:, None, None, :].expand_as(P)))
+        return out[0] * (1 - frac)[:, None, None, None] + out[1] * frac[:, None, None, None]
+
+    def _translate(self, P: torch.Tensor, trans: torch.Tensor, th_index: torch.Tensor) -> torch.Tensor:
+        """Move each theta layer by ``trans (B,)`` cells along its heading (sub-stepped to <= 1 cell).
+
+        ``th_index (B, th)``: which layer each theta slot of ``P`` holds (all layers on the full grid)."""
+        if not bool((trans != 0).any()):
+            return P
+        heading = th_index.to(torch.float64) * (2 * math.pi / self.shape[2])
+        speed = trans.abs()
+        ang = heading + torch.where(trans < 0, math.pi, 0.0)[:, None]  # (B, th)
+        n_sub = torch.clamp(torch.ceil(speed), min=1).long()  # per-stream sub-steps (batched == separate)
+        step = speed / n_sub
+        dx_all = step[:, None] * torch.cos(ang)
+        dy_all = step[:, None] * torch.sin(ang)
+        for s in range(int(n_sub.max())):
+            live = (s < n_sub)[:, None].to(torch.float64)
+            dx = (dx_all * live).to(P.dtype)[:, None, None, :]
+            dy = (dy_all * live).to(P.dtype)[:, None, None, :]
+            P = _shift_axis(P, dx, 1)
+            P = _shift_axis(P, dy, 2)
+        return P
+
+    # ---------------------------------------------------------------------------------- read-out
+    def _find_centre(self, P: torch.Tensor) -> torch.Tensor:
+        B = P.shape[0]
+        X, Y, TH = self.shape
+        flat = P.reshape(B, -1).argmax(dim=1)
+        cx, cy, cth = flat // (Y * TH), (flat // TH) % Y, flat % TH
+        r = self.config.pc_cells_to_avg
+        off = torch.arange(-r, r + 1, device=P.device)
+        wx, wy, wt = (cx[:, None] + off) % X, (cy[:, None] + off) % Y, (cth[:, None] + off) % TH
+        ar = torch.arange(B, device=P.device)
+        win = P[ar[:, None, None, None], wx[:, :, None, None], wy[:, None, :, None], wt[:, None, None, :]]
+        out = []
+        for marg, w, n in ((win.sum(dim=(2, 3)), wx, X), (win.sum(dim=(1, 3)), wy, Y), (win.sum(dim=(1, 2)), wt, TH)):
+            ang = w.to(P.dtype) * (2 * math.pi / n)
+            s = (marg * torch.sin(ang)).sum(dim=1)
+            c = (marg * torch.cos(ang)).sum(dim=1)
+            out.append(torch.remainder(torch.atan2(s, c) * (n / (2 * math.pi)), n))
+        return torch.stack(out, dim=1)
+
+    def packet_count(self, stream: int = 0, threshold: float = 1e-4) -> int:
+        """Number of separate activity packets (connected components on the torus above ``threshold``)."""
+        import numpy as np
+        from scipy import ndimage
+
+        a = (self.activity[stream] > threshold).cpu().numpy()
+        lab, n = ndimage.label(a, structure=np.ones((3, 3, 3)))
+        if n <= 1:
+            return int(n)
+        parent = list(range(n + 1))
+
+        def find(i: int) -> int:
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        for axis in range(3):  # merge components touching across each wrapped face
+            first = np.take(lab, 0, axis=axis)
+            last = np.take(lab, -1, axis=axis)
+            for u, v in zip(first.ravel(), last.ravel(), strict=True):
+                if u and v:
+                    parent[find(u)] = find(v)
+        return len({find(i) for i in range(1, n + 1)})
+
+    def plot(self, stream: int = 0, ax=None):
+        """Three max-projections of the activity (x-y, x-th, y-th) as a matplotlib figure."""
+        import matplotlib.pyplot as plt
+
+        a = self.activity[stream].detach().cpu().float()
+        if ax is None:
+            fig, axes = plt.subplots(1, 3, figsize=(11, 3.4))
+        else:
+            axes, fig = ax, ax[0].figure
+        for axi, (img, lab) in zip(
+            axes, ((a.amax(2).T, ("x", "y")), (a.amax(1).T, ("x", "th")), (a.amax(0).T, ("y", "th"))), strict=True
+        ):
+            axi.imshow(img.numpy(), origin="lower", cmap="viridis", aspect="auto")
+            axi.set_xlabel(lab[0])
+            axi.set_ylabel(lab[1])
+        axes[0].set_title("pose-cell activity (max projections)")
+        fig.tight_layout()
+        return fig
+
+
+def _shift_axis(P: torch.Tensor, d: torch.Tensor, dim: int) -> torch.Tensor:
+    """Linear-interpolation circular shift by ``d`` cells (|d| <= 1, broadcast over P) along ``dim``:
+    ``(1-|d|) P + max(d,0) roll(P,+1) + max(-d,0) roll(P,-1)``; conserves the total."""
+    pos = torch.clamp(d, min=0)
+    neg = torch.clamp(-d, min=0)
+    out = P * (1 - pos - neg)
+    if bool((pos != 0).any()):
+        out = out + torch.roll(P, 1, dims=dim) * pos
+    if bool((neg != 0).any()):
+        out = out + torch.roll(P, -1, dims=dim) * neg
+    return out
+
+
+def _check_tensor(state: dict, key: str, shape: tuple, dtype: torch.dtype, owner: str) -> None:
+    if key not in state:
+        raise ValueError(f"{owner}: state is missing {key!r}")
+    t = state[key]
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{owner}: state[{key!r}] is {type(t).__name__}, expected a tensor")
+    if t.dtype != dtype:
+        raise ValueError(f"{owner}: state[{key!r}] has dtype {t.dtype}, expected {dtype}")
+    if tuple(t.shape) != tuple(s if s != -1 else t.shape[i] for i, s in enumerate(shape)) or t.dim() != len(shape):
+        raise ValueError(f"{owner}: state[{key!r}] has shape {tuple(t.shape)}, expected {shape}")

@@ -1,0 +1,308 @@
+"""RatSLAM: one synchronous, deterministic step per frame for B independent streams.
+
+Per frame (DESIGN.md section 4): visual odometry (when no odometry is given) -> local view cells
+(match / new template) -> pose cells (view injection, attractor dynamics, path integration, packet
+centre) -> experience map (odometry, create / link / jump, relaxation). OpenRatSLAM runs these as
+asynchronous ROS nodes, so its maps depend on playback speed; here they do not.
+
+Example:
+    >>> import torch
+    >>> from torchrl_ratslam.ratslam import RatSLAM, RatSLAMConfig
+    >>> slam = RatSLAM(RatSLAMConfig.from_preset("irat"), batch_size=(2,))
+    >>> frames = torch.randint(0, 256, (2, 240, 320), dtype=torch.uint8)
+    >>> out = slam.step(frames, vtrans=0.1, vrot=0.0, dt=0.1)
+    >>> out["exp_id"].tolist(), out["new_template"].tolist()
+    ([0, 0], [True, True])
+    >>> out["pose"].shape
+    torch.Size([2, 3])
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.experience_map import ExperienceMap
+from torchrl_ratslam.ratslam.local_view import LocalViewCells
+from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
+from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
+
+__all__ = ["RatSLAM"]
+
+_FLOAT_IMAGE_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+class RatSLAM:
+    """Batched RatSLAM (local view cells, pose cells, experience map, visual odometry).
+
+    Args:
+        config: a :class:`RatSLAMConfig` (or a preset name).
+        batch_size: ``()`` for one stream, ``B`` or ``(B,)`` (any shape; streams are flattened inside).
+        device: torch device of all state (CPU or CUDA, same code).
+        dtype: float32 (default) or float64 (for comparisons with the C++ reference).
+        pose_cell_method: ``"auto"`` (sub-torus updates around the packet on large grids) or ``"full"``.
+
+    :meth:`step` takes ``image (*batch, H, W)`` grey or ``(*batch, H, W, 3)`` RGB, uint8 (0..255) or
+    float (0..1), and optional odometry ``vtrans`` (m/s), ``vrot`` (rad/s), ``dt`` (s; default
+    ``1 / camera_hz``) as floats or tensors of the batch shape. Without odometry, visual odometry
+    supplies it. It returns a :class:`~tensordict.TensorDict` of the batch shape with
+
+    ``template_id``, ``new_template``, ``vt_rad``, ``vt_error``, ``pc_centre (3,)``, ``exp_id``,
+    ``new_exp``, ``closed_loop``, ``pose (3,)`` (map x, y, th), ``vtrans``, ``vrot``,
+    ``num_templates``, ``num_exps``.
+
+    Bad input (shape, dtype, NaN/inf, negative dt, a frame size that differs from the first frame's)
+    raises ``ValueError`` naming the argument before any state changes.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ratslam.ratslam import RatSLAM
+        >>> slam = RatSLAM("openratslam")
+        >>> out = slam.step(torch.zeros(60, 80, dtype=torch.uint8), vtrans=1.0, vrot=0.0, dt=1.0)
+        >>> int(out["exp_id"]), int(out["num_templates"])
+        (0, 1)
+    """
+
+    def __init__(
+        self,
+        config: RatSLAMConfig | str = "openratslam",
+        batch_size: int | Sequence[int] = (),
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+        pose_cell_method: str = "auto",
+    ) -> None:
+        if isinstance(config, str):
+            config = RatSLAMConfig.from_preset(config)
+        if not isinstance(config, RatSLAMConfig):
+            raise ValueError(f"RatSLAM: config must be a RatSLAMConfig or a preset name, got {type(config).__name__}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"RatSLAM: dtype={dtype}, expected torch.float32 or torch.float64")
+        if isinstance(batch_size, int):
+            batch_size = (batch_size,)
+        batch_size = tuple(int(b) for b in batch_size)
+        if any(b < 1 for b in batch_size):
+            raise ValueError(f"RatSLAM: batch_size={batch_size}, expected positive sizes")
+        self.config = config
+        self.batch_size = torch.Size(batch_size)
+        self.B = int(np.prod(batch_size)) if batch_size else 1
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self.pose_cell_method = pose_cell_method
+        self.local_view = LocalViewCells(config, self.B, self.device, dtype)
+        self.pose_cells = PoseCellNetwork(config, self.B, self.device, dtype, method=pose_cell_method)
+        self.experience_map = ExperienceMap(config, self.B, self.device, dtype)
+        self.visual_odometry = VisualOdometry(config, self.B, self.device, dtype)
+        self.image_shape: tuple[int, ...] | None = None
+        self.frame = torch.zeros(self.B, dtype=torch.long, device=self.device)
+        self._relocalise = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+
+    # ----------------------------------------------------------------------------------- checks
+    def _flat_image(self, image: Any) -> torch.Tensor:
+        if isinstance(image, np.ndarray):
+            image = torch.from_numpy(np.ascontiguousarray(image))
+        if not isinstance(image, torch.Tensor):
+            raise ValueError(f"image: expected a torch.Tensor or numpy array, got {type(image).__name__}")
+        if image.dtype != torch.uint8 and image.dtype not in _FLOAT_IMAGE_DTYPES:
+            raise ValueError(f"image: dtype {image.dtype} not supported, expected uint8 (0..255) or float (0..1)")
+        nb = len(self.batch_size)
+        bs = tuple(self.batch_size)
+        if tuple(image.shape[:nb]) != bs or image.dim() not in (nb + 2, nb + 3):
+            raise ValueError(
+                f"image: shape {tuple(image.shape)}, expected (*{bs}, H, W) grey or (*{bs}, H, W, 3) RGB"
+            )
+        if image.dim() == nb + 3 and image.shape[-1] != 3:
+            raise ValueError(f"image: shape {tuple(image.shape)}: an image with a channel axis must have 3 channels")
+        if image.dtype != torch.uint8:
+            if not bool(torch.isfinite(image).all()):
+                raise ValueError("image: contains NaN or inf")
+            lo, hi = float(image.min()), float(image.max())
+            if lo < -1e-6 or hi > 1 + 1e-6:
+                raise ValueError(
+                    f"image: float images must lie in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
+                    "(pass uint8 for 0..255 images)"
+                )
+        frame_shape = tuple(image.shape[nb:])
+        if self.image_shape is None:
+            self.local_view.check_image_size(frame_shape[0], frame_shape[1])
+        elif frame_shape != self.image_shape:
+            raise ValueError(f"image: frame shape {frame_shape} differs from the first frame's {self.image_shape}")
+        return image.reshape(self.B, *frame_shape)
+
+    def _flat_scalar(self, name: str, value: Any, default: float | None = None) -> torch.Tensor | None:
+        if value is None:
+            return None if default is None else torch.full((self.B,), default, dtype=self.dtype, device=self.device)
+        t = torch.as_tensor(value, device=self.device)
+        if t.dtype == torch.bool or t.dtype.is_complex:
+            raise ValueError(f"{name}: dtype {t.dtype}, expected a real number or tensor")
+        t = t.to(self.dtype)
+        if t.dim() == 0:
+            t = t.expand(self.B)
+        elif tuple(t.shape) == tuple(self.batch_size):
+            t = t.reshape(self.B)
+        else:
+            raise ValueError(f"{name}: shape {tuple(t.shape)}, expected a scalar or the batch shape {tuple(self.batch_size)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name}: contains NaN or inf")
+        return t
+
+    def _flat_mask(self, name: str, value: Any) -> torch.Tensor:
+        if value is None or value is False:
+            return torch.zeros(self.B, dtype=torch.bool, device=self.device)
+        if value is True:
+            return torch.ones(self.B, dtype=torch.bool, device=self.device)
+        t = torch.as_tensor(value, device=self.device)
+        if t.dtype != torch.bool or (t.dim() > 0 and tuple(t.shape) != tuple(self.batch_size)):
+            raise ValueError(f"{name}: expected a bool or a bool tensor of the batch shape {tuple(self.batch_size)}")
+        return t.expand(self.batch_size).reshape(self.B) if t.dim() == 0 else t.reshape(self.B)
+
+    # ------------------------------------------------------------------------------------- step
+    def step(
+        self,
+        image: Any,
+        vtrans: Any = None,
+        vrot: Any = None,
+        dt: Any = None,
+        *,
+        frozen: Any = None,
+    ) -> TensorDict:
+        """Process one frame per stream (see the class docstring). ``frozen`` (bool or batch-shaped
+        bool tensor): localise only; no template, experience or link is created for those streams."""
+        img = self._flat_image(image)
+        vtrans_t = self._flat_scalar("vtrans", vtrans)
+        vrot_t = self._flat_scalar("vrot", vrot)
+        dt_t = self._flat_scalar("dt", dt, default=1.0 / self.config.camera_hz)
+        if bool((dt_t < 0).any()):
+            raise ValueError("dt: negative time step")
+        frz = self._flat_mask("frozen", frozen)
+        if vtrans_t is None or vrot_t is None:
+            self.visual_odometry.check_image_size(*img.shape[1:3])
+        # ---- all inputs valid: from here on state changes
+        if self.image_shape is None:
+            self.image_shape = tuple(img.shape[1:])
+        if vtrans_t is None or vrot_t is None:
+            vo_t, vo_r = self.visual_odometry.step(img)
+            vtrans_t = vo_t if vtrans_t is None else vtrans_t
+            vrot_t = vo_r if vrot_t is None else vrot_t
+        lv = self.local_view.step(img, allow_create=~frz)
+        tid, rad = lv["template_id"], lv["vt_rad"]
+        seen = tid >= 0  # frozen streams that matched nothing have no template this frame
+        reloc = self._relocalise & seen & ~lv["new_template"]
+        if bool(reloc.any()):  # after a teleport: put the packet where the recognised view was stored
+            cell = self.pose_cells.vt_cell[torch.arange(self.B, device=self.device), tid.clamp(min=0)].clone()
+            cell[:, 2] = torch.remainder(cell[:, 2] + rad / (2 * math.pi) * self.config.pc_dim_th, self.config.pc_dim_th)
+            self.pose_cells.reset(reloc, cell.round())
+        self._relocalise = self._relocalise & ~seen
+        self.pose_cells.on_view_template(tid, rad, active=seen)
+        centre = self.pose_cells.step(vtrans_t, vrot_t, dt_t)
+        em = self.experience_map
+        em.integrate_odometry(vtrans_t, vrot_t, dt_t)
+        em_vt = torch.where(seen, tid, em.prev_vt)
+        em_active = seen | (em.prev_vt >= 0)
+        em_out = em.update(centre, em_vt.clamp(min=0), torch.where(seen, rad, torch.zeros_like(rad)),
+                           allow_create=~frz, active=em_active)
+        self.frame = self.frame + 1
+        out = {
+            "template_id": tid,
+            "new_template": lv["new_template"],
+            "vt_rad": rad,
+            "vt_error": lv["vt_error"],
+            "pc_centre": centre.clone(),
+            "exp_id": em_out["exp_id"],
+            "new_exp": em_out["new_exp"],
+            "closed_loop": em_out["closed_loop"],
+            "pose": em_out["pose"],
+            "vtrans": vtrans_t.clone(),
+            "vrot": vrot_t.clone(),
+            "num_templates": self.local_view.num_templates.clone(),
+            "num_exps": em.num_exps.clone(),
+        }
+        bs = tuple(self.batch_size)
+        return TensorDict({k: v.reshape(*bs, *v.shape[1:]) for k, v in out.items()}, batch_size=bs, device=self.device)
+
+    def teleport(self, mask: Any = True) -> None:
+        """The masked streams were moved without odometry (e.g. an env reset): no link is made across the
+        jump, visual odometry forgets the previous frame, and the next recognised view re-localises the
+        pose-cell packet at the cell stored with that view (thesis multisession type (i))."""
+        m = self._flat_mask("mask", mask)
+        self.experience_map.teleport(m)
+        self.visual_odometry.reset(m)
+        self._relocalise = self._relocalise | m
+
+    # --------------------------------------------------------------------------------- read-out
+    @property
+    def num_templates(self) -> torch.Tensor:
+        return self.local_view.num_templates.reshape(self.batch_size)
+
+    @property
+    def num_exps(self) -> torch.Tensor:
+        return self.experience_map.num_exps.reshape(self.batch_size)
+
+    def plot_map(self, stream: int = 0, ax=None):
+        """Experience map (nodes and links) of one stream as a matplotlib figure."""
+        return self.experience_map.plot(stream, ax=ax)
+
+    def plot_pose_cells(self, stream: int = 0):
+        """Max projections of one stream's pose-cell activity as a matplotlib figure."""
+        return self.pose_cells.plot(stream)
+
+    # ------------------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Every tensor of the state, prefixed by module (``local_view.``, ``pose_cells.``, ...)."""
+        out: dict[str, torch.Tensor] = {}
+        for prefix, mod in self._modules().items():
+            for k, v in mod.state_dict().items():
+                out[f"{prefix}.{k}"] = v
+        out["slam.frame"] = self.frame.clone()
+        out["slam.relocalise"] = self._relocalise.clone()
+        return out
+
+    def load_state_dict(self, state: dict[str, torch.Tensor], image_shape: tuple[int, ...] | None = None) -> None:
+        """Restore from :meth:`state_dict`. Everything is validated on scratch modules first, so a bad
+        state raises ``ValueError`` and leaves this instance unchanged."""
+        scratch = RatSLAM(self.config, self.batch_size, self.device, self.dtype, self.pose_cell_method)
+        for prefix, mod in scratch._modules().items():
+            sub = {k[len(prefix) + 1 :]: v for k, v in state.items() if k.startswith(prefix + ".")}
+            mod.load_state_dict(sub)
+        for key in ("slam.frame", "slam.relocalise"):
+            if key not in state or tuple(state[key].shape) != (self.B,):
+                raise ValueError(f"RatSLAM: state is missing {key!r} or it has the wrong shape")
+        self.local_view, self.pose_cells = scratch.local_view, scratch.pose_cells
+        self.experience_map, self.visual_odometry = scratch.experience_map, scratch.visual_odometry
+        self.frame = state["slam.frame"].to(self.device).long().clone()
+        self._relocalise = state["slam.relocalise"].to(self.device).bool().clone()
+        self.image_shape = image_shape
+
+    def _modules(self) -> dict[str, Any]:
+        return {
+            "local_view": self.local_view,
+            "pose_cells": self.pose_cells,
+            "experience_map": self.experience_map,
+            "visual_odometry": self.visual_odometry,
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write the whole state to a safetensors map file (atomic: temporary file, then rename)."""
+        from torchrl_ratslam.ratslam.io import save_ratslam
+
+        return save_ratslam(self, path)
+
+    @classmethod
+    def load(cls, path: str | Path, device: torch.device | str | None = None) -> RatSLAM:
+        """Read a map file written by :meth:`save`; continuing from it gives exactly the result of
+        never stopping. Corrupt, truncated, foreign or newer-version files raise ``ValueError``."""
+        from torchrl_ratslam.ratslam.io import load_ratslam
+
+        return load_ratslam(path, device=device)
+
+    def __repr__(self) -> str:
+        return (
+            f"RatSLAM(batch_size={tuple(self.batch_size)}, templates={self.local_view.num_templates.tolist()}, "
+            f"experiences={self.experience_map.num_exps.tolist()}, device={self.device}, dtype={self.dtype})"
+        )

@@ -1,0 +1,153 @@
+"""Visual odometry from column-mean intensity profiles (OpenRatSLAM's scheme, batched).
+
+For each frame the ``vtrans_*`` and ``vrot_*`` crops are reduced to column-mean intensity profiles in
+[0, 1]. Each profile is compared with the previous frame's over shifts ``s = -vo_max_shift ..
+vo_max_shift`` (mean absolute difference over the overlapping columns, ``current[i + s]`` against
+``previous[i]``). The rotation crop's best shift gives
+``vrot = s * camera_fov_deg / width * camera_hz * pi / 180`` (rad/s; positive when image content moves
+to higher columns, i.e. a counter-clockwise turn for camera-style images); the translation crop's
+smallest error gives ``vtrans = min(min_error * vtrans_scaling, vtrans_max)``. The first frame (and the
+first after :meth:`reset`) gives zero.
+
+Example:
+    >>> import torch
+    >>> from torchrl_ratslam.ratslam import RatSLAMConfig, VisualOdometry
+    >>> vo = VisualOdometry(RatSLAMConfig(camera_fov_deg=360.0, camera_hz=1.0, vo_max_shift=8), batch_size=1)
+    >>> img = torch.rand(1, 8, 64)
+    >>> vo.step(img)
+    (tensor([0.]), tensor([0.]))
+    >>> vtrans, vrot = vo.step(torch.roll(img, 2, dims=2))
+    >>> round(float(vrot) * 180 / 3.14159265, 1)  # 2 columns of 360/64 degrees, per second
+    11.2
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.local_view import image_to_grey
+
+__all__ = ["VisualOdometry"]
+
+
+class VisualOdometry:
+    """Batched visual odometry; state is the previous frame's two profiles per stream.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_ratslam.ratslam import RatSLAMConfig, VisualOdometry
+        >>> vo = VisualOdometry(RatSLAMConfig.from_preset("virtual_tour"), batch_size=4)
+        >>> vtrans, vrot = vo.step(torch.zeros(4, 64, 256, dtype=torch.uint8))
+        >>> vtrans.shape
+        torch.Size([4])
+    """
+
+    def __init__(
+        self,
+        config: RatSLAMConfig,
+        batch_size: int = 1,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.config = config
+        self.B = int(batch_size)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self.prev_trans: torch.Tensor | None = None  # (B, w_trans)
+        self.prev_rot: torch.Tensor | None = None  # (B, w_rot)
+        self.has_prev = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+
+    def reset(self, mask: torch.Tensor | None = None) -> None:
+        """Forget the previous frame for masked streams (their next step gives zero odometry)."""
+        if mask is None:
+            self.has_prev = torch.zeros_like(self.has_prev)
+        else:
+            self.has_prev = self.has_prev & ~mask.to(self.device)
+
+    def _bounds(self, prefix: str, H: int, W: int) -> tuple[int, int, int, int]:
+        c = self.config
+        x0, x1 = getattr(c, f"{prefix}_image_x_min"), getattr(c, f"{prefix}_image_x_max")
+        y0, y1 = getattr(c, f"{prefix}_image_y_min"), getattr(c, f"{prefix}_image_y_max")
+        x1 = W if x1 == -1 else min(x1, W)
+        y1 = H if y1 == -1 else min(y1, H)
+        if x1 - x0 < 2 or y1 - y0 < 1:
+            raise ValueError(
+                f"image: a {H}x{W} image leaves an empty {prefix}_image_* crop (columns [{x0}, {x1}), "
+                f"rows [{y0}, {y1}))"
+            )
+        return x0, x1, y0, y1
+
+    def check_image_size(self, height: int, width: int) -> None:
+        """Raise ``ValueError`` if an image of this size leaves an empty odometry crop."""
+        self._bounds("vtrans", height, width)
+        self._bounds("vrot", height, width)
+
+    def profiles(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Column-mean profiles ``(B, w)`` of the translation and rotation crops."""
+        grey = image_to_grey(images.to(self.device), self.dtype)
+        H, W = grey.shape[-2:]
+        out = []
+        for prefix in ("vtrans", "vrot"):
+            x0, x1, y0, y1 = self._bounds(prefix, H, W)
+            out.append(grey[:, y0:y1, x0:x1].mean(dim=1))
+        return out[0], out[1]
+
+    def _compare(self, cur: torch.Tensor, prev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Best shift and its error, comparing ``cur[i + s]`` with ``prev[i]`` over the overlap."""
+        w = cur.shape[1]
+        m = min(self.config.vo_max_shift, w - 1)
+        shifts = torch.arange(-m, m + 1, device=self.device)
+        i = torch.arange(w, device=self.device)
+        j = i[None, :] + shifts[:, None]  # (n_shift, w): index into cur
+        valid = (j >= 0) & (j < w)
+        cj = cur[:, j.clamp(0, w - 1)]  # (B, n_shift, w)
+        diff = (cj - prev[:, None, :]).abs() * valid
+        err = diff.sum(dim=2) / valid.sum(dim=1).to(self.dtype)
+        # ties: the smallest |shift| wins (shift 0 first, then -1, +1, ...)
+        order = torch.argsort(shifts.abs() * 2 + (shifts > 0).long(), stable=True)
+        best = err[:, order].argmin(dim=1)
+        k = order[best]
+        return shifts[k], err.gather(1, k[:, None])[:, 0]
+
+    def step(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Odometry ``(vtrans, vrot)`` each (B,) from this frame and the previous one."""
+        c = self.config
+        pt, pr = self.profiles(images)
+        zero = torch.zeros(self.B, dtype=self.dtype, device=self.device)
+        if self.prev_trans is None or self.prev_trans.shape != pt.shape or self.prev_rot.shape != pr.shape:
+            self.prev_trans, self.prev_rot = pt, pr
+            self.has_prev = torch.ones_like(self.has_prev)
+            return zero, zero.clone()
+        _, terr = self._compare(pt, self.prev_trans)
+        rshift, _ = self._compare(pr, self.prev_rot)
+        vtrans = torch.clamp(terr * c.vtrans_scaling, max=c.vtrans_max)
+        vrot = rshift.to(self.dtype) * (c.camera_fov_deg / pr.shape[1]) * c.camera_hz * (math.pi / 180.0)
+        vtrans = torch.where(self.has_prev, vtrans, zero)
+        vrot = torch.where(self.has_prev, vrot, zero)
+        self.prev_trans, self.prev_rot = pt, pr
+        self.has_prev = torch.ones_like(self.has_prev)
+        return vtrans, vrot
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Previous profiles (empty tensors before the first frame) and the per-stream flag."""
+        empty = torch.zeros(self.B, 0, dtype=self.dtype, device=self.device)
+        return {
+            "prev_trans": (self.prev_trans if self.prev_trans is not None else empty).clone(),
+            "prev_rot": (self.prev_rot if self.prev_rot is not None else empty).clone(),
+            "has_prev": self.has_prev.clone(),
+        }
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore from :meth:`state_dict` (validated first)."""
+        for key in ("prev_trans", "prev_rot", "has_prev"):
+            if key not in state:
+                raise ValueError(f"VisualOdometry: state is missing {key!r}")
+            if state[key].shape[0] != self.B:
+                raise ValueError(f"VisualOdometry: state[{key!r}] has batch {state[key].shape[0]}, expected {self.B}")
+        pt, pr = state["prev_trans"], state["prev_rot"]
+        self.prev_trans = None if pt.shape[1] == 0 else pt.to(self.device, self.dtype).clone()
+        self.prev_rot = None if pr.shape[1] == 0 else pr.to(self.device, self.dtype).clone()
+        self.has_prev = state["has_prev"].to(self.device).bool().clone()
