@@ -122,7 +122,14 @@ def test_fractional_rotation_conserves_mass_and_blends():
 
 @pytest.mark.parametrize(
     "axis,layer,vtrans,vrot",
-    [(0, 0, 0.5, 0.0), (0, 18, 0.5, 0.0), (1, 9, 0.5, 0.0), (1, 27, 0.5, 0.0), (2, 0, 0.0, 0.5), (2, 0, 0.0, -0.5)],
+    [
+        (0, 0, 0.5, 0.0),
+        (0, 18, 0.5, 0.0),
+        (1, 9, 0.5, 0.0),
+        (1, 27, 0.5, 0.0),
+        (2, 0, 0.0, 0.5),
+        (2, 0, 0.0, -0.5),
+    ],
 )
 def test_wrap_around_every_face(axis, layer, vtrans, vrot):
     pc = PoseCellNetwork(CFG, batch_size=1)

@@ -140,8 +140,14 @@ class RatSLAMConfig:
         ):
             hi_v = getattr(self, b)
             if hi_v != -1 and hi_v <= getattr(self, a):
-                raise ValueError(f"RatSLAMConfig.{b} = {hi_v}: expected -1 or a value > {a} = {getattr(self, a)}")
-        if not self.vt_panoramic and 2 * self.vt_shift_match >= self.template_x_size and self.template_x_size > 1:
+                raise ValueError(
+                    f"RatSLAMConfig.{b} = {hi_v}: expected -1 or a value > {a} = {getattr(self, a)}"
+                )
+        if (
+            not self.vt_panoramic
+            and 2 * self.vt_shift_match >= self.template_x_size
+            and self.template_x_size > 1
+        ):
             raise ValueError(
                 f"RatSLAMConfig.vt_shift_match = {self.vt_shift_match}: expected 2*vt_shift_match < "
                 f"template_x_size = {self.template_x_size} (non-panoramic matching needs an overlap)"
@@ -180,7 +186,9 @@ class RatSLAMConfig:
         """One of :data:`PRESETS` (``openratslam``, ``irat``, ``stlucia``, ``newcollege``,
         ``virtual_tour``, ``lab_tour``, ``maze``), optionally with overrides."""
         if name not in PRESETS:
-            raise ValueError(f"RatSLAMConfig.from_preset: unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+            raise ValueError(
+                f"RatSLAMConfig.from_preset: unknown preset {name!r}; expected one of {sorted(PRESETS)}"
+            )
         return cls.from_dict({**PRESETS[name], **overrides})
 
     @classmethod
@@ -193,7 +201,9 @@ class RatSLAMConfig:
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"RatSLAMConfig.from_openratslam_file: no such file {str(path)!r}")
-        parser = configparser.ConfigParser(interpolation=None, strict=False, inline_comment_prefixes=("#", ";"))
+        parser = configparser.ConfigParser(
+            interpolation=None, strict=False, inline_comment_prefixes=("#", ";")
+        )
         text = path.read_text()
         if not text.lstrip().startswith("["):
             text = "[ratslam]\n" + text
@@ -255,54 +265,149 @@ PRESETS: dict[str, dict[str, Any]] = {
     "openratslam": {},
     # OpenRatSLAM config_irataus.txt.in
     "irat": dict(
-        image_crop_y_max=150, template_x_size=60, template_y_size=20, vt_shift_match=4, vt_step_match=1,
-        vt_match_threshold=0.03, vt_active_decay=1.0, pc_dim_xy=11, pc_vt_inject_energy=0.1,
-        pc_cell_x_size=0.015, exp_delta_pc_threshold=2.0, exp_loops=20, exp_initial_em_deg=140.0,
+        image_crop_y_max=150,
+        template_x_size=60,
+        template_y_size=20,
+        vt_shift_match=4,
+        vt_step_match=1,
+        vt_match_threshold=0.03,
+        vt_active_decay=1.0,
+        pc_dim_xy=11,
+        pc_vt_inject_energy=0.1,
+        pc_cell_x_size=0.015,
+        exp_delta_pc_threshold=2.0,
+        exp_loops=20,
+        exp_initial_em_deg=140.0,
     ),
     # OpenRatSLAM config_stlucia.txt.in
     "stlucia": dict(
-        image_crop_x_min=40, image_crop_x_max=600, image_crop_y_min=150, image_crop_y_max=300,
-        vt_match_threshold=0.085, template_x_size=60, template_y_size=10, vt_shift_match=5, vt_step_match=1,
-        vt_normalisation=0.4, pc_vt_restore=0.04, pc_cell_x_size=2.0, pc_dim_xy=30,
-        exp_delta_pc_threshold=1.0, pc_vt_inject_energy=0.15, vt_active_decay=1.0, exp_loops=20,
-        vtrans_image_x_min=195, vtrans_image_x_max=475, vtrans_image_y_min=270, vtrans_image_y_max=430,
-        vrot_image_x_min=195, vrot_image_x_max=475, vrot_image_y_min=75, vrot_image_y_max=240,
-        camera_fov_deg=53.0, camera_hz=10.0, vtrans_scaling=1000.0, vtrans_max=20.0,
+        image_crop_x_min=40,
+        image_crop_x_max=600,
+        image_crop_y_min=150,
+        image_crop_y_max=300,
+        vt_match_threshold=0.085,
+        template_x_size=60,
+        template_y_size=10,
+        vt_shift_match=5,
+        vt_step_match=1,
+        vt_normalisation=0.4,
+        pc_vt_restore=0.04,
+        pc_cell_x_size=2.0,
+        pc_dim_xy=30,
+        exp_delta_pc_threshold=1.0,
+        pc_vt_inject_energy=0.15,
+        vt_active_decay=1.0,
+        exp_loops=20,
+        vtrans_image_x_min=195,
+        vtrans_image_x_max=475,
+        vtrans_image_y_min=270,
+        vtrans_image_y_max=430,
+        vrot_image_x_min=195,
+        vrot_image_x_max=475,
+        vrot_image_y_min=75,
+        vrot_image_y_max=240,
+        camera_fov_deg=53.0,
+        camera_hz=10.0,
+        vtrans_scaling=1000.0,
+        vtrans_max=20.0,
     ),
     # OpenRatSLAM config_oxford_newcollege.txt.in
     "newcollege": dict(
-        vt_match_threshold=0.054, template_x_size=60, template_y_size=10, vt_panoramic=True,
-        vt_patch_normalise=2, pc_cell_x_size=1.0, pc_dim_xy=30, exp_delta_pc_threshold=2.0,
-        pc_vt_inject_energy=0.2, vt_active_decay=1.0, exp_loops=100,
+        vt_match_threshold=0.054,
+        template_x_size=60,
+        template_y_size=10,
+        vt_panoramic=True,
+        vt_patch_normalise=2,
+        pc_cell_x_size=1.0,
+        pc_dim_xy=30,
+        exp_delta_pc_threshold=2.0,
+        pc_vt_inject_energy=0.2,
+        vt_active_decay=1.0,
+        exp_loops=100,
     ),
     # thesis Table 2, Virtual Tour (256x64 panoramic virtual robot)
     "virtual_tour": dict(
-        vtrans_image_x_min=0, vtrans_image_x_max=256, vtrans_image_y_min=0, vtrans_image_y_max=64,
-        vtrans_scaling=10.0, vtrans_max=0.1,
-        vrot_image_x_min=0, vrot_image_x_max=256, vrot_image_y_min=0, vrot_image_y_max=64,
-        camera_fov_deg=360.0, camera_hz=1.0,
-        vt_panoramic=False, vt_match_threshold=0.05, vt_shift_match=5, vt_step_match=2, vt_normalisation=0.5,
-        vt_active_decay=1.5, template_x_size=128, template_y_size=32,
-        pc_vt_restore=0.05, pc_dim_xy=80, pc_vt_inject_energy=0.06, pc_dim_th=35,
-        exp_delta_pc_threshold=4.0, pc_cell_x_size=1.0, exp_loops=250, exp_initial_em_deg=140.0,
+        vtrans_image_x_min=0,
+        vtrans_image_x_max=256,
+        vtrans_image_y_min=0,
+        vtrans_image_y_max=64,
+        vtrans_scaling=10.0,
+        vtrans_max=0.1,
+        vrot_image_x_min=0,
+        vrot_image_x_max=256,
+        vrot_image_y_min=0,
+        vrot_image_y_max=64,
+        camera_fov_deg=360.0,
+        camera_hz=1.0,
+        vt_panoramic=False,
+        vt_match_threshold=0.05,
+        vt_shift_match=5,
+        vt_step_match=2,
+        vt_normalisation=0.5,
+        vt_active_decay=1.5,
+        template_x_size=128,
+        template_y_size=32,
+        pc_vt_restore=0.05,
+        pc_dim_xy=80,
+        pc_vt_inject_energy=0.06,
+        pc_dim_th=35,
+        exp_delta_pc_threshold=4.0,
+        pc_cell_x_size=1.0,
+        exp_loops=250,
+        exp_initial_em_deg=140.0,
     ),
     # thesis Table 2, Lab Tour (640x480 monocular RoboDeck camera)
     "lab_tour": dict(
-        vtrans_image_x_min=80, vtrans_image_x_max=560, vtrans_image_y_min=240, vtrans_image_y_max=360,
-        vtrans_scaling=10.0, vtrans_max=0.1,
-        vrot_image_x_min=80, vrot_image_x_max=560, vrot_image_y_min=240, vrot_image_y_max=360,
-        camera_fov_deg=50.0, camera_hz=1.0,
-        vt_panoramic=False, vt_match_threshold=0.04, vt_shift_match=4, vt_step_match=1, vt_normalisation=0.5,
-        vt_active_decay=1.0, template_x_size=80, template_y_size=60,
-        pc_vt_restore=0.05, pc_dim_xy=80, pc_vt_inject_energy=0.5, pc_dim_th=36,
-        exp_delta_pc_threshold=1.0, pc_cell_x_size=1.0, exp_loops=250, exp_initial_em_deg=90.0,
+        vtrans_image_x_min=80,
+        vtrans_image_x_max=560,
+        vtrans_image_y_min=240,
+        vtrans_image_y_max=360,
+        vtrans_scaling=10.0,
+        vtrans_max=0.1,
+        vrot_image_x_min=80,
+        vrot_image_x_max=560,
+        vrot_image_y_min=240,
+        vrot_image_y_max=360,
+        camera_fov_deg=50.0,
+        camera_hz=1.0,
+        vt_panoramic=False,
+        vt_match_threshold=0.04,
+        vt_shift_match=4,
+        vt_step_match=1,
+        vt_normalisation=0.5,
+        vt_active_decay=1.0,
+        template_x_size=80,
+        template_y_size=60,
+        pc_vt_restore=0.05,
+        pc_dim_xy=80,
+        pc_vt_inject_energy=0.5,
+        pc_dim_th=36,
+        exp_delta_pc_threshold=1.0,
+        pc_cell_x_size=1.0,
+        exp_loops=250,
+        exp_initial_em_deg=90.0,
     ),
     # ours: rendered 64x256 panoramic maze frames, one maze cell = one experience (see issue 4 notes)
     "maze": dict(
-        vt_panoramic=True, template_x_size=64, template_y_size=16, vt_step_match=1, vt_shift_match=0,
-        vt_match_threshold=0.06, vt_normalisation=0.5, vt_active_decay=1.0,
-        pc_dim_xy=30, pc_dim_th=36, pc_cell_x_size=0.5, pc_vt_inject_energy=0.3, pc_vt_restore=0.05,
-        exp_delta_pc_threshold=1.0, exp_loops=20, exp_initial_em_deg=0.0,
-        vtrans_scaling=10.0, vtrans_max=1.0, camera_fov_deg=360.0, camera_hz=1.0,
+        vt_panoramic=True,
+        template_x_size=64,
+        template_y_size=16,
+        vt_step_match=1,
+        vt_shift_match=0,
+        vt_match_threshold=0.06,
+        vt_normalisation=0.5,
+        vt_active_decay=1.0,
+        pc_dim_xy=30,
+        pc_dim_th=36,
+        pc_cell_x_size=0.5,
+        pc_vt_inject_energy=0.3,
+        pc_vt_restore=0.05,
+        exp_delta_pc_threshold=1.0,
+        exp_loops=20,
+        exp_initial_em_deg=0.0,
+        vtrans_scaling=10.0,
+        vtrans_max=1.0,
+        camera_fov_deg=360.0,
+        camera_hz=1.0,
     ),
 }

@@ -87,7 +87,9 @@ def read_metadata(path: str | Path) -> dict[str, str]:
             raise ValueError(f"map file {str(path)!r} is truncated ({size} bytes): not a safetensors file")
         n = int.from_bytes(head, "little")
         if n <= 0 or n > 100_000_000 or 8 + n > size:
-            raise ValueError(f"map file {str(path)!r} is truncated or not a safetensors file (header size {n})")
+            raise ValueError(
+                f"map file {str(path)!r} is truncated or not a safetensors file (header size {n})"
+            )
         try:
             header = json.loads(f.read(n))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -101,7 +103,9 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     try:
         version = int(meta.get("format_version", "-1"))
     except ValueError:
-        raise ValueError(f"map file {str(path)!r}: format_version {meta.get('format_version')!r} is not an integer") from None
+        raise ValueError(
+            f"map file {str(path)!r}: format_version {meta.get('format_version')!r} is not an integer"
+        ) from None
     if version > FORMAT_VERSION:
         raise ValueError(
             f"map file {str(path)!r} has format_version {version}, newer than this package supports "

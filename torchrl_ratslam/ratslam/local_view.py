@@ -38,6 +38,7 @@ Example:
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 import torch.nn.functional as F
@@ -77,7 +78,8 @@ class LocalViewCells:
     Example:
         >>> import torch
         >>> from torchrl_ratslam.ratslam import RatSLAMConfig, LocalViewCells
-        >>> lv = LocalViewCells(RatSLAMConfig(template_x_size=16, template_y_size=4, vt_shift_match=2), 2)
+        >>> cfg = RatSLAMConfig(template_x_size=16, template_y_size=4, vt_shift_match=2, vt_step_match=1)
+        >>> lv = LocalViewCells(cfg, batch_size=2)
         >>> view = lv.preprocess(torch.rand(2, 32, 64))
         >>> view.shape
         torch.Size([2, 4, 16])
@@ -103,10 +105,25 @@ class LocalViewCells:
         self.means = torch.zeros(self.B, cap, device=self.device, dtype=dtype)
         self.num_templates = torch.zeros(self.B, dtype=torch.long, device=self.device)
         self.current_id = torch.full((self.B,), -1, dtype=torch.long, device=self.device)
+        self.shift = config.vt_shift_match
         if config.vt_panoramic:
             self.offsets = torch.arange(0, tx, config.vt_step_match, device=self.device)
         else:
-            self.offsets = torch.arange(0, 2 * config.vt_shift_match + 1, config.vt_step_match, device=self.device)
+            if 2 * self.shift >= tx:  # only reachable with template_x_size == 1 (OpenRatSLAM's code default)
+                self.shift = (tx - 1) // 2
+                warnings.warn(
+                    f"LocalViewCells: vt_shift_match={config.vt_shift_match} leaves no overlap for "
+                    f"template_x_size={tx}; using {self.shift}",
+                    stacklevel=2,
+                )
+            self.offsets = torch.arange(0, 2 * self.shift + 1, config.vt_step_match, device=self.device)
+            if self.shift % config.vt_step_match:
+                warnings.warn(
+                    f"LocalViewCells: vt_shift_match={self.shift} is not a multiple of "
+                    f"vt_step_match={config.vt_step_match}, so the unshifted comparison is skipped "
+                    "(OpenRatSLAM behaves the same); an identical image then matches with a non-zero error",
+                    stacklevel=2,
+                )
         self.profiles = self._profiles(self.templates)
 
     # ------------------------------------------------------------------------------ preprocessing
@@ -178,7 +195,7 @@ class LocalViewCells:
             q = cur_prof[:, cols]  # (B, n_off, tx): current shifted by each offset
             lb = torch.cdist(q, prof, p=1).transpose(1, 2) / tx  # (B, T, n_off)
         else:
-            S = c.vt_shift_match
+            S = self.shift
             w = tx - 2 * S
             q = cur_prof[:, None, S : tx - S]  # (B, 1, w)
             lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
@@ -195,7 +212,7 @@ class LocalViewCells:
             shifted = cur.gather(2, cols[:, None, :].expand_as(cur))
             err = (shifted - tmpl).abs().mean(dim=(1, 2))
         else:
-            S = c.vt_shift_match
+            S = self.shift
             w = tx - 2 * S
             cols = o[:, None] + torch.arange(w, device=self.device)[None, :]  # (K, w)
             part = tmpl.gather(2, cols[:, None, :].expand(-1, tmpl.shape[1], -1))
@@ -228,7 +245,9 @@ class LocalViewCells:
         view = self.preprocess(images)
         return self.step_view(view, allow_create)
 
-    def step_view(self, view: torch.Tensor, allow_create: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def step_view(
+        self, view: torch.Tensor, allow_create: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
         """:meth:`step` on an already preprocessed ``view (B, ty, tx)``."""
         best_id, err, rad = self.match(view)
         create = best_id < 0
@@ -246,7 +265,7 @@ class LocalViewCells:
         prof = templates.mean(dim=2)
         if self.config.vt_panoramic:
             return prof
-        S = self.config.vt_shift_match
+        S = self.shift
         w = self.config.template_x_size - 2 * S
         return prof.unfold(2, w, 1)[:, :, self.offsets].contiguous()
 
@@ -286,13 +305,19 @@ class LocalViewCells:
             if key not in state:
                 raise ValueError(f"LocalViewCells: state is missing {key!r}")
         tm = state["templates"]
-        if tm.dim() != 4 or tm.shape[0] != self.B or tuple(tm.shape[2:]) != (c.template_y_size, c.template_x_size):
+        if (
+            tm.dim() != 4
+            or tm.shape[0] != self.B
+            or tuple(tm.shape[2:]) != (c.template_y_size, c.template_x_size)
+        ):
             raise ValueError(
                 f"LocalViewCells: state['templates'] has shape {tuple(tm.shape)}, expected "
                 f"({self.B}, T, {c.template_y_size}, {c.template_x_size})"
             )
         if tm.dtype != self.dtype:
-            raise ValueError(f"LocalViewCells: state['templates'] has dtype {tm.dtype}, expected {self.dtype}")
+            raise ValueError(
+                f"LocalViewCells: state['templates'] has dtype {tm.dtype}, expected {self.dtype}"
+            )
         for key in ("num_templates", "current_id"):
             v = state[key]
             if v.dtype != torch.long or tuple(v.shape) != (self.B,):

@@ -28,7 +28,7 @@ Example:
     >>> from torchrl_ratslam.ratslam import RatSLAMConfig, PoseCellNetwork
     >>> pc = PoseCellNetwork(RatSLAMConfig.from_preset("irat"), batch_size=2)
     >>> centre = pc.step(vtrans=torch.tensor([0.015, 0.0]), vrot=torch.zeros(2), dt=torch.ones(2))
-    >>> centre.shape, float(pc.activity[0].sum())
+    >>> centre.shape, round(float(pc.activity[0].sum()), 5)
     (torch.Size([2, 3]), 1.0)
 """
 
@@ -84,7 +84,7 @@ class PoseCellNetwork:
         >>> pc = PoseCellNetwork(RatSLAMConfig(), batch_size=1)
         >>> for _ in range(10):
         ...     c = pc.step(vtrans=torch.tensor([1.0]), vrot=torch.tensor([0.0]), dt=torch.tensor([1.0]))
-        >>> round(float(c[0, 0]) - 10)  # layer 18 (heading pi) moved 10 cells from x=10 to x=0
+        >>> round(float(c[0, 0]))  # the packet sits in layer 18 (heading pi): x went from 10 to 0
         0
     """
 
@@ -127,7 +127,9 @@ class PoseCellNetwork:
         if cell is None:
             cell = torch.tensor([X // 2, X // 2, TH // 2], device=self.device).expand(self.B, 3)
         cell = cell.to(self.device).long() % torch.tensor(self.shape, device=self.device)
-        mask = torch.ones(self.B, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
+        mask = (
+            torch.ones(self.B, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
+        )
         fresh = torch.zeros_like(self.activity)
         fresh[torch.arange(self.B, device=self.device), cell[:, 0], cell[:, 1], cell[:, 2]] = 1.0
         self.activity = torch.where(mask[:, None, None, None], fresh, self.activity)
@@ -183,7 +185,9 @@ class PoseCellNetwork:
         decay[:, :cap] = self.vt_decay
         self.vt_cell, self.vt_decay = cell, decay
 
-    def on_view_template(self, vt_id: torch.Tensor, vt_rad: torch.Tensor, active: torch.Tensor | None = None) -> None:
+    def on_view_template(
+        self, vt_id: torch.Tensor, vt_rad: torch.Tensor, active: torch.Tensor | None = None
+    ) -> None:
         """Register this frame's template ``vt_id (B,)`` seen at relative angle ``vt_rad (B,)``.
 
         A template id equal to the stream's template count is new: it stores the current centre and
@@ -208,8 +212,9 @@ class PoseCellNetwork:
         safe = vt_id.clamp(min=0, max=self.vt_cell.shape[1] - 1)
         cell_now = self.vt_cell[ar, safe]
         self.vt_cell[ar, safe] = torch.where(is_new[:, None], self.centre, cell_now)
-        self.vt_decay[ar, safe] = torch.where(is_new, torch.full_like(self.vt_decay[ar, safe], cfg.vt_active_decay),
-                                              self.vt_decay[ar, safe])
+        self.vt_decay[ar, safe] = torch.where(
+            is_new, torch.full_like(self.vt_decay[ar, safe], cfg.vt_active_decay), self.vt_decay[ar, safe]
+        )
         self.num_vt = self.num_vt + is_new.long()
         # known template: decay bookkeeping then injection
         excl = cfg.pc_vt_recent_exclusion
@@ -240,7 +245,9 @@ class PoseCellNetwork:
         """Attractor dynamics then path integration for speeds ``vtrans`` (m/s), ``vrot`` (rad/s)
         over ``dt`` (s), each (B,). Returns the new packet centre ``(B, 3)`` in cells."""
         cfg = self.config
-        trans = (vtrans.to(self.device, torch.float64) * dt.to(self.device, torch.float64)) / cfg.pc_cell_x_size
+        trans = (
+            vtrans.to(self.device, torch.float64) * dt.to(self.device, torch.float64)
+        ) / cfg.pc_cell_x_size
         rot = (vrot.to(self.device, torch.float64) * dt.to(self.device, torch.float64)) / cfg.pc_c_size_th
         region = self._packet_region(trans, rot) if self._use_sparse() else None
         P = None
@@ -316,7 +323,12 @@ class PoseCellNetwork:
         return torch.matmul(Q, self._circ(which, nt).T)
 
     def _advance(
-        self, P: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor, th_index: torch.Tensor, allow_reseed: bool
+        self,
+        P: torch.Tensor,
+        trans: torch.Tensor,
+        rot: torch.Tensor,
+        th_index: torch.Tensor,
+        allow_reseed: bool,
     ) -> torch.Tensor | None:
         """Attractor + path integration on a torus-shaped block ``P (B, x, y, th)`` whose theta slots
         hold layers ``th_index (B, th)``. Returns ``None`` if activity died and ``allow_reseed`` is off."""
@@ -390,7 +402,11 @@ class PoseCellNetwork:
         ar = torch.arange(B, device=P.device)
         win = P[ar[:, None, None, None], wx[:, :, None, None], wy[:, None, :, None], wt[:, None, None, :]]
         out = []
-        for marg, w, n in ((win.sum(dim=(2, 3)), wx, X), (win.sum(dim=(1, 3)), wy, Y), (win.sum(dim=(1, 2)), wt, TH)):
+        for marg, w, n in (
+            (win.sum(dim=(2, 3)), wx, X),
+            (win.sum(dim=(1, 3)), wy, Y),
+            (win.sum(dim=(1, 2)), wt, TH),
+        ):
             ang = w.to(P.dtype) * (2 * math.pi / n)
             s = (marg * torch.sin(ang)).sum(dim=1)
             c = (marg * torch.cos(ang)).sum(dim=1)
@@ -432,7 +448,9 @@ class PoseCellNetwork:
         else:
             axes, fig = ax, ax[0].figure
         for axi, (img, lab) in zip(
-            axes, ((a.amax(2).T, ("x", "y")), (a.amax(1).T, ("x", "th")), (a.amax(0).T, ("y", "th"))), strict=True
+            axes,
+            ((a.amax(2).T, ("x", "y")), (a.amax(1).T, ("x", "th")), (a.amax(0).T, ("y", "th"))),
+            strict=True,
         ):
             axi.imshow(img.numpy(), origin="lower", cmap="viridis", aspect="auto")
             axi.set_xlabel(lab[0])
@@ -463,5 +481,7 @@ def _check_tensor(state: dict, key: str, shape: tuple, dtype: torch.dtype, owner
         raise ValueError(f"{owner}: state[{key!r}] is {type(t).__name__}, expected a tensor")
     if t.dtype != dtype:
         raise ValueError(f"{owner}: state[{key!r}] has dtype {t.dtype}, expected {dtype}")
-    if tuple(t.shape) != tuple(s if s != -1 else t.shape[i] for i, s in enumerate(shape)) or t.dim() != len(shape):
+    if tuple(t.shape) != tuple(s if s != -1 else t.shape[i] for i, s in enumerate(shape)) or t.dim() != len(
+        shape
+    ):
         raise ValueError(f"{owner}: state[{key!r}] has shape {tuple(t.shape)}, expected {shape}")

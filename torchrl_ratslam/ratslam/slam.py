@@ -58,6 +58,9 @@ class RatSLAM:
     ``new_exp``, ``closed_loop``, ``pose (3,)`` (map x, y, th), ``vtrans``, ``vrot``,
     ``num_templates``, ``num_exps``.
 
+    ``image=None`` is an odometry-only frame (path integration only, no view, no map decision; ``vt_error``
+    is NaN): use it for frames whose image should not be matched, e.g. the motion frames of a maze move.
+
     Bad input (shape, dtype, NaN/inf, negative dt, a frame size that differs from the first frame's)
     raises ``ValueError`` naming the argument before any state changes.
 
@@ -81,7 +84,9 @@ class RatSLAM:
         if isinstance(config, str):
             config = RatSLAMConfig.from_preset(config)
         if not isinstance(config, RatSLAMConfig):
-            raise ValueError(f"RatSLAM: config must be a RatSLAMConfig or a preset name, got {type(config).__name__}")
+            raise ValueError(
+                f"RatSLAM: config must be a RatSLAMConfig or a preset name, got {type(config).__name__}"
+            )
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"RatSLAM: dtype={dtype}, expected torch.float32 or torch.float64")
         if isinstance(batch_size, int):
@@ -110,7 +115,9 @@ class RatSLAM:
         if not isinstance(image, torch.Tensor):
             raise ValueError(f"image: expected a torch.Tensor or numpy array, got {type(image).__name__}")
         if image.dtype != torch.uint8 and image.dtype not in _FLOAT_IMAGE_DTYPES:
-            raise ValueError(f"image: dtype {image.dtype} not supported, expected uint8 (0..255) or float (0..1)")
+            raise ValueError(
+                f"image: dtype {image.dtype} not supported, expected uint8 (0..255) or float (0..1)"
+            )
         nb = len(self.batch_size)
         bs = tuple(self.batch_size)
         if tuple(image.shape[:nb]) != bs or image.dim() not in (nb + 2, nb + 3):
@@ -118,7 +125,9 @@ class RatSLAM:
                 f"image: shape {tuple(image.shape)}, expected (*{bs}, H, W) grey or (*{bs}, H, W, 3) RGB"
             )
         if image.dim() == nb + 3 and image.shape[-1] != 3:
-            raise ValueError(f"image: shape {tuple(image.shape)}: an image with a channel axis must have 3 channels")
+            raise ValueError(
+                f"image: shape {tuple(image.shape)}: an image with a channel axis must have 3 channels"
+            )
         if image.dtype != torch.uint8:
             if not bool(torch.isfinite(image).all()):
                 raise ValueError("image: contains NaN or inf")
@@ -132,12 +141,18 @@ class RatSLAM:
         if self.image_shape is None:
             self.local_view.check_image_size(frame_shape[0], frame_shape[1])
         elif frame_shape != self.image_shape:
-            raise ValueError(f"image: frame shape {frame_shape} differs from the first frame's {self.image_shape}")
+            raise ValueError(
+                f"image: frame shape {frame_shape} differs from the first frame's {self.image_shape}"
+            )
         return image.reshape(self.B, *frame_shape)
 
     def _flat_scalar(self, name: str, value: Any, default: float | None = None) -> torch.Tensor | None:
         if value is None:
-            return None if default is None else torch.full((self.B,), default, dtype=self.dtype, device=self.device)
+            return (
+                None
+                if default is None
+                else torch.full((self.B,), default, dtype=self.dtype, device=self.device)
+            )
         t = torch.as_tensor(value, device=self.device)
         if t.dtype == torch.bool or t.dtype.is_complex:
             raise ValueError(f"{name}: dtype {t.dtype}, expected a real number or tensor")
@@ -147,7 +162,10 @@ class RatSLAM:
         elif tuple(t.shape) == tuple(self.batch_size):
             t = t.reshape(self.B)
         else:
-            raise ValueError(f"{name}: shape {tuple(t.shape)}, expected a scalar or the batch shape {tuple(self.batch_size)}")
+            raise ValueError(
+                f"{name}: shape {tuple(t.shape)}, expected a scalar or the batch shape "
+                f"{tuple(self.batch_size)}"
+            )
         if not bool(torch.isfinite(t).all()):
             raise ValueError(f"{name}: contains NaN or inf")
         return t
@@ -159,7 +177,9 @@ class RatSLAM:
             return torch.ones(self.B, dtype=torch.bool, device=self.device)
         t = torch.as_tensor(value, device=self.device)
         if t.dtype != torch.bool or (t.dim() > 0 and tuple(t.shape) != tuple(self.batch_size)):
-            raise ValueError(f"{name}: expected a bool or a bool tensor of the batch shape {tuple(self.batch_size)}")
+            raise ValueError(
+                f"{name}: expected a bool or a bool tensor of the batch shape {tuple(self.batch_size)}"
+            )
         return t.expand(self.batch_size).reshape(self.B) if t.dim() == 0 else t.reshape(self.B)
 
     # ------------------------------------------------------------------------------------- step
@@ -174,13 +194,17 @@ class RatSLAM:
     ) -> TensorDict:
         """Process one frame per stream (see the class docstring). ``frozen`` (bool or batch-shaped
         bool tensor): localise only; no template, experience or link is created for those streams."""
-        img = self._flat_image(image)
+        img = None if image is None else self._flat_image(image)
         vtrans_t = self._flat_scalar("vtrans", vtrans)
         vrot_t = self._flat_scalar("vrot", vrot)
         dt_t = self._flat_scalar("dt", dt, default=1.0 / self.config.camera_hz)
         if bool((dt_t < 0).any()):
             raise ValueError("dt: negative time step")
         frz = self._flat_mask("frozen", frozen)
+        if img is None:
+            if vtrans_t is None or vrot_t is None:
+                raise ValueError("image: None (an odometry-only frame) needs vtrans and vrot")
+            return self._odometry_only(vtrans_t, vrot_t, dt_t)
         if vtrans_t is None or vrot_t is None:
             self.visual_odometry.check_image_size(*img.shape[1:3])
         # ---- all inputs valid: from here on state changes
@@ -196,7 +220,9 @@ class RatSLAM:
         reloc = self._relocalise & seen & ~lv["new_template"]
         if bool(reloc.any()):  # after a teleport: put the packet where the recognised view was stored
             cell = self.pose_cells.vt_cell[torch.arange(self.B, device=self.device), tid.clamp(min=0)].clone()
-            cell[:, 2] = torch.remainder(cell[:, 2] + rad / (2 * math.pi) * self.config.pc_dim_th, self.config.pc_dim_th)
+            cell[:, 2] = torch.remainder(
+                cell[:, 2] + rad / (2 * math.pi) * self.config.pc_dim_th, self.config.pc_dim_th
+            )
             self.pose_cells.reset(reloc, cell.round())
         self._relocalise = self._relocalise & ~seen
         self.pose_cells.on_view_template(tid, rad, active=seen)
@@ -205,26 +231,71 @@ class RatSLAM:
         em.integrate_odometry(vtrans_t, vrot_t, dt_t)
         em_vt = torch.where(seen, tid, em.prev_vt)
         em_active = seen | (em.prev_vt >= 0)
-        em_out = em.update(centre, em_vt.clamp(min=0), torch.where(seen, rad, torch.zeros_like(rad)),
-                           allow_create=~frz, active=em_active)
+        em_out = em.update(
+            centre,
+            em_vt.clamp(min=0),
+            torch.where(seen, rad, torch.zeros_like(rad)),
+            allow_create=~frz,
+            active=em_active,
+        )
         self.frame = self.frame + 1
+        return self._output(
+            template_id=tid,
+            new_template=lv["new_template"],
+            vt_rad=rad,
+            vt_error=lv["vt_error"],
+            centre=centre,
+            em_out=em_out,
+            vtrans=vtrans_t,
+            vrot=vrot_t,
+        )
+
+    def _odometry_only(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> TensorDict:
+        """A frame without an image: path integration in the pose cells and the experience map's odometry
+        accumulator only; no view is matched and the map makes no create / link / jump decision."""
+        centre = self.pose_cells.step(vtrans, vrot, dt)
+        em = self.experience_map
+        em.integrate_odometry(vtrans, vrot, dt)
+        self.frame = self.frame + 1
+        cur = em.current
+        pose = em.exp_pose[torch.arange(self.B, device=self.device), cur.clamp(min=0)]
+        pose = torch.where((cur >= 0)[:, None], pose, torch.full_like(pose, float("nan")))
+        no = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+        em_out = {"exp_id": cur.clone(), "new_exp": no, "closed_loop": no, "pose": pose}
+        zero = torch.zeros(self.B, dtype=self.dtype, device=self.device)
+        return self._output(
+            template_id=self.local_view.current_id.clone(),
+            new_template=no,
+            vt_rad=zero,
+            vt_error=torch.full_like(zero, float("nan")),
+            centre=centre,
+            em_out=em_out,
+            vtrans=vtrans,
+            vrot=vrot,
+        )
+
+    def _output(
+        self, *, template_id, new_template, vt_rad, vt_error, centre, em_out, vtrans, vrot
+    ) -> TensorDict:
         out = {
-            "template_id": tid,
-            "new_template": lv["new_template"],
-            "vt_rad": rad,
-            "vt_error": lv["vt_error"],
+            "template_id": template_id,
+            "new_template": new_template,
+            "vt_rad": vt_rad,
+            "vt_error": vt_error,
             "pc_centre": centre.clone(),
             "exp_id": em_out["exp_id"],
             "new_exp": em_out["new_exp"],
             "closed_loop": em_out["closed_loop"],
             "pose": em_out["pose"],
-            "vtrans": vtrans_t.clone(),
-            "vrot": vrot_t.clone(),
+            "vtrans": vtrans.clone(),
+            "vrot": vrot.clone(),
             "num_templates": self.local_view.num_templates.clone(),
-            "num_exps": em.num_exps.clone(),
+            "num_exps": self.experience_map.num_exps.clone(),
         }
         bs = tuple(self.batch_size)
-        return TensorDict({k: v.reshape(*bs, *v.shape[1:]) for k, v in out.items()}, batch_size=bs, device=self.device)
+        return TensorDict(
+            {k: v.reshape(bs + tuple(v.shape[1:])) for k, v in out.items()}, batch_size=bs, device=self.device
+        )
 
     def teleport(self, mask: Any = True) -> None:
         """The masked streams were moved without odometry (e.g. an env reset): no link is made across the
@@ -263,7 +334,9 @@ class RatSLAM:
         out["slam.relocalise"] = self._relocalise.clone()
         return out
 
-    def load_state_dict(self, state: dict[str, torch.Tensor], image_shape: tuple[int, ...] | None = None) -> None:
+    def load_state_dict(
+        self, state: dict[str, torch.Tensor], image_shape: tuple[int, ...] | None = None
+    ) -> None:
         """Restore from :meth:`state_dict`. Everything is validated on scratch modules first, so a bad
         state raises ``ValueError`` and leaves this instance unchanged."""
         scratch = RatSLAM(self.config, self.batch_size, self.device, self.dtype, self.pose_cell_method)
@@ -303,6 +376,7 @@ class RatSLAM:
 
     def __repr__(self) -> str:
         return (
-            f"RatSLAM(batch_size={tuple(self.batch_size)}, templates={self.local_view.num_templates.tolist()}, "
+            f"RatSLAM(batch_size={tuple(self.batch_size)}, "
+            f"templates={self.local_view.num_templates.tolist()}, "
             f"experiences={self.experience_map.num_exps.tolist()}, device={self.device}, dtype={self.dtype})"
         )

@@ -17,8 +17,8 @@ Example:
     >>> vo.step(img)
     (tensor([0.]), tensor([0.]))
     >>> vtrans, vrot = vo.step(torch.roll(img, 2, dims=2))
-    >>> round(float(vrot) * 180 / 3.14159265, 1)  # 2 columns of 360/64 degrees, per second
-    11.2
+    >>> round(float(vrot) * 180 / 3.14159265, 2)  # 2 columns of 360/64 degrees, per second
+    11.25
 """
 
 from __future__ import annotations
@@ -146,7 +146,9 @@ class VisualOdometry:
             if key not in state:
                 raise ValueError(f"VisualOdometry: state is missing {key!r}")
             if state[key].shape[0] != self.B:
-                raise ValueError(f"VisualOdometry: state[{key!r}] has batch {state[key].shape[0]}, expected {self.B}")
+                raise ValueError(
+                    f"VisualOdometry: state[{key!r}] has batch {state[key].shape[0]}, expected {self.B}"
+                )
         pt, pr = state["prev_trans"], state["prev_rot"]
         self.prev_trans = None if pt.shape[1] == 0 else pt.to(self.device, self.dtype).clone()
         self.prev_rot = None if pr.shape[1] == 0 else pr.to(self.device, self.dtype).clone()

@@ -1,0 +1,737 @@
+"""Batched RatSLAM experience map: experiences, links, the create/link/jump rule, relaxation, paths.
+
+Re-implements the behaviour of OpenRatSLAM's ``ExperienceMap`` (plus the experience-selection part of
+``PosecellNetwork::get_action``) for ``B`` independent streams held in padded tensors with a leading
+batch dimension. See :class:`ExperienceMap` and ``docs/experience_map.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from torchrl_ratslam.ratslam.config import RatSLAMConfig
+
+__all__ = ["ExperienceMap", "wrap_angle"]
+
+_TWO_PI = 2.0 * math.pi
+_LOAD = "ExperienceMap.load_state_dict: "
+
+
+def wrap_angle(x: torch.Tensor) -> torch.Tensor:
+    """Wrap angles (rad) to ``(-pi, pi]``, elementwise.
+
+    Example:
+        >>> float(wrap_angle(torch.tensor(-math.pi)))  # doctest: +ELLIPSIS
+        3.14159...
+    """
+    return x - _TWO_PI * torch.ceil((x - math.pi) / _TWO_PI)
+
+
+# name -> (kind, trailing shape kind). kind: "float" | "int"; shape: "B", "BN", "BN3", "BL"
+_STATE_SPEC: dict[str, tuple[str, str]] = {
+    "exp_pc": ("float", "BN3"),
+    "exp_vt": ("int", "BN"),
+    "exp_pose": ("float", "BN3"),
+    "num_exps": ("int", "B"),
+    "link_src": ("int", "BL"),
+    "link_dst": ("int", "BL"),
+    "link_d": ("float", "BL"),
+    "link_heading": ("float", "BL"),
+    "link_facing": ("float", "BL"),
+    "link_dt": ("float", "BL"),
+    "num_links": ("int", "B"),
+    "current": ("int", "B"),
+    "prev_vt": ("int", "B"),
+    "last_current": ("int", "B"),
+    "accum_x": ("float", "B"),
+    "accum_y": ("float", "B"),
+    "accum_facing": ("float", "B"),
+    "accum_time": ("float", "B"),
+}
+
+
+class ExperienceMap:
+    """Experience maps of ``B`` independent RatSLAM streams (OpenRatSLAM semantics, batched).
+
+    State (all tensors have a leading stream dimension ``B``; node/link storage is padded to a shared
+    capacity that doubles whenever any stream fills it; per-stream counts say what is valid):
+
+    * experiences ``exp_pc: (B, N, 3)`` pose-cell centre (x, y, th in cells), ``exp_vt: (B, N)`` template
+      id, ``exp_pose: (B, N, 3)`` map pose (x, y in metres, th in ``(-pi, pi]``), ``num_exps: (B,)``;
+    * links ``link_src, link_dst: (B, L)``, ``link_d`` (distance), ``link_heading`` (direction of travel
+      relative to the source's th), ``link_facing`` (change of facing relative to the source's th),
+      ``link_dt`` (seconds), ``num_links: (B,)``;
+    * ``current: (B,)`` (-1: none yet / after :meth:`teleport`), ``last_current: (B,)`` (the experience
+      current before the last teleport), ``prev_vt: (B,)`` and the odometry accumulated since the last
+      event ``accum_x, accum_y`` (world metres), ``accum_facing`` (absolute facing, rad), ``accum_time``.
+
+    Per frame call :meth:`integrate_odometry` (rotate, then translate) and :meth:`update`, which applies
+    the create / link / jump rule (see ``docs/experience_map.md``; a loop closure adds no link when the
+    two experiences are already linked in either direction) and then ``exp_loops`` relaxation passes
+    (thesis Eq. 2.13).
+
+    Relaxation scheme: OpenRatSLAM applies the links one at a time, in place (Gauss-Seidel). Here all
+    links of all streams are processed at once as a **degree-normalised Jacobi** step: every link
+    ``i -> j`` computes its position error ``e = p_j - (p_i + d * (cos(th_i + heading), sin(th_i +
+    heading)))`` and facing error ``f = wrap(th_j - th_i - facing)`` from the same poses; node ``k``
+    then moves by ``exp_correction / deg(k)`` times the sum of the errors of its links (``+`` as a
+    source, ``-`` as a destination), gathered with ``index_add_``. Without the ``1/deg`` factor the
+    summed Jacobi step of Eq. 2.13 with ``alpha = 0.5`` is unstable at nodes of degree >= 3 (the graph
+    Laplacian's largest eigenvalue reaches ``2 * deg_max``); with it, the iteration matrix has spectral
+    radius < 1 for every ``alpha`` in ``(0, 1]``. A single link (both ends of degree 1) gets exactly
+    OpenRatSLAM's per-link correction, and the fixed points are the same as Gauss-Seidel's (every node's
+    summed signed link error is zero: the least-squares map when headings agree). Streams whose frame
+    has ``allow_create=False`` (frozen maps) are not relaxed.
+
+    Example:
+        >>> cfg = RatSLAMConfig(exp_delta_pc_threshold=1.0, exp_initial_em_deg=0.0)
+        >>> em = ExperienceMap(cfg, batch_size=1)
+        >>> out = em.update(torch.tensor([[5.0, 5.0, 0.0]]), torch.tensor([0]), torch.zeros(1))
+        >>> int(out["exp_id"]), bool(out["new_exp"])
+        (0, True)
+        >>> em.integrate_odometry(torch.tensor([1.0]), torch.tensor([0.0]), torch.tensor([1.0]))
+        >>> out = em.update(torch.tensor([[7.0, 5.0, 0.0]]), torch.tensor([1]), torch.zeros(1))
+        >>> int(out["exp_id"]), [round(v, 3) for v in out["pose"][0].tolist()]
+        (1, [1.0, 0.0, 0.0])
+        >>> em.links(0).tolist()
+        [[0, 1]]
+    """
+
+    def __init__(
+        self,
+        config: RatSLAMConfig,
+        batch_size: int = 1,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype = torch.float32,
+        capacity: int = 64,
+        link_capacity: int = 128,
+    ) -> None:
+        if not isinstance(config, RatSLAMConfig):
+            raise ValueError(f"ExperienceMap: config must be a RatSLAMConfig, got {type(config).__name__}")
+        for name, v in (("batch_size", batch_size), ("capacity", capacity), ("link_capacity", link_capacity)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"ExperienceMap: {name} = {v!r}: expected an integer >= 1")
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise ValueError(f"ExperienceMap: dtype = {dtype!r}: expected a floating torch.dtype")
+        self.config = config
+        self.batch_size = batch_size
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self._init_capacity = capacity
+        self._init_link_capacity = link_capacity
+        self._allocate(capacity, link_capacity)
+
+    # ------------------------------------------------------------------------------------------------
+    # storage
+    def _allocate(self, n: int, l: int) -> None:
+        B, dev, f, i64 = self.batch_size, self.device, self.dtype, torch.int64
+        self.exp_pc = torch.zeros(B, n, 3, dtype=f, device=dev)
+        self.exp_vt = torch.full((B, n), -1, dtype=i64, device=dev)
+        self.exp_pose = torch.zeros(B, n, 3, dtype=f, device=dev)
+        self.num_exps = torch.zeros(B, dtype=i64, device=dev)
+        self.link_src = torch.zeros(B, l, dtype=i64, device=dev)
+        self.link_dst = torch.zeros(B, l, dtype=i64, device=dev)
+        self.link_d = torch.zeros(B, l, dtype=f, device=dev)
+        self.link_heading = torch.zeros(B, l, dtype=f, device=dev)
+        self.link_facing = torch.zeros(B, l, dtype=f, device=dev)
+        self.link_dt = torch.zeros(B, l, dtype=f, device=dev)
+        self.num_links = torch.zeros(B, dtype=i64, device=dev)
+        self.current = torch.full((B,), -1, dtype=i64, device=dev)
+        self.prev_vt = torch.full((B,), -1, dtype=i64, device=dev)
+        self.last_current = torch.full((B,), -1, dtype=i64, device=dev)
+        self.accum_x = torch.zeros(B, dtype=f, device=dev)
+        self.accum_y = torch.zeros(B, dtype=f, device=dev)
+        self.accum_facing = torch.full((B,), self._initial_th(), dtype=f, device=dev)
+        self.accum_time = torch.zeros(B, dtype=f, device=dev)
+
+    def _initial_th(self) -> float:
+        return float(
+            wrap_angle(torch.tensor(math.radians(self.config.exp_initial_em_deg), dtype=torch.float64))
+        )
+
+    @property
+    def capacity(self) -> int:
+        """Allocated experience slots per stream (``N``)."""
+        return self.exp_pc.shape[1]
+
+    @property
+    def link_capacity(self) -> int:
+        """Allocated link slots per stream (``L``)."""
+        return self.link_src.shape[1]
+
+    def _grow(self, need_n: int, need_l: int) -> None:
+        """Double the shared capacities until ``need_n`` experiences / ``need_l`` links fit."""
+        n, l = self.capacity, self.link_capacity
+        if need_n > n:
+            new = n
+            while new < need_n:
+                new *= 2
+            pad = new - n
+            self.exp_pc = torch.cat([self.exp_pc, self.exp_pc.new_zeros(self.batch_size, pad, 3)], 1)
+            self.exp_pose = torch.cat([self.exp_pose, self.exp_pose.new_zeros(self.batch_size, pad, 3)], 1)
+            self.exp_vt = torch.cat([self.exp_vt, self.exp_vt.new_full((self.batch_size, pad), -1)], 1)
+        if need_l > l:
+            new = l
+            while new < need_l:
+                new *= 2
+            pad = new - l
+            for name in ("link_src", "link_dst", "link_d", "link_heading", "link_facing", "link_dt"):
+                t = getattr(self, name)
+                setattr(self, name, torch.cat([t, t.new_zeros(self.batch_size, pad)], 1))
+
+    # ------------------------------------------------------------------------------------------------
+    # input checks
+    def _vec(self, name: str, x: Any, *, integer: bool = False, allow_scalar: bool = False) -> torch.Tensor:
+        t = torch.as_tensor(x, device=self.device)
+        B = self.batch_size
+        if allow_scalar and t.dim() == 0:
+            t = t.expand(B)
+        if tuple(t.shape) != (B,):
+            raise ValueError(f"ExperienceMap: {name} has shape {tuple(t.shape)}: expected ({B},)")
+        if integer:
+            if t.dtype.is_floating_point or t.dtype.is_complex or t.dtype == torch.bool:
+                raise ValueError(f"ExperienceMap: {name} has dtype {t.dtype}: expected an integer tensor")
+            return t.to(torch.int64)
+        if t.dtype.is_complex or t.dtype == torch.bool:
+            raise ValueError(f"ExperienceMap: {name} has dtype {t.dtype}: expected a real tensor")
+        t = t.to(self.dtype)
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"ExperienceMap: {name} contains non-finite values: expected finite numbers")
+        return t
+
+    def _mask(self, name: str, x: Any) -> torch.Tensor:
+        B = self.batch_size
+        if x is None:
+            return torch.ones(B, dtype=torch.bool, device=self.device)
+        m = torch.as_tensor(x, device=self.device)
+        if tuple(m.shape) != (B,) or m.dtype != torch.bool:
+            raise ValueError(
+                f"ExperienceMap: {name} has shape {tuple(m.shape)} and dtype {m.dtype}: "
+                f"expected a ({B},) bool tensor"
+            )
+        return m
+
+    # ------------------------------------------------------------------------------------------------
+    # odometry
+    def integrate_odometry(self, vtrans: Any, vrot: Any, dt: Any) -> None:
+        """Accumulate one odometry step per stream: rotate by ``vrot*dt``, then move ``vtrans*dt``.
+
+        Args:
+            vtrans: ``(B,)`` forward speed (m/s). ``vrot``: ``(B,)`` turn rate (rad/s).
+            dt: ``(B,)`` or scalar time step (s, >= 0).
+        """
+        vtrans = self._vec("vtrans", vtrans, allow_scalar=True)
+        vrot = self._vec("vrot", vrot, allow_scalar=True)
+        dt = self._vec("dt", dt, allow_scalar=True)
+        if bool((dt < 0).any()):
+            raise ValueError("ExperienceMap: dt has negative entries: expected dt >= 0")
+        facing = wrap_angle(self.accum_facing + vrot * dt)
+        step = vtrans * dt
+        self.accum_facing = facing
+        self.accum_x = self.accum_x + step * torch.cos(facing)
+        self.accum_y = self.accum_y + step * torch.sin(facing)
+        self.accum_time = self.accum_time + dt
+
+    # ------------------------------------------------------------------------------------------------
+    def delta_pc(self, pc_centre: torch.Tensor, vt_rad: torch.Tensor) -> torch.Tensor:
+        """Toroidal distance (cells) from each stream's centre to each stored experience: ``(B, N)``.
+
+        ``pc_centre: (B, 3)``; ``vt_rad: (B,)`` the template's relative angle, which corrects the theta
+        coordinate: ``th_c = (th - vt_rad / (2 pi) * pc_dim_th) mod pc_dim_th``. Padding slots hold
+        meaningless values (mask with ``num_exps``).
+        """
+        return self._delta_pc(pc_centre, vt_rad, self.exp_pc)
+
+    def _delta_pc(self, pc_centre: torch.Tensor, vt_rad: torch.Tensor, exp_pc: torch.Tensor) -> torch.Tensor:
+        dxy, dth = float(self.config.pc_dim_xy), float(self.config.pc_dim_th)
+        th_c = pc_centre[:, 2] - vt_rad / _TWO_PI * dth
+        centre = torch.stack([pc_centre[:, 0], pc_centre[:, 1], th_c], 1)  # (B, 3)
+        centre = torch.remainder(centre, centre.new_tensor([dxy, dxy, dth]))
+        dims = pc_centre.new_tensor([dxy, dxy, dth])
+        # stored cells lie in [0, dim) (wrapped on creation/load), so |difference| < dim per axis
+        diff = (centre[:, None, :] - exp_pc).abs_()  # (B, N, 3)
+        diff = torch.minimum(diff, dims - diff)
+        return torch.linalg.vector_norm(diff, dim=-1)
+
+    def update(
+        self,
+        pc_centre: Any,
+        vt_id: Any,
+        vt_rad: Any,
+        allow_create: Any = None,
+        active: Any = None,
+    ) -> dict[str, torch.Tensor]:
+        """One experience-map step per stream (create / link / jump, then relaxation).
+
+        Args:
+            pc_centre: ``(B, 3)`` pose-cell packet centre (x, y, th in cells).
+            vt_id: ``(B,)`` integer id (>= 0) of the active view template.
+            vt_rad: ``(B,)`` the template's relative angle (rad).
+            allow_create: ``(B,)`` bool, default all true; false freezes that stream's map (jump to the
+                closest experience of the template instead of creating; nothing is added; no relaxation).
+            active: ``(B,)`` bool, default all true; false leaves that stream completely untouched this
+                frame (no decision, no relaxation, ``prev_vt`` kept; e.g. no template was seen). Its
+                outputs report the unchanged current experience.
+
+        Returns:
+            dict of ``exp_id (B,)`` int64 current experience (-1: none), ``new_exp (B,)`` bool,
+            ``closed_loop (B,)`` bool (loop-closure jump to an existing experience) and ``pose (B, 3)``
+            the current experience's map pose after relaxation (NaN where there is none).
+        """
+        B, dev = self.batch_size, self.device
+        pc = torch.as_tensor(pc_centre, device=dev)
+        if tuple(pc.shape) != (B, 3):
+            raise ValueError(f"ExperienceMap: pc_centre has shape {tuple(pc.shape)}: expected ({B}, 3)")
+        if pc.dtype.is_complex or pc.dtype == torch.bool:
+            raise ValueError(f"ExperienceMap: pc_centre has dtype {pc.dtype}: expected a real tensor")
+        pc = pc.to(self.dtype)
+        if not bool(torch.isfinite(pc).all()):
+            raise ValueError("ExperienceMap: pc_centre contains non-finite values: expected finite numbers")
+        vt = self._vec("vt_id", vt_id, integer=True)
+        if bool((vt < 0).any()):
+            raise ValueError("ExperienceMap: vt_id has negative entries: expected template ids >= 0")
+        vt_rad = self._vec("vt_rad", vt_rad)
+        allow = self._mask("allow_create", allow_create)
+        act = self._mask("active", active)
+        # from here on nothing can fail: inputs are valid
+        self._apply_rule(pc, vt, vt_rad, allow, act)
+        self._relax(allow & act)
+        self.prev_vt = torch.where(act, vt, self.prev_vt)
+        cur = self.current
+        has = cur >= 0
+        pose = self.exp_pose[torch.arange(B, device=dev), cur.clamp(min=0)]
+        pose = torch.where(has[:, None], pose, torch.full_like(pose, float("nan")))
+        return {
+            "exp_id": cur.clone(),
+            "new_exp": self._last_new.clone(),
+            "closed_loop": self._last_loop.clone(),
+            "pose": pose,
+        }
+
+    def _apply_rule(
+        self, pc: torch.Tensor, vt: torch.Tensor, vt_rad: torch.Tensor, allow: torch.Tensor, act: torch.Tensor
+    ) -> None:
+        """The create / link / jump rule for all streams at once (tensor masks, no loop over streams)."""
+        cfg, B, dev = self.config, self.batch_size, self.device
+        N = max(int(self.num_exps.max()), 1)  # only the used slots matter
+        thr = float(cfg.exp_delta_pc_threshold)
+        ar_b = torch.arange(B, device=dev)
+        ar_n = torch.arange(N, device=dev)
+        cur, n_exps = self.current, self.num_exps
+        has_cur = cur >= 0
+        empty = n_exps == 0
+        cur_c = cur.clamp(min=0)
+
+        valid = ar_n[None, :] < n_exps[:, None]  # (B, N)
+        same = valid & (self.exp_vt[:, :N] == vt[:, None])  # experiences of this template
+        has_tpl = same.any(1)
+        delta = self._delta_pc(pc, vt_rad, self.exp_pc[:, :N])  # (B, N)
+        inf = torch.full_like(delta, float("inf"))
+        best_any_d, best_any = torch.where(same, delta, inf).min(1)
+        other = same & (ar_n[None, :] != cur[:, None])
+        best_o_d, best_o = torch.where(other, delta, inf).min(1)
+        delta_cur = delta[ar_b, cur_c]
+
+        first = ~has_cur & empty
+        tele_jump = ~has_cur & ~empty & has_tpl
+        tele_create = ~has_cur & ~empty & ~has_tpl
+        new_tpl = has_cur & ~has_tpl
+        moved = has_cur & has_tpl & ((delta_cur > thr) | (vt != self.prev_vt))
+        loop = moved & (best_o_d < thr)
+        moved_create = moved & ~loop
+        # inactive streams take no branch at all
+        first, tele_jump, tele_create, new_tpl = (
+            first & act,
+            tele_jump & act,
+            tele_create & act,
+            new_tpl & act,
+        )
+        loop, moved_create = loop & act, moved_create & act
+        wants_create = first | tele_create | new_tpl | moved_create
+
+        create = allow & wants_create
+        link_new = allow & (new_tpl | moved_create)
+        # an existing link in either direction between current and the loop target is reused
+        l_valid = torch.arange(self.link_capacity, device=dev)[None, :] < self.num_links[:, None]
+        s, d = self.link_src, self.link_dst
+        exists = (
+            l_valid
+            & (
+                ((s == cur[:, None]) & (d == best_o[:, None]))
+                | ((s == best_o[:, None]) & (d == cur[:, None]))
+            )
+        ).any(1)
+        link_loop = allow & loop & ~exists
+        add_link = link_new | link_loop
+
+        new_cur = torch.where(create, n_exps, cur)
+        new_cur = torch.where(tele_jump | (~allow & moved_create), best_any, new_cur)
+        new_cur = torch.where(loop, best_o, new_cur)
+        event = create | (new_cur != cur)
+
+        # --- geometry of new experiences and links, from the accumulators ---------------------------
+        pose_cur = self.exp_pose[ar_b, cur_c]  # (B, 3)
+        base_idx = torch.where(has_cur, cur, self.last_current)
+        base = self.exp_pose[ar_b, base_idx.clamp(min=0)]
+        base_xy = torch.where((base_idx >= 0)[:, None], base[:, :2], torch.zeros_like(base[:, :2]))
+        # an experience's th is the facing its view was stored at: the robot faces th + vt_rad there
+        new_pose = torch.stack(
+            [
+                base_xy[:, 0] + self.accum_x,
+                base_xy[:, 1] + self.accum_y,
+                wrap_angle(self.accum_facing - vt_rad),
+            ],
+            1,
+        )
+        init = torch.tensor([0.0, 0.0, self._initial_th()], dtype=self.dtype, device=dev).expand(B, 3)
+        new_pose = torch.where(first[:, None], init, new_pose)
+        th_cur = pose_cur[:, 2]
+        l_d = torch.hypot(self.accum_x, self.accum_y)
+        l_heading = wrap_angle(torch.atan2(self.accum_y, self.accum_x) - th_cur)
+        l_facing = wrap_angle(self.accum_facing - vt_rad - th_cur)
+        l_dst = torch.where(link_new, n_exps, best_o)
+
+        # --- write (grow first) ----------------------------------------------------------------------
+        need_n = int((n_exps + create.long()).max())
+        need_l = int((self.num_links + add_link.long()).max())
+        self._grow(need_n, need_l)
+        ci = create.nonzero().squeeze(1)
+        if ci.numel():
+            slot = n_exps[ci]
+            dims = pc.new_tensor([self.config.pc_dim_xy, self.config.pc_dim_xy, self.config.pc_dim_th])
+            self.exp_pc[ci, slot] = torch.remainder(pc[ci], dims)
+            self.exp_vt[ci, slot] = vt[ci]
+            self.exp_pose[ci, slot] = new_pose[ci]
+            self.num_exps = n_exps + create.long()
+        li = add_link.nonzero().squeeze(1)
+        if li.numel():
+            slot = self.num_links[li]
+            self.link_src[li, slot] = cur[li]
+            self.link_dst[li, slot] = l_dst[li]
+            self.link_d[li, slot] = l_d[li]
+            self.link_heading[li, slot] = l_heading[li]
+            self.link_facing[li, slot] = l_facing[li]
+            self.link_dt[li, slot] = self.accum_time[li]
+            self.num_links = self.num_links + add_link.long()
+
+        self.current = new_cur
+        th_new = self.exp_pose[ar_b, new_cur.clamp(min=0), 2]
+        zero = torch.zeros_like(self.accum_x)
+        self.accum_x = torch.where(event, zero, self.accum_x)
+        self.accum_y = torch.where(event, zero, self.accum_y)
+        self.accum_time = torch.where(event, zero, self.accum_time)
+        self.accum_facing = torch.where(
+            event & (new_cur >= 0), wrap_angle(th_new + vt_rad), self.accum_facing
+        )
+        self._last_new = create
+        self._last_loop = loop
+
+    # ------------------------------------------------------------------------------------------------
+    def relax(self, loops: int | None = None, mask: torch.Tensor | None = None) -> None:
+        """Run ``loops`` (default ``exp_loops``) relaxation passes on the streams in ``mask`` (default all).
+
+        :meth:`update` calls this itself; use it to settle a map further (e.g. after loading).
+        """
+        loops = self.config.exp_loops if loops is None else loops
+        if isinstance(loops, bool) or not isinstance(loops, int) or loops < 0:
+            raise ValueError(f"ExperienceMap.relax: loops = {loops!r}: expected an integer >= 0")
+        if mask is None:
+            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        else:
+            mask = torch.as_tensor(mask, device=self.device)
+            if tuple(mask.shape) != (self.batch_size,) or mask.dtype != torch.bool:
+                raise ValueError(f"ExperienceMap.relax: mask: expected a ({self.batch_size},) bool tensor")
+        self._relax(mask, loops)
+
+    def _relax(self, active: torch.Tensor, loops: int | None = None) -> None:
+        """Degree-normalised Jacobi relaxation (Eq. 2.13) over all links of all active streams."""
+        loops = self.config.exp_loops if loops is None else loops
+        B, dev = self.batch_size, self.device
+        n_links = torch.where(active, self.num_links, torch.zeros_like(self.num_links))
+        Lm = int(n_links.max())
+        if loops == 0 or Lm == 0:
+            return
+        Nm = int(self.num_exps.max())
+        M = B * Nm  # flattened nodes; index M is a dummy node that absorbs padding links
+        valid = torch.arange(Lm, device=dev)[None, :] < n_links[:, None]  # (B, Lm)
+        offs = (torch.arange(B, device=dev) * Nm)[:, None]
+        dummy = torch.full_like(self.link_src[:, :Lm], M)
+        gsrc = torch.where(valid, self.link_src[:, :Lm] + offs, dummy).reshape(-1)
+        gdst = torch.where(valid, self.link_dst[:, :Lm] + offs, dummy).reshape(-1)
+        L = gsrc.numel()
+        idx = torch.cat([gsrc, gdst])  # (2L,)
+        deg = torch.zeros(M + 1, dtype=self.dtype, device=dev).index_add_(
+            0, idx, torch.ones(2 * L, dtype=self.dtype, device=dev)
+        )
+        node_scale = self.config.exp_correction / deg.clamp(min=1.0)  # (M+1,)
+        # per-link scales: the source end moves by +alpha/deg * error, the destination end by -alpha/deg
+        s_src = node_scale.index_select(0, gsrc)
+        s_dst = -node_scale.index_select(0, gdst)
+        d = self.link_d[:, :Lm].reshape(-1)
+        heading = self.link_heading[:, :Lm].reshape(-1)
+        facing = self.link_facing[:, :Lm].reshape(-1)
+        # poses in (3, M + 1) column layout: gathers/scatters along dim 1 are contiguous per row.
+        P = torch.zeros(3, M + 1, dtype=self.dtype, device=dev)
+        P[:, :M] = self.exp_pose[:, :Nm].reshape(M, 3).T
+        # preallocated buffers and their views (keeps the per-pass op count and allocations low)
+        G = P.new_empty(3, 2 * L)
+        gi, gj = G[:, :L], G[:, L:]
+        th_i = gi[2]
+        err = P.new_empty(3, L)
+        ex, ey, ef = err[0], err[1], err[2]
+        ang, trig, corr = P.new_empty(L), P.new_empty(L), P.new_empty(3, 2 * L)
+        c_src, c_dst = corr[:, :L], corr[:, L:]
+        inv_two_pi = 1.0 / _TWO_PI
+        for _ in range(loops):
+            torch.index_select(P, 1, idx, out=G)  # source ends, then destination ends
+            torch.sub(gj, gi, out=err)
+            torch.add(th_i, heading, out=ang)
+            torch.cos(ang, out=trig)
+            ex.addcmul_(d, trig, value=-1.0)  # x error: p_j - p_i - d cos(th_i + heading)
+            torch.sin(ang, out=trig)
+            ey.addcmul_(d, trig, value=-1.0)
+            ef.sub_(facing)  # facing error th_j - th_i - facing, wrapped to [-pi, pi]
+            torch.mul(ef, inv_two_pi, out=trig)
+            ef.sub_(trig.round_(), alpha=_TWO_PI)
+            torch.mul(err, s_src, out=c_src)
+            torch.mul(err, s_dst, out=c_dst)
+            P.index_add_(1, idx, corr)
+        P[2] = wrap_angle(P[2])
+        poses = P[:, :M].T.reshape(B, Nm, 3)
+        keep = active[:, None, None]
+        self.exp_pose[:, :Nm] = torch.where(keep, poses, self.exp_pose[:, :Nm])
+
+    # ------------------------------------------------------------------------------------------------
+    def teleport(self, mask: Any) -> None:
+        """For streams in ``mask (B,)`` bool: forget the current experience and zero the accumulators.
+
+        The next :meth:`update` of such a stream makes no link across the teleport: it jumps to the
+        closest experience of the seen template, or creates an unlinked experience at the last current
+        pose plus the odometry accumulated after the teleport. ``accum_facing`` is reset to the last
+        current experience's th (zero change of facing).
+        """
+        m = torch.as_tensor(mask, device=self.device)
+        if tuple(m.shape) != (self.batch_size,) or m.dtype != torch.bool:
+            raise ValueError(f"ExperienceMap.teleport: mask: expected a ({self.batch_size},) bool tensor")
+        ar_b = torch.arange(self.batch_size, device=self.device)
+        had = m & (self.current >= 0)
+        self.last_current = torch.where(had, self.current, self.last_current)
+        th_last = self.exp_pose[ar_b, self.last_current.clamp(min=0), 2]
+        facing = torch.where(self.last_current >= 0, th_last, torch.full_like(th_last, self._initial_th()))
+        zero = torch.zeros_like(self.accum_x)
+        self.accum_x = torch.where(m, zero, self.accum_x)
+        self.accum_y = torch.where(m, zero, self.accum_y)
+        self.accum_time = torch.where(m, zero, self.accum_time)
+        self.accum_facing = torch.where(m, facing, self.accum_facing)
+        self.current = torch.where(m, torch.full_like(self.current, -1), self.current)
+
+    # ------------------------------------------------------------------------------------------------
+    # read-outs
+    def _check_stream(self, stream: int) -> int:
+        if (
+            isinstance(stream, bool)
+            or not isinstance(stream, int | np.integer)
+            or not 0 <= stream < self.batch_size
+        ):
+            raise ValueError(
+                f"ExperienceMap: stream = {stream!r}: expected an integer in [0, {self.batch_size})"
+            )
+        return int(stream)
+
+    def poses(self, stream: int = 0) -> torch.Tensor:
+        """Map poses ``(n, 3)`` (x, y, th) of stream ``stream``'s experiences (a copy)."""
+        s = self._check_stream(stream)
+        return self.exp_pose[s, : int(self.num_exps[s])].clone()
+
+    def links(self, stream: int = 0) -> torch.Tensor:
+        """Links ``(m, 2)`` int64 (source, destination) of stream ``stream`` (a copy)."""
+        s = self._check_stream(stream)
+        m = int(self.num_links[s])
+        return torch.stack([self.link_src[s, :m], self.link_dst[s, :m]], 1).clone()
+
+    def _graph(self, stream: int, weight: str) -> tuple[csr_matrix, int]:
+        if weight not in ("distance", "time"):
+            raise ValueError(f"ExperienceMap: weight = {weight!r}: expected 'distance' or 'time'")
+        s = self._check_stream(stream)
+        n, m = int(self.num_exps[s]), int(self.num_links[s])
+        src = self.link_src[s, :m].cpu().numpy()
+        dst = self.link_dst[s, :m].cpu().numpy()
+        w = (self.link_d if weight == "distance" else self.link_dt)[s, :m].to(torch.float64).cpu().numpy()
+        a, b, ww = np.concatenate([src, dst]), np.concatenate([dst, src]), np.concatenate([w, w])
+        keep = a != b
+        a, b, ww = a[keep], b[keep], ww[keep]
+        # parallel links (i->j twice, or i->j and j->i): keep the lightest; csr would sum duplicates
+        order = np.lexsort((ww, b, a))
+        a, b, ww = a[order], b[order], ww[order]
+        first = np.ones(a.shape[0], dtype=bool)
+        first[1:] = (a[1:] != a[:-1]) | (b[1:] != b[:-1])
+        a, b, ww = a[first], b[first], ww[first]
+        # zero-weight edges must stay edges: csgraph treats explicit zeros of a sparse matrix as edges
+        g = csr_matrix((ww, (a, b)), shape=(n, n))
+        return g, n
+
+    def _check_node(self, name: str, v: int, n: int) -> int:
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or not 0 <= v < n:
+            raise ValueError(f"ExperienceMap: {name} = {v!r}: expected an experience id in [0, {n})")
+        return int(v)
+
+    def distances_from(self, stream: int, src: int, weight: str = "distance") -> torch.Tensor:
+        """Shortest-path lengths ``(n,)`` float64 from ``src`` to every experience (inf: unreachable).
+
+        Links are usable in both directions; ``weight`` is ``"distance"`` (link_d) or ``"time"`` (link_dt).
+        """
+        g, n = self._graph(stream, weight)
+        src = self._check_node("src", src, n)
+        dist = dijkstra(g, directed=True, indices=src)
+        return torch.from_numpy(np.asarray(dist, dtype=np.float64))
+
+    def shortest_path(self, stream: int, src: int, dst: int, weight: str = "distance") -> list[int]:
+        """Experience ids on a shortest path ``src -> ... -> dst`` (Dijkstra); ``[]`` if unreachable."""
+        g, n = self._graph(stream, weight)
+        src = self._check_node("src", src, n)
+        dst = self._check_node("dst", dst, n)
+        dist, pred = dijkstra(g, directed=True, indices=src, return_predecessors=True)
+        if not np.isfinite(dist[dst]):
+            return []
+        path = [dst]
+        while path[-1] != src:
+            path.append(int(pred[path[-1]]))
+        return path[::-1]
+
+    def plot(self, stream: int = 0, ax: Any = None) -> Any:
+        """Draw stream ``stream``'s experiences (dots, current one ringed) and links; returns the figure."""
+        import matplotlib.pyplot as plt
+        from matplotlib.collections import LineCollection
+
+        s = self._check_stream(stream)
+        if ax is None:
+            fig, ax = plt.subplots(figsize=(5, 5))
+        else:
+            fig = ax.figure
+        p = self.poses(s).to(torch.float64).cpu().numpy()
+        e = self.links(s).cpu().numpy()
+        if e.shape[0]:
+            segs = np.stack([p[e[:, 0], :2], p[e[:, 1], :2]], 1)
+            ax.add_collection(LineCollection(segs, colors="0.6", linewidths=0.8, zorder=1))
+        if p.shape[0]:
+            ax.scatter(p[:, 0], p[:, 1], s=10, c="tab:blue", zorder=2, label="experiences")
+            c = int(self.current[s])
+            if c >= 0:
+                ax.scatter(
+                    p[c, 0], p[c, 1], s=80, facecolors="none", edgecolors="tab:red", zorder=3, label="current"
+                )
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.autoscale_view()
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"experience map, stream {s}: {p.shape[0]} experiences, {e.shape[0]} links")
+        return fig
+
+    # ------------------------------------------------------------------------------------------------
+    # persistence
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """All state as tensors only, trimmed to the largest per-stream counts (copies)."""
+        n = int(self.num_exps.max())
+        m = int(self.num_links.max())
+        out: dict[str, torch.Tensor] = {}
+        for name, (_, shape) in _STATE_SPEC.items():
+            t = getattr(self, name)
+            if shape in ("BN", "BN3"):
+                t = t[:, :n]
+            elif shape == "BL":
+                t = t[:, :m]
+            out[name] = t.clone()
+        return out
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Replace the state by ``state`` (from :meth:`state_dict`); validates everything first.
+
+        Raises ``ValueError`` naming the offending key on a missing key, a wrong shape or dtype, or
+        an out-of-range count or index; the map is unchanged then. Float tensors are cast to ``dtype``.
+        """
+        if not isinstance(state, dict):
+            raise ValueError(f"{_LOAD}expected a dict of tensors")
+        missing = [k for k in _STATE_SPEC if k not in state]
+        if missing:
+            raise ValueError(f"{_LOAD}missing key {missing[0]!r}")
+        extra = [k for k in state if k not in _STATE_SPEC]
+        if extra:
+            raise ValueError(f"{_LOAD}unknown key {extra[0]!r}")
+        B = self.batch_size
+        N = L = None
+        for k, (kind, shape) in _STATE_SPEC.items():
+            t = state[k]
+            if not isinstance(t, torch.Tensor):
+                raise ValueError(f"{_LOAD}{k!r} is a {type(t).__name__}: expected a tensor")
+            if kind == "float" and not t.dtype.is_floating_point:
+                raise ValueError(f"{_LOAD}{k!r} has dtype {t.dtype}: expected floating")
+            if kind == "int" and t.dtype != torch.int64:
+                raise ValueError(f"{_LOAD}{k!r} has dtype {t.dtype}: expected torch.int64")
+            dims = {"B": 1, "BN": 2, "BN3": 3, "BL": 2}[shape]
+            if t.dim() != dims or t.shape[0] != B or (shape == "BN3" and t.shape[2] != 3):
+                want = {"B": f"({B},)", "BN": f"({B}, N)", "BN3": f"({B}, N, 3)", "BL": f"({B}, L)"}[shape]
+                raise ValueError(f"{_LOAD}{k!r} has shape {tuple(t.shape)}: expected {want}")
+            if shape in ("BN", "BN3"):
+                if N is None:
+                    N = t.shape[1]
+                elif t.shape[1] != N:
+                    raise ValueError(f"{_LOAD}{k!r} has N = {t.shape[1]}: expected {N}")
+            if shape == "BL":
+                if L is None:
+                    L = t.shape[1]
+                elif t.shape[1] != L:
+                    raise ValueError(f"{_LOAD}{k!r} has L = {t.shape[1]}: expected {L}")
+            if kind == "float" and not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{_LOAD}{k!r} contains non-finite values")
+        ne, nl = state["num_exps"].to(self.device), state["num_links"].to(self.device)
+        if bool((ne < 0).any()) or int(ne.max()) > N:
+            raise ValueError(f"{_LOAD}'num_exps' must lie in [0, {N}]")
+        if bool((nl < 0).any()) or int(nl.max()) > L:
+            raise ValueError(f"{_LOAD}'num_links' must lie in [0, {L}]")
+        lv = torch.arange(L, device=self.device)[None, :] < nl[:, None]
+        for k in ("link_src", "link_dst"):
+            t = state[k].to(self.device)
+            if bool((lv & ((t < 0) | (t >= ne[:, None]))).any()):
+                raise ValueError(f"{_LOAD}{k!r} refers to experiences that do not exist")
+        for k in ("current", "last_current"):
+            t = state[k].to(self.device)
+            if bool(((t < -1) | (t >= ne)).any()):
+                raise ValueError(f"{_LOAD}{k!r} must be -1 or an existing experience id")
+        ev = torch.arange(N, device=self.device)[None, :] < ne[:, None]
+        if bool((ev & (state["exp_vt"].to(self.device) < 0)).any()):
+            raise ValueError(f"{_LOAD}'exp_vt' has negative template ids")
+        # all checks passed: install
+        self._allocate(max(N, self._init_capacity), max(L, self._init_link_capacity))
+        for k, (kind, shape) in _STATE_SPEC.items():
+            t = state[k].to(self.device)
+            t = t.to(self.dtype) if kind == "float" else t
+            if k == "exp_pc":
+                c = self.config
+                t = torch.remainder(t, t.new_tensor([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th]))
+            if shape in ("BN", "BN3", "BL"):
+                getattr(self, k)[:, : t.shape[1]] = t
+            else:
+                setattr(self, k, t.clone())
+
+    def clone(self) -> ExperienceMap:
+        """An independent deep copy (same config, device, dtype and capacities)."""
+        other = ExperienceMap.__new__(ExperienceMap)
+        other.__dict__.update(self.__dict__)
+        for k in _STATE_SPEC:
+            setattr(other, k, getattr(self, k).clone())
+        for k in ("_last_new", "_last_loop"):
+            if hasattr(self, k):
+                setattr(other, k, getattr(self, k).clone())
+        return other
+
+    def __repr__(self) -> str:
+        return (
+            f"ExperienceMap(batch_size={self.batch_size}, experiences={self.num_exps.tolist()}, "
+            f"links={self.num_links.tolist()}, device={self.device}, dtype={self.dtype})"
+        )
