@@ -279,3 +279,24 @@ def test_float64_and_rgb_and_float_images():
     assert out["pose"].dtype == torch.float64
     out2 = slam.step(rgb.float() / 255.0, vtrans=0.0, vrot=0.0, dt=0.1)
     assert int(out2["template_id"]) == 0 and float(out2["vt_error"]) < 1e-6
+
+
+def test_inactive_streams_are_untouched_and_clear_restarts():
+    frames = _loop_frames(12, seed=14, laps=1)
+    slam = RatSLAM(CFG, batch_size=(2,))
+    ref = RatSLAM(CFG)
+    for i, f in enumerate(frames):
+        other = frames[(i * 5) % 12]
+        active = torch.tensor([True, i % 3 != 0])
+        slam.step(torch.stack([f, other]), vtrans=1.0, vrot=0.5, dt=0.1, active=active)
+        if i % 3 != 0:
+            ref.step(other, vtrans=1.0, vrot=0.5, dt=0.1)
+    # stream 1 equals a single instance that only ever saw the active frames
+    assert int(slam.num_templates[1]) == int(ref.num_templates)
+    assert int(slam.num_exps[1]) == int(ref.num_exps)
+    assert torch.allclose(slam.pose_cells.activity[1], ref.pose_cells.activity[0], atol=1e-6)
+    n0 = int(slam.num_exps[0])
+    slam.clear(torch.tensor([False, True]))
+    assert slam.num_templates.tolist()[1] == 0 and slam.num_exps.tolist() == [n0, 0]
+    out = slam.step(torch.stack([frames[0], frames[0]]), vtrans=0.0, vrot=0.0, dt=0.1)
+    assert out["new_template"].tolist() == [False, True] and out["exp_id"][1].item() == 0

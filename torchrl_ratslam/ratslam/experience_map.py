@@ -508,6 +508,23 @@ class ExperienceMap:
         self.exp_pose[:, :Nm] = torch.where(keep, poses, self.exp_pose[:, :Nm])
 
     # ------------------------------------------------------------------------------------------------
+    def clear(self, mask: torch.Tensor) -> None:
+        """Empty the maps of the masked streams ``(B,)`` bool (experiences, links, accumulators)."""
+        m = torch.as_tensor(mask, device=self.device)
+        if tuple(m.shape) != (self.batch_size,) or m.dtype != torch.bool:
+            raise ValueError(f"ExperienceMap.clear: mask: expected a ({self.batch_size},) bool tensor")
+        zero_i = torch.zeros_like(self.num_exps)
+        neg = torch.full_like(self.current, -1)
+        self.num_exps = torch.where(m, zero_i, self.num_exps)
+        self.num_links = torch.where(m, zero_i, self.num_links)
+        self.exp_vt = torch.where(m[:, None], torch.full_like(self.exp_vt, -1), self.exp_vt)
+        for name in ("current", "prev_vt", "last_current"):
+            setattr(self, name, torch.where(m, neg, getattr(self, name)))
+        zero = torch.zeros_like(self.accum_x)
+        for name in ("accum_x", "accum_y", "accum_time"):
+            setattr(self, name, torch.where(m, zero, getattr(self, name)))
+        self.accum_facing = torch.where(m, torch.full_like(zero, self._initial_th()), self.accum_facing)
+
     def teleport(self, mask: Any) -> None:
         """For streams in ``mask (B,)`` bool: forget the current experience and zero the accumulators.
 

@@ -235,7 +235,12 @@ class LocalViewCells:
         return best_id, torch.where(matched, best, lb_best), rad
 
     # -------------------------------------------------------------------------------------- step
-    def step(self, images: torch.Tensor, allow_create: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def step(
+        self,
+        images: torch.Tensor,
+        allow_create: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Match this frame (``images (B, H, W[, 3])``) and store a new template where nothing matched.
 
         ``allow_create (B,)`` False freezes a stream: no template is stored, ``template_id`` is -1
@@ -243,16 +248,24 @@ class LocalViewCells:
         ``vt_error``.
         """
         view = self.preprocess(images)
-        return self.step_view(view, allow_create)
+        return self.step_view(view, allow_create, active)
 
     def step_view(
-        self, view: torch.Tensor, allow_create: torch.Tensor | None = None
+        self,
+        view: torch.Tensor,
+        allow_create: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """:meth:`step` on an already preprocessed ``view (B, ty, tx)``."""
+        """:meth:`step` on an already preprocessed ``view (B, ty, tx)``. Streams with ``active`` False
+        are left untouched and report ``template_id`` -1."""
         best_id, err, rad = self.match(view)
         create = best_id < 0
         if allow_create is not None:
             create = create & allow_create.to(self.device)
+        if active is not None:
+            active = active.to(self.device)
+            create = create & active
+            best_id = torch.where(active, best_id, torch.full_like(best_id, -1))
         new_id = self.num_templates.clone()
         self._add(view, create)
         tid = torch.where(create, new_id, best_id)
@@ -287,6 +300,11 @@ class LocalViewCells:
         self.means[b, slot] = view[b].mean(dim=(1, 2))
         self.profiles[b, slot] = self._profiles(view[b][:, None])[:, 0]
         self.num_templates = self.num_templates + mask.long()
+
+    def clear(self, mask: torch.Tensor) -> None:
+        """Forget every template of the masked streams (B,)."""
+        self.num_templates = torch.where(mask, torch.zeros_like(self.num_templates), self.num_templates)
+        self.current_id = torch.where(mask, torch.full_like(self.current_id, -1), self.current_id)
 
     # ------------------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, torch.Tensor]:

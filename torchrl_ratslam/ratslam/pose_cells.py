@@ -135,6 +135,12 @@ class PoseCellNetwork:
         self.activity = torch.where(mask[:, None, None, None], fresh, self.activity)
         self.centre = torch.where(mask[:, None], cell.to(self.dtype), self.centre)
 
+    def clear(self, mask: torch.Tensor) -> None:
+        """Masked streams (B,) forget their view-template associations and restart at the grid centre."""
+        self.reset(mask)
+        self.num_vt = torch.where(mask, torch.zeros_like(self.num_vt), self.num_vt)
+        self.current_vt = torch.where(mask, torch.full_like(self.current_vt, -1), self.current_vt)
+
     def state_dict(self) -> dict[str, torch.Tensor]:
         """All state as tensors (view-template tables trimmed to the largest count)."""
         t = int(self.num_vt.max()) if self.B else 0
@@ -241,9 +247,22 @@ class PoseCellNetwork:
         self.current_vt = torch.where(active, vt_id, self.current_vt)
 
     # ---------------------------------------------------------------------------------- dynamics
-    def step(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    def step(
+        self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, active: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Attractor dynamics then path integration for speeds ``vtrans`` (m/s), ``vrot`` (rad/s)
-        over ``dt`` (s), each (B,). Returns the new packet centre ``(B, 3)`` in cells."""
+        over ``dt`` (s), each (B,). Streams with ``active`` (B,) False keep their state.
+        Returns the packet centre ``(B, 3)`` in cells."""
+        if active is not None:
+            old_a, old_c = self.activity, self.centre
+            self._step_all(vtrans, vrot, dt)
+            act = active.to(self.device)
+            self.activity = torch.where(act[:, None, None, None], self.activity, old_a)
+            self.centre = torch.where(act[:, None], self.centre, old_c)
+            return self.centre
+        return self._step_all(vtrans, vrot, dt)
+
+    def _step_all(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         cfg = self.config
         trans = (
             vtrans.to(self.device, torch.float64) * dt.to(self.device, torch.float64)

@@ -191,9 +191,13 @@ class RatSLAM:
         dt: Any = None,
         *,
         frozen: Any = None,
+        active: Any = None,
     ) -> TensorDict:
-        """Process one frame per stream (see the class docstring). ``frozen`` (bool or batch-shaped
-        bool tensor): localise only; no template, experience or link is created for those streams."""
+        """Process one frame per stream (see the class docstring).
+
+        ``frozen`` (bool or batch-shaped bool tensor): localise only; no template, experience or link is
+        created for those streams. ``active`` (default all): streams with False are left exactly as they
+        are (their image and odometry are ignored; e.g. the streams of a batch that were not reset)."""
         img = None if image is None else self._flat_image(image)
         vtrans_t = self._flat_scalar("vtrans", vtrans)
         vrot_t = self._flat_scalar("vrot", vrot)
@@ -201,20 +205,22 @@ class RatSLAM:
         if bool((dt_t < 0).any()):
             raise ValueError("dt: negative time step")
         frz = self._flat_mask("frozen", frozen)
+        act = ~self._flat_mask("active", False) if active is None else self._flat_mask("active", active)
         if img is None:
             if vtrans_t is None or vrot_t is None:
                 raise ValueError("image: None (an odometry-only frame) needs vtrans and vrot")
-            return self._odometry_only(vtrans_t, vrot_t, dt_t)
+            return self._odometry_only(vtrans_t * act, vrot_t * act, dt_t * act, act)
         if vtrans_t is None or vrot_t is None:
             self.visual_odometry.check_image_size(*img.shape[1:3])
         # ---- all inputs valid: from here on state changes
         if self.image_shape is None:
             self.image_shape = tuple(img.shape[1:])
         if vtrans_t is None or vrot_t is None:
-            vo_t, vo_r = self.visual_odometry.step(img)
+            vo_t, vo_r = self.visual_odometry.step(img, active=act)
             vtrans_t = vo_t if vtrans_t is None else vtrans_t
             vrot_t = vo_r if vrot_t is None else vrot_t
-        lv = self.local_view.step(img, allow_create=~frz)
+        vtrans_t, vrot_t, dt_t = vtrans_t * act, vrot_t * act, dt_t * act  # inactive: no motion
+        lv = self.local_view.step(img, allow_create=~frz, active=act)
         tid, rad = lv["template_id"], lv["vt_rad"]
         seen = tid >= 0  # frozen streams that matched nothing have no template this frame
         reloc = self._relocalise & seen & ~lv["new_template"]
@@ -226,11 +232,11 @@ class RatSLAM:
             self.pose_cells.reset(reloc, cell.round())
         self._relocalise = self._relocalise & ~seen
         self.pose_cells.on_view_template(tid, rad, active=seen)
-        centre = self.pose_cells.step(vtrans_t, vrot_t, dt_t)
+        centre = self.pose_cells.step(vtrans_t, vrot_t, dt_t, active=act)
         em = self.experience_map
         em.integrate_odometry(vtrans_t, vrot_t, dt_t)
         em_vt = torch.where(seen, tid, em.prev_vt)
-        em_active = seen | (em.prev_vt >= 0)
+        em_active = act & (seen | (em.prev_vt >= 0))
         em_out = em.update(
             centre,
             em_vt.clamp(min=0),
@@ -238,7 +244,7 @@ class RatSLAM:
             allow_create=~frz,
             active=em_active,
         )
-        self.frame = self.frame + 1
+        self.frame = self.frame + act.long()
         return self._output(
             template_id=tid,
             new_template=lv["new_template"],
@@ -250,13 +256,15 @@ class RatSLAM:
             vrot=vrot_t,
         )
 
-    def _odometry_only(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> TensorDict:
+    def _odometry_only(
+        self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, act: torch.Tensor
+    ) -> TensorDict:
         """A frame without an image: path integration in the pose cells and the experience map's odometry
         accumulator only; no view is matched and the map makes no create / link / jump decision."""
-        centre = self.pose_cells.step(vtrans, vrot, dt)
+        centre = self.pose_cells.step(vtrans, vrot, dt, active=act)
         em = self.experience_map
         em.integrate_odometry(vtrans, vrot, dt)
-        self.frame = self.frame + 1
+        self.frame = self.frame + act.long()
         cur = em.current
         pose = em.exp_pose[torch.arange(self.B, device=self.device), cur.clamp(min=0)]
         pose = torch.where((cur >= 0)[:, None], pose, torch.full_like(pose, float("nan")))
@@ -296,6 +304,17 @@ class RatSLAM:
         return TensorDict(
             {k: v.reshape(bs + tuple(v.shape[1:])) for k, v in out.items()}, batch_size=bs, device=self.device
         )
+
+    def clear(self, mask: Any = True) -> None:
+        """Forget everything the masked streams have mapped (templates, pose-cell associations,
+        experiences, links, odometry history); they start afresh as if newly created."""
+        m = self._flat_mask("mask", mask)
+        self.local_view.clear(m)
+        self.pose_cells.clear(m)
+        self.experience_map.clear(m)
+        self.visual_odometry.reset(m)
+        self._relocalise = self._relocalise & ~m
+        self.frame = torch.where(m, torch.zeros_like(self.frame), self.frame)
 
     def teleport(self, mask: Any = True) -> None:
         """The masked streams were moved without odometry (e.g. an env reset): no link is made across the

@@ -112,23 +112,32 @@ class VisualOdometry:
         k = order[best]
         return shifts[k], err.gather(1, k[:, None])[:, 0]
 
-    def step(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Odometry ``(vtrans, vrot)`` each (B,) from this frame and the previous one."""
+    def step(
+        self, images: torch.Tensor, active: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Odometry ``(vtrans, vrot)`` each (B,) from this frame and the previous one. Streams with
+        ``active`` (B,) False report zero and keep their previous frame."""
         c = self.config
         pt, pr = self.profiles(images)
         zero = torch.zeros(self.B, dtype=self.dtype, device=self.device)
+        act = (
+            torch.ones(self.B, dtype=torch.bool, device=self.device)
+            if active is None
+            else active.to(self.device)
+        )
         if self.prev_trans is None or self.prev_trans.shape != pt.shape or self.prev_rot.shape != pr.shape:
             self.prev_trans, self.prev_rot = pt, pr
-            self.has_prev = torch.ones_like(self.has_prev)
+            self.has_prev = act.clone()
             return zero, zero.clone()
         _, terr = self._compare(pt, self.prev_trans)
         rshift, _ = self._compare(pr, self.prev_rot)
         vtrans = torch.clamp(terr * c.vtrans_scaling, max=c.vtrans_max)
         vrot = rshift.to(self.dtype) * (c.camera_fov_deg / pr.shape[1]) * c.camera_hz * (math.pi / 180.0)
-        vtrans = torch.where(self.has_prev, vtrans, zero)
-        vrot = torch.where(self.has_prev, vrot, zero)
-        self.prev_trans, self.prev_rot = pt, pr
-        self.has_prev = torch.ones_like(self.has_prev)
+        vtrans = torch.where(self.has_prev & act, vtrans, zero)
+        vrot = torch.where(self.has_prev & act, vrot, zero)
+        self.prev_trans = torch.where(act[:, None], pt, self.prev_trans)
+        self.prev_rot = torch.where(act[:, None], pr, self.prev_rot)
+        self.has_prev = self.has_prev | act
         return vtrans, vrot
 
     def state_dict(self) -> dict[str, torch.Tensor]:
