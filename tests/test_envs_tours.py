@@ -1,0 +1,73 @@
+"""Tours: geometry of the paths, odometry derived from poses, sessions, rat trajectories."""
+
+import numpy as np
+import pytest
+
+from torchrl_ratslam.envs import Tour, rat_data_path
+
+SMALL = dict(height=16, width=64)
+
+
+def test_ellipse_geometry_speed_and_turning():
+    a, b, speed, fps = 3.0, 2.0, 0.5, 5.0
+    tour = Tour.ellipse(a=a, b=b, laps=1.0, speed=speed, fps=fps, **SMALL)
+    cx, cy = a + 1.5, b + 1.5
+    x, y = tour.poses[:, 0] - cx, tour.poses[:, 1] - cy
+    np.testing.assert_allclose((x / a) ** 2 + (y / b) ** 2, 1.0, atol=1e-3)
+    # Ramanujan's perimeter approximation
+    h = ((a - b) / (a + b)) ** 2
+    perim = np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h)))
+    assert len(tour) == pytest.approx(perim / speed * fps, abs=2)
+    od = tour.odometry
+    assert od["dt"][0] == 0 and od["vtrans"][0] == 0
+    np.testing.assert_allclose(od["vtrans"][1:], speed, rtol=2e-3)
+    assert np.sum(od["vrot"] * od["dt"]) == pytest.approx(2 * np.pi, abs=0.05)
+    cw = Tour.ellipse(a=a, b=b, laps=1.0, speed=speed, fps=fps, clockwise=True, start_angle=1.0, **SMALL)
+    assert np.sum(cw.odometry["vrot"] * cw.odometry["dt"]) == pytest.approx(-2 * np.pi, abs=0.05)
+    np.testing.assert_allclose(cw.poses[0, :2], [cx + a * np.cos(1.0), cy + b * np.sin(1.0)], atol=1e-6)
+
+
+@pytest.mark.parametrize("loop, direction, sign", [("small", "ccw", 1), ("large", "cw", -1)])
+def test_lab_loops_turn_two_full_circles(loop, direction, sign):
+    tour = Tour.rectangle_loop(loop, direction, laps=2.0, fps=4.0, **SMALL)
+    total = np.sum(tour.odometry["vrot"] * tour.odometry["dt"])
+    assert total == pytest.approx(sign * 4 * np.pi, abs=0.1)
+    np.testing.assert_allclose(tour.odometry["vtrans"][1:], 0.3, rtol=0.02)
+
+
+def test_heading_follows_motion_and_sessions():
+    tour = Tour.ellipse(laps=0.5, fps=5.0, **SMALL)
+    step = np.diff(tour.poses[:, :2], axis=0)
+    ang = np.arctan2(step[:, 1], step[:, 0])
+    mid = np.angle(np.exp(1j * tour.poses[1:, 2]) + np.exp(1j * tour.poses[:-1, 2]))  # circular mean
+    assert np.max(np.abs(np.angle(np.exp(1j * (ang - mid))))) < 0.02
+    parts = tour.sessions([5.0, 10.0])
+    assert [len(p) for p in parts] == [25, 25, len(tour) - 50]
+    assert all(p.odometry["dt"][0] == 0 for p in parts)
+    assert parts[1].times[0] == pytest.approx(5.0)
+    arr = parts[2].arrays(0, 3)
+    items = [it for _, it in zip(range(3), parts[2])]
+    assert all(np.array_equal(arr["image"][i], items[i].image) for i in range(3))
+    assert items[1].vtrans == pytest.approx(arr["vtrans"][1]) and items[0].pose == tuple(arr["pose"][0])
+    slow = tour.resample(1.0)
+    assert len(slow) == int(tour.times[-1]) + 1
+    with pytest.raises(ValueError, match="boundaries"):
+        tour.sessions([5.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "name, room, duration", [("sargolini", (1.0, 1.0), 600.0), ("tanni", (3.5, 2.5), 7323.0)]
+)
+def test_rat_trajectories(name, room, duration):
+    raw = np.load(rat_data_path(name))
+    assert raw["t"][-1] - raw["t"][0] == pytest.approx(duration, rel=0.01)
+    tour = Tour.rat(name, fps=10.0, duration=60.0, **SMALL)
+    assert len(tour) == pytest.approx(600, abs=2)
+    assert np.all(tour.poses[:, 0] > 0) and np.all(tour.poses[:, 0] < room[0])
+    assert np.all(tour.poses[:, 1] > 0) and np.all(tour.poses[:, 1] < room[1])
+    # vtrans integrates to the path length of the resampled positions
+    path = np.sum(np.hypot(*np.diff(tour.poses[:, :2], axis=0).T))
+    assert np.sum(tour.odometry["vtrans"] * tour.odometry["dt"]) == pytest.approx(path, rel=1e-9)
+    assert tour.arrays(0, 2)["image"].shape == (2, 16, 64)
+    with pytest.raises(ValueError, match="dataset"):
+        Tour.rat("nonexistent")

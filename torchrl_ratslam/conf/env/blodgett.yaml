@@ -1,0 +1,27 @@
+# blodgett maze (torchrl_ratslam.envs.make_maze_env; keys = MazeConfig fields + backend/batch_size/device/seed)
+_target_: torchrl_ratslam.envs.make_maze_env
+backend: torchrl
+batch_size: 1
+device: cpu
+seed: null
+layout: blodgett
+doors: false
+cell_size: 1.0
+frames_per_step: 8
+frame_dt: 0.1
+height: 64
+width: 256
+fov_deg: 360.0
+max_range: null
+step_reward: -0.05
+goal_reward: 5.0
+rewarded: true
+mode: single_trial
+start_cells: null
+goal_cells: null
+max_steps: 500
+noise:
+  image_std: 0.0
+  range_std: 0.0
+  vtrans_std: 0.0
+  vrot_std: 0.0

@@ -1,0 +1,162 @@
+"""Natively batched TorchRL maze env: B mazes advanced by one :class:`MazeCore` call per step.
+
+Agent keys: ``pixels (B, F, H, W) uint8``, ``odometry (B, F, 2)``, ``dt (B, F)``, ``ranges (B, 4)``;
+evaluation-only ground truth under ``("ground_truth", "true_cell" | "true_pose" | "blocked")``.
+Actions: ``Categorical(4)`` int64 (B,); one-hot (B, 4) input is accepted too. Partial resets through the
+``"_reset"`` mask.
+
+Example::
+
+    >>> env = BatchedMazeEnv(batch_size=3, layout="blodgett", frames_per_step=2)
+    >>> td = env.rollout(4)
+    >>> td.batch_size, td["next", "pixels"].shape
+    (torch.Size([3, 4]), torch.Size([3, 4, 2, 64, 256]))
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from .maze import MazeConfig, MazeCore
+
+__all__ = ["BatchedMazeEnv"]
+
+
+class BatchedMazeEnv(EnvBase):
+    """B maze streams as one TorchRL env (see module docstring and :class:`MazeConfig` for kwargs).
+
+    Example::
+
+        >>> env = BatchedMazeEnv(batch_size=2, layout="tolman", frames_per_step=1)
+        >>> td = env.reset()
+        >>> td["ground_truth", "true_cell"].tolist()
+        [40, 40]
+    """
+
+    def __init__(
+        self, batch_size: int = 1, device: str | torch.device = "cpu", seed: int | None = None, **kwargs: Any
+    ) -> None:
+        if not (isinstance(batch_size, int) and batch_size >= 1):
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        super().__init__(device=device, batch_size=torch.Size([batch_size]))
+        self.config = MazeConfig.from_kwargs(**kwargs)
+        self.core = MazeCore(self.config, batch_size=batch_size, rng_seed=seed)
+        b, f, h, w = batch_size, self.config.frames_per_step, self.config.height, self.config.width
+        dev = self.device
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, shape=(b, f, h, w), dtype=torch.uint8, device=dev),
+            odometry=Unbounded(shape=(b, f, 2), dtype=torch.float32, device=dev),
+            dt=Unbounded(shape=(b, f), dtype=torch.float32, device=dev),
+            ranges=Bounded(0.0, self.core.max_range, shape=(b, 4), dtype=torch.float32, device=dev),
+            ground_truth=Composite(
+                true_cell=Unbounded(shape=(b,), dtype=torch.int64, device=dev),
+                true_pose=Unbounded(shape=(b, 3), dtype=torch.float64, device=dev),
+                blocked=Binary(n=1, shape=(b, 1), dtype=torch.bool, device=dev),
+                shape=(b,),
+                device=dev,
+            ),
+            shape=(b,),
+            device=dev,
+        )
+        self.action_spec = Categorical(4, shape=(b,), dtype=torch.int64, device=dev)
+        self.reward_spec = Unbounded(shape=(b, 1), dtype=torch.float32, device=dev)
+        self.done_spec = Composite(
+            {
+                key: Categorical(2, shape=(b, 1), dtype=torch.bool, device=dev)
+                for key in ("done", "terminated", "truncated")
+            },
+            shape=(b,),
+            device=dev,
+        )
+
+    # maze facts ---------------------------------------------------------------------------------
+    @property
+    def free_cells(self) -> np.ndarray:
+        return self.core.free_cells
+
+    @property
+    def num_free_cells(self) -> int:
+        return self.core.num_free_cells
+
+    @property
+    def goal_cells(self) -> np.ndarray:
+        return self.core.goals
+
+    @property
+    def start_cells(self) -> np.ndarray:
+        return self.core.starts
+
+    def cell_index(self, row: int, col: int) -> int:
+        return self.core.cell_index(row, col)
+
+    def exploration_actions(self) -> list[int]:
+        return self.core.exploration_actions()
+
+    def exploration_order(self) -> list[int]:
+        return self.core.exploration_order()
+
+    def set_rewarded(self, rewarded: bool) -> None:
+        """Switch the goal reward on/off for all streams (unrewarded pre-exposure)."""
+        self.core.cfg.rewarded = bool(rewarded)
+
+    # TorchRL API ----------------------------------------------------------------------------------
+    def _obs_td(self, obs: dict[str, np.ndarray]) -> TensorDict:
+        gt = self.core.ground_truth()
+        dev = self.device
+        b = self.batch_size
+        return TensorDict(
+            {
+                "pixels": torch.from_numpy(obs["pixels"]).to(dev),
+                "odometry": torch.from_numpy(obs["odometry"]).to(dev),
+                "dt": torch.from_numpy(obs["dt"]).to(dev),
+                "ranges": torch.from_numpy(obs["ranges"]).to(dev),
+                "ground_truth": TensorDict(
+                    {
+                        "true_cell": torch.from_numpy(gt["true_cell"]).to(dev),
+                        "true_pose": torch.from_numpy(gt["true_pose"]).to(dev),
+                        "blocked": torch.from_numpy(gt["blocked"]).to(dev).reshape(*b, 1),
+                    },
+                    batch_size=b,
+                    device=dev,
+                ),
+            },
+            batch_size=b,
+            device=dev,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(self.batch_size).cpu().numpy()
+        obs = self.core.reset(mask=mask)
+        td = self._obs_td(obs)
+        b = self.batch_size
+        for key in ("done", "terminated", "truncated"):
+            td.set(key, torch.zeros((*b, 1), dtype=torch.bool, device=self.device))
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if action.shape[-1:] == (4,) and action.ndim == len(self.batch_size) + 1:
+            action = action.argmax(-1)  # one-hot input
+        out = self.core.step(action.reshape(self.batch_size).cpu().numpy())
+        td = self._obs_td(out)
+        b = self.batch_size
+        dev = self.device
+        term = torch.from_numpy(out["terminated"]).to(dev).reshape(*b, 1)
+        trunc = torch.from_numpy(out["truncated"]).to(dev).reshape(*b, 1)
+        td.set("reward", torch.from_numpy(out["reward"].astype(np.float32)).to(dev).reshape(*b, 1))
+        td.set("terminated", term)
+        td.set("truncated", trunc)
+        td.set("done", term | trunc)
+        return td
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.core.rng = np.random.default_rng(seed)
+        self.core.start_ptr[:] = 0

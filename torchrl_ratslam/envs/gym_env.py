@@ -1,0 +1,142 @@
+"""Gymnasium maze environment (one stream) on top of :class:`MazeCore`.
+
+Example::
+
+    >>> env = MazeEnv(layout="blodgett", frames_per_step=2)
+    >>> obs, info = env.reset(seed=0)
+    >>> sorted(obs), obs["pixels"].shape, info["true_cell"]
+    (['dt', 'odometry', 'pixels', 'ranges'], (2, 64, 256), 17)
+    >>> obs, r, term, trunc, info = env.step(0)
+    >>> round(float(r), 2), info["blocked"]
+    (-0.05, False)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from .maze import MazeConfig, MazeCore
+
+__all__ = ["MazeEnv", "observation_space"]
+
+
+def observation_space(core: MazeCore) -> spaces.Dict:
+    f, h, w = core.cfg.frames_per_step, core.cfg.height, core.cfg.width
+    return spaces.Dict(
+        {
+            "pixels": spaces.Box(0, 255, (f, h, w), dtype=np.uint8),
+            "odometry": spaces.Box(-np.inf, np.inf, (f, 2), dtype=np.float32),
+            "dt": spaces.Box(0.0, np.inf, (f,), dtype=np.float32),
+            "ranges": spaces.Box(0.0, core.max_range, (4,), dtype=np.float32),
+        }
+    )
+
+
+class MazeEnv(gym.Env):
+    """Discrete(4) maze with panoramic frames, odometry and range sensors (see :class:`MazeConfig`).
+
+    Ground truth (``true_cell``, ``true_pose``, ``blocked``) is only in ``info``. ``render()`` returns the
+    last panoramic frame as an RGB array.
+
+    Example::
+
+        >>> env = MazeEnv(layout="tolman", frames_per_step=1, mode="time_fixed", start_cells=[0, 5])
+        >>> [env.reset()[1]["true_cell"] for _ in range(3)]
+        [0, 5, 0]
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self.config = MazeConfig.from_kwargs(**kwargs)
+        self.core = MazeCore(self.config, batch_size=1)
+        self.action_space = spaces.Discrete(4)
+        self.observation_space = observation_space(self.core)
+        self._obs: dict[str, np.ndarray] | None = None
+
+    # maze facts ---------------------------------------------------------------------------------
+    @property
+    def free_cells(self) -> np.ndarray:
+        return self.core.free_cells
+
+    @property
+    def num_free_cells(self) -> int:
+        return self.core.num_free_cells
+
+    @property
+    def goal_cells(self) -> np.ndarray:
+        return self.core.goals
+
+    @property
+    def start_cells(self) -> np.ndarray:
+        return self.core.starts
+
+    @property
+    def world(self):
+        return self.core.world
+
+    def cell_index(self, row: int, col: int) -> int:
+        return self.core.cell_index(row, col)
+
+    def exploration_actions(self) -> list[int]:
+        return self.core.exploration_actions()
+
+    def exploration_order(self) -> list[int]:
+        return self.core.exploration_order()
+
+    def set_rewarded(self, rewarded: bool) -> None:
+        """Switch the goal reward on/off (unrewarded pre-exposure) without rebuilding the env."""
+        self.core.cfg.rewarded = bool(rewarded)
+
+    def ground_truth(self) -> dict[str, Any]:
+        """true_cell (int), true_pose (3,) and blocked (bool) of the current state (evaluation only)."""
+        gt = self.core.ground_truth()
+        return {
+            "true_cell": int(gt["true_cell"][0]),
+            "true_pose": gt["true_pose"][0].copy(),
+            "blocked": bool(gt["blocked"][0]),
+        }
+
+    def ranges(self) -> np.ndarray:
+        """(4,) noiseless ranges at the current cell."""
+        return self.core.range_table[self.core.cell[0]].astype(np.float32)
+
+    # gymnasium API --------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.core.rng = np.random.default_rng(seed)
+            self.core.start_ptr[:] = 0
+        start = None if options is None else options.get("start_cell")
+        obs = self.core.reset(start_cell=start)
+        self._obs = {k: v[0] for k, v in obs.items()}
+        return self._obs, self.ground_truth()
+
+    def step(self, action):
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        if isinstance(action, np.ndarray) and action.shape not in ((), (1,)):
+            raise ValueError(f"action must be a scalar in 0..3, got shape {action.shape}")
+        out = self.core.step(np.asarray(action).reshape(1))
+        self._obs = {k: out[k][0] for k in ("pixels", "odometry", "dt", "ranges")}
+        return (
+            self._obs,
+            float(out["reward"][0]),
+            bool(out["terminated"][0]),
+            bool(out["truncated"][0]),
+            self.ground_truth(),
+        )
+
+    def render(self):
+        if self._obs is None:
+            return None
+        frame = self._obs["pixels"][-1]
+        return np.repeat(frame[..., None], 3, axis=2)

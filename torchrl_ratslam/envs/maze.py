@@ -1,0 +1,328 @@
+"""Batched maze simulation shared by :class:`MazeEnv` (gymnasium) and :class:`BatchedMazeEnv` (TorchRL).
+
+``MazeCore`` holds the layout, world, renderer and the per-stream state (B streams) as numpy arrays and
+advances all of them with one set of array operations.
+
+Step semantics (action a in 0..3 = right, up, left, down): turn to heading a * pi / 2 by the signed
+shortest angle (180 degrees turns go +pi), then drive one cell. With F frames the first F // 2 frames are
+the turn, the rest the drive; F = 1 combines both. Blocked moves (wall, or a one-way door passed the wrong
+way) still turn but do not translate.
+
+Example::
+
+    >>> core = MazeCore(MazeConfig(layout="blodgett", frames_per_step=4), batch_size=2)
+    >>> obs = core.reset()
+    >>> obs["pixels"].shape, obs["odometry"].shape
+    ((2, 4, 64, 256), (2, 4, 2))
+    >>> out = core.step(np.array([0, 1]))
+    >>> out["blocked"].tolist()
+    [False, True]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from .exploration import exploration_actions, exploration_order
+from .layouts import ACTION_DELTAS, LAYOUTS, GridLayout
+from .noise import SensorNoise
+from .renderer import PanoramaRenderer
+from .world import World
+
+__all__ = ["MazeConfig", "MazeCore", "MazeOptionError", "TURN_ANGLES"]
+
+#: signed shortest turn for (target - current) heading index mod 4; 180 degrees turns go +pi
+TURN_ANGLES = np.array([0.0, np.pi / 2, np.pi, -np.pi / 2])
+_MODES = ("single_trial", "time_fixed")
+
+
+class MazeOptionError(ValueError, TypeError):
+    """An unknown maze option was passed (a ValueError; also a TypeError like any bad keyword argument)."""
+
+
+@dataclass
+class MazeConfig:
+    """Maze environment configuration (validated; errors name the key).
+
+    Args:
+        layout: a name in ``LAYOUTS`` ('tolman', 'blodgett', 'open_field') or an ASCII layout.
+        doors: one-way doors of the layout switched on.
+        cell_size: metres per cell. frames_per_step: F >= 1. frame_dt: seconds per frame.
+        height, width, fov_deg: panorama geometry. max_range: range-sensor clip (default 10 * cell_size).
+        step_reward, goal_reward: a step into a goal cell earns goal_reward, every other step step_reward;
+            rewarded=False switches the goal reward off (pre-exposure: goal steps earn step_reward).
+        mode: 'single_trial' (goal terminal, fixed start) or 'time_fixed' (goal not terminal, starts cycle).
+        start_cells: free-cell indices used as starts (default: the layout's 'S' cells).
+        goal_cells: free-cell indices of goals (default: the layout's 'G' cells).
+        max_steps: truncation limit per trial.
+        seed: texture seed of the world (rendering is then a pure function of the pose).
+        noise: SensorNoise or a dict of its fields.
+    """
+
+    layout: str = "tolman"
+    doors: bool = False
+    cell_size: float = 1.0
+    frames_per_step: int = 8
+    frame_dt: float = 0.1
+    height: int = 64
+    width: int = 256
+    fov_deg: float = 360.0
+    max_range: float | None = None
+    step_reward: float = -0.05
+    goal_reward: float = 5.0
+    rewarded: bool = True
+    mode: str = "single_trial"
+    start_cells: list[int] | None = None
+    goal_cells: list[int] | None = None
+    max_steps: int = 1000
+    seed: int = 0
+    noise: SensorNoise | dict = field(default_factory=SensorNoise)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.noise, Mapping):
+            self.noise = SensorNoise(**dict(self.noise))
+        if not isinstance(self.noise, SensorNoise):
+            raise ValueError(f"noise must be a SensorNoise or dict, got {type(self.noise).__name__}")
+        if not isinstance(self.layout, str):
+            raise ValueError(f"layout must be a layout name {sorted(LAYOUTS)} or an ASCII layout string")
+        for key in ("frames_per_step", "height", "width", "max_steps"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"{key} must be an int >= 1, got {v!r}")
+        for key in ("cell_size", "frame_dt"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{key} must be a positive number, got {v!r}")
+        if self.max_range is not None and not self.max_range > 0:
+            raise ValueError(f"max_range must be > 0, got {self.max_range!r}")
+        if self.mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
+
+    @classmethod
+    def from_kwargs(cls, **kwargs) -> MazeConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(kwargs) - names)
+        if unknown:
+            raise MazeOptionError(
+                f"unexpected keyword argument {unknown[0]!r} (unknown maze option(s) {unknown}; "
+                f"known: {sorted(names)})"
+            )
+        return cls(**kwargs)
+
+
+class MazeCore:
+    """B independent maze streams advanced together (see module docstring).
+
+    Attributes:
+        layout, world, renderer; free_cells (n, 2); centers (n, 2) metres; next_cell / passable (n, 4);
+        range_table (n, 4); state arrays cell (B,), heading (B,) index 0..3, steps (B,), start_ptr (B,).
+    """
+
+    def __init__(self, config: MazeConfig, batch_size: int = 1, rng_seed: int | None = None) -> None:
+        if not (isinstance(batch_size, int) and batch_size >= 1):
+            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        self.cfg = cfg = config
+        text = LAYOUTS.get(cfg.layout, cfg.layout)
+        self.layout = GridLayout.parse(text)
+        n = self.layout.num_free_cells
+        self.starts = self._cells_arg("start_cells", cfg.start_cells, self.layout.start_cells, n)
+        self.goals = self._cells_arg("goal_cells", cfg.goal_cells, self.layout.goal_cells, n)
+        self.max_range = float(cfg.max_range if cfg.max_range is not None else 10.0 * cfg.cell_size)
+        self.world = World.from_layout(self.layout, cell_size=cfg.cell_size, seed=cfg.seed)
+        self.renderer = PanoramaRenderer(
+            self.world, height=cfg.height, width=cfg.width, fov_deg=cfg.fov_deg, check_poses=False
+        )
+        self.free_cells = self.layout.free_cells
+        self.centers = self.world.cell_center(self.free_cells[:, 0], self.free_cells[:, 1])  # (n, 2)
+        self.next_cell, self.passable = self.layout.transitions(doors=cfg.doors)
+        self.is_goal = np.zeros(n, dtype=bool)
+        self.is_goal[self.goals] = True
+        self.range_table = self._ranges_table()
+        self.batch_size = batch_size
+        self.rng = np.random.default_rng(rng_seed)
+        self.cell = np.zeros(batch_size, dtype=np.int64)
+        self.heading = np.zeros(batch_size, dtype=np.int64)
+        self.steps = np.zeros(batch_size, dtype=np.int64)
+        self.start_ptr = np.zeros(batch_size, dtype=np.int64)
+        self.last_obs: dict[str, np.ndarray] | None = None
+        self.last_blocked = np.zeros(batch_size, dtype=bool)
+
+    # ------------------------------------------------------------------ static maze facts
+    @staticmethod
+    def _cells_arg(name, value, default, n) -> np.ndarray:
+        if value is None:
+            return np.asarray(default, dtype=np.int64)
+        arr = np.asarray(list(value), dtype=np.int64)
+        if arr.ndim != 1 or arr.size == 0 or np.any(arr < 0) or np.any(arr >= n):
+            raise ValueError(
+                f"{name} must be a non-empty list of free-cell indices in [0, {n}), got {value!r}"
+            )
+        return arr
+
+    def _ranges_table(self) -> np.ndarray:
+        """(n, 4) metres from each cell centre to the nearest wall along each action direction."""
+        wall = self.layout.wall
+        r, c = wall.shape
+        cs = self.cfg.cell_size
+        out = np.zeros((self.layout.num_free_cells, 4))
+        rows, cols = self.free_cells[:, 0], self.free_cells[:, 1]
+        for a in range(4):
+            dist = np.zeros(len(rows))
+            alive = np.ones(len(rows), dtype=bool)
+            for k in range(1, max(r, c) + 1):
+                rr, cc = rows + k * ACTION_DELTAS[a, 0], cols + k * ACTION_DELTAS[a, 1]
+                inside = (rr >= 0) & (rr < r) & (cc >= 0) & (cc < c)
+                free = inside & ~wall[np.clip(rr, 0, r - 1), np.clip(cc, 0, c - 1)]
+                alive &= free
+                dist += alive
+            out[:, a] = np.minimum((dist + 0.5) * cs, self.max_range)
+        return out
+
+    @property
+    def num_free_cells(self) -> int:
+        return self.layout.num_free_cells
+
+    def cell_index(self, row: int, col: int) -> int:
+        """Index of free cell (row, col) in ``free_cells``; ValueError for walls / outside."""
+        hit = np.flatnonzero((self.free_cells[:, 0] == row) & (self.free_cells[:, 1] == col))
+        if hit.size == 0:
+            raise ValueError(f"(row, col) = ({row}, {col}) is not a free cell of the layout")
+        return int(hit[0])
+
+    def exploration_actions(self) -> list[int]:
+        """Pre-mapping tour from the first start cell (see :mod:`exploration`)."""
+        return exploration_actions(self.layout, int(self.starts[0]), doors=self.cfg.doors)
+
+    def exploration_order(self) -> list[int]:
+        """Free-cell indices in first-visit order of :meth:`exploration_actions`."""
+        return exploration_order(self.layout, int(self.starts[0]), doors=self.cfg.doors)
+
+    def pose_of(self, cell: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """(B, 3) poses (x, y, th) for cell indices and heading indices."""
+        return np.concatenate([self.centers[cell], (heading * (np.pi / 2))[:, None]], axis=1)
+
+    # ------------------------------------------------------------------ dynamics
+    def validate_actions(self, actions) -> np.ndarray:
+        a = np.asarray(actions)
+        if a.shape != (self.batch_size,):
+            raise ValueError(f"actions must have shape ({self.batch_size},), got {a.shape}")
+        if not np.issubdtype(a.dtype, np.integer):
+            if np.issubdtype(a.dtype, np.floating) and np.all(a == np.round(a)):
+                a = a.astype(np.int64)
+            else:
+                raise ValueError(f"actions must be integers in 0..3, got dtype {a.dtype}")
+        if np.any((a < 0) | (a > 3)):
+            raise ValueError(f"actions must lie in 0..3 (0 right, 1 up, 2 left, 3 down), got {a.tolist()}")
+        return a.astype(np.int64)
+
+    def motion(self, cell, heading, action) -> dict[str, np.ndarray]:
+        """Frames of one step for (B,) arrays: poses (B, F, 3), odometry (B, F, 2), dt (B, F), next cell..."""
+        f = self.cfg.frames_per_step
+        dt = self.cfg.frame_dt
+        cs = self.cfg.cell_size
+        angle = TURN_ANGLES[(action - heading) % 4]  # (B,)
+        nxt = self.next_cell[cell, action]
+        blocked = ~self.passable[cell, action]
+        p0, p1 = self.centers[cell], self.centers[nxt]
+        th0 = heading * (np.pi / 2)
+        th1 = action * (np.pi / 2)
+        dist = np.where(blocked, 0.0, cs)
+        if f == 1:
+            poses = np.concatenate([p1, th1[:, None]], axis=1)[:, None, :]
+            odo = np.stack([dist / dt, angle / dt], axis=1)[:, None, :]
+        else:
+            n_turn, n_drive = f // 2, f - f // 2
+            ft = np.arange(1, n_turn + 1) / n_turn  # (T,)
+            fd = np.arange(1, n_drive + 1) / n_drive  # (D,)
+            th_turn = th0[:, None] + angle[:, None] * ft[None, :]
+            th_turn[:, -1] = th1  # exact final heading
+            turn = np.concatenate(
+                [np.broadcast_to(p0[:, None, :], (len(cell), n_turn, 2)), th_turn[..., None]], axis=2
+            )
+            pos = p0[:, None, :] + (p1 - p0)[:, None, :] * fd[None, :, None]
+            drive = np.concatenate(
+                [pos, np.broadcast_to(th1[:, None, None], (len(cell), n_drive, 1))], axis=2
+            )
+            poses = np.concatenate([turn, drive], axis=1)
+            odo = np.zeros((len(cell), f, 2))
+            odo[:, :n_turn, 1] = (angle / (n_turn * dt))[:, None]
+            odo[:, n_turn:, 0] = (dist / (n_drive * dt))[:, None]
+        return {
+            "poses": poses,
+            "odometry": odo,
+            "dt": np.full((len(cell), f), dt),
+            "next_cell": nxt,
+            "blocked": blocked,
+        }
+
+    def _observe(self, poses: np.ndarray, odo: np.ndarray, dt: np.ndarray, cell: np.ndarray) -> dict:
+        b, f = poses.shape[:2]
+        cfg = self.cfg
+        pix = self.renderer.render(poses.reshape(-1, 3)).reshape(b, f, cfg.height, cfg.width)
+        pix = cfg.noise.image(pix, self.rng)
+        odo = cfg.noise.odometry(odo, self.rng)
+        rng_ = cfg.noise.ranges(self.range_table[cell], self.max_range, self.rng)
+        return {
+            "pixels": pix,
+            "odometry": odo.astype(np.float32),
+            "dt": dt.astype(np.float32),
+            "ranges": rng_.astype(np.float32),
+        }
+
+    def reset(self, mask: np.ndarray | None = None, start_cell: int | None = None) -> dict[str, np.ndarray]:
+        """Reset streams where ``mask`` (B,) is True (all by default)."""
+        b = self.batch_size
+        mask = np.ones(b, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(b)
+        if start_cell is not None:
+            if not 0 <= int(start_cell) < self.num_free_cells:
+                raise ValueError(f"start_cell must be a free-cell index in [0, {self.num_free_cells})")
+            start = np.full(b, int(start_cell))
+        elif self.cfg.mode == "time_fixed":
+            start = self.starts[self.start_ptr % len(self.starts)]
+        else:
+            start = np.full(b, self.starts[0])
+        idx = np.flatnonzero(mask)
+        if self.cfg.mode == "time_fixed" and start_cell is None:
+            self.start_ptr[idx] += 1
+        self.cell[idx] = start[idx]
+        self.heading[idx] = 0
+        self.steps[idx] = 0
+        f = self.cfg.frames_per_step
+        poses = np.repeat(self.pose_of(self.cell[idx], self.heading[idx])[:, None, :], f, axis=1)
+        obs = self._observe(poses, np.zeros((len(idx), f, 2)), np.zeros((len(idx), f)), self.cell[idx])
+        if self.last_obs is None or len(idx) == b:
+            self.last_obs = obs
+        else:
+            for k, v in obs.items():
+                self.last_obs[k][idx] = v
+        self.last_blocked[idx] = False
+        return {k: v.copy() for k, v in self.last_obs.items()}
+
+    def step(self, actions) -> dict[str, np.ndarray]:
+        """Advance all streams; returns observation keys plus reward, terminated, truncated, blocked (B,)."""
+        a = self.validate_actions(actions)
+        mo = self.motion(self.cell, self.heading, a)
+        self.cell = mo["next_cell"].astype(np.int64)
+        self.heading = a
+        self.steps += 1
+        obs = self._observe(mo["poses"], mo["odometry"], mo["dt"], self.cell)
+        self.last_obs = obs
+        self.last_blocked = mo["blocked"]
+        at_goal = self.is_goal[self.cell]
+        reward = np.where(at_goal & self.cfg.rewarded, self.cfg.goal_reward, self.cfg.step_reward)
+        terminated = at_goal & (self.cfg.mode == "single_trial")
+        truncated = (self.steps >= self.cfg.max_steps) & ~terminated
+        out = {k: v.copy() for k, v in obs.items()}
+        out.update(reward=reward, terminated=terminated, truncated=truncated, blocked=mo["blocked"])
+        return out
+
+    def ground_truth(self) -> dict[str, np.ndarray]:
+        """Evaluation-only ground truth: true_cell (B,), true_pose (B, 3), blocked (B,)."""
+        return {
+            "true_cell": self.cell.copy(),
+            "true_pose": self.pose_of(self.cell, self.heading),
+            "blocked": self.last_blocked.copy(),
+        }
