@@ -32,7 +32,15 @@ from safetensors.torch import load_file, save_file
 from torchrl_ratslam import __version__
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "save_ratslam", "load_ratslam", "read_metadata", "atomic_save_tensors"]
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "atomic_save_tensors",
+    "load_map_file",
+    "load_ratslam",
+    "read_metadata",
+    "save_ratslam",
+]
 
 FORMAT = "torchrl_ratslam.map"
 FORMAT_VERSION = 1
@@ -59,8 +67,20 @@ def atomic_save_tensors(tensors: dict[str, torch.Tensor], path: str | Path, meta
     return path
 
 
-def save_ratslam(slam: Any, path: str | Path, extra_metadata: dict[str, Any] | None = None) -> Path:
-    """Save a :class:`~torchrl_ratslam.ratslam.RatSLAM` to ``path`` (see the module docstring)."""
+def save_ratslam(
+    slam: Any,
+    path: str | Path,
+    extra_metadata: dict[str, Any] | None = None,
+    extra_tensors: dict[str, torch.Tensor] | None = None,
+) -> Path:
+    """Save a :class:`~torchrl_ratslam.ratslam.RatSLAM` to ``path`` (see the module docstring).
+
+    ``extra_tensors`` (names must start with ``extra.``) and ``extra_metadata`` (JSON-serialisable) travel
+    in the same file, e.g. a transform's topology graph; read them back with :func:`load_map_file`."""
+    extra_tensors = dict(extra_tensors or {})
+    bad = [k for k in extra_tensors if not k.startswith("extra.")]
+    if bad:
+        raise ValueError(f"extra_tensors: names must start with 'extra.', got {bad[0]!r}")
     meta = {
         "format": FORMAT,
         "format_version": str(FORMAT_VERSION),
@@ -72,7 +92,7 @@ def save_ratslam(slam: Any, path: str | Path, extra_metadata: dict[str, Any] | N
         "image_shape": json.dumps(list(slam.image_shape) if slam.image_shape is not None else None),
         "extra": json.dumps(extra_metadata or {}, sort_keys=True),
     }
-    return atomic_save_tensors(slam.state_dict(), path, meta)
+    return atomic_save_tensors({**slam.state_dict(), **extra_tensors}, path, meta)
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
@@ -129,6 +149,11 @@ def load_tensors(path: str | Path) -> dict[str, torch.Tensor]:
 
 def load_ratslam(path: str | Path, device: torch.device | str | None = None):
     """Load a map file written by :func:`save_ratslam` into a new ``RatSLAM``."""
+    return load_map_file(path, device=device)[0]
+
+
+def load_map_file(path: str | Path, device: torch.device | str | None = None):
+    """``(slam, extra_tensors, extra_metadata)`` from a map file written by :func:`save_ratslam`."""
     from torchrl_ratslam.ratslam.slam import RatSLAM
 
     meta = read_metadata(path)
@@ -138,9 +163,11 @@ def load_ratslam(path: str | Path, device: torch.device | str | None = None):
         dtype = _DTYPES[meta["dtype"]]
         image_shape = json.loads(meta["image_shape"])
         method = meta.get("pose_cell_method", "auto")
+        extra_meta = json.loads(meta.get("extra", "{}"))
     except (KeyError, json.JSONDecodeError, TypeError) as e:
         raise ValueError(f"map file {str(path)!r} has incomplete metadata: {e!r}") from None
     tensors = load_tensors(path)
     slam = RatSLAM(config, batch_size=batch_size, device=device, dtype=dtype, pose_cell_method=method)
     slam.load_state_dict(tensors, image_shape=tuple(image_shape) if image_shape is not None else None)
-    return slam
+    extra = {k: v for k, v in tensors.items() if k.startswith("extra.")}
+    return slam, extra, extra_meta
