@@ -1,0 +1,220 @@
+"""Dyna-DSR: convergence on deterministic chains, DESIGN.md semantics point by point, growth, batching."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import DQNLoss, LossModule
+
+from torchrl_ratslam.agents import BatchedRNG, DQNAgent, DynaDSR, TransitionTable
+from torchrl_ratslam.agents.factory import build_agent
+
+
+def _fill_chain(table: TransitionTable, n: int, all_right: bool, goal_reward: float = 0.0):
+    """Write every (s, a) of an n-chain into the table. all_right: every action moves right (last state
+    loops); else right=+1, left=-1, up/down blocked; entering node n-1 gives ``goal_reward``."""
+    for s in range(n):
+        for a in range(4):
+            if all_right:
+                s2 = min(s + 1, n - 1)
+            else:
+                s2 = {0: min(s + 1, n - 1), 2: max(s - 1, 0)}.get(a, s)
+            r = goal_reward if (s2 == n - 1 and s != n - 1) else 0.0
+            table.write(
+                torch.tensor([s]),
+                torch.tensor([a]),
+                torch.tensor([r]),
+                torch.tensor([s2]),
+                torch.tensor([False]),
+            )
+
+
+def _replay(agent, table, steps, batch=32, seed=0):
+    rng = BatchedRNG([seed + b for b in range(table.n_agents)], stream=99)
+    for _ in range(steps):
+        g = table.gather(table.pair_indices(rng.uniform(batch)))
+        agent.learn(g["node"], g["action"], g["reward"], g["next_node"], g["terminal"])
+
+
+def test_sr_rows_converge_to_discounted_occupancy_on_chain():
+    n, gamma = 5, 0.5
+    table = TransitionTable(n)
+    _fill_chain(table, n, all_right=True)
+    agent = DynaDSR(n, seed=0, gamma=gamma, lr=3e-3, tau=0.05)
+    _replay(agent, table, 2500)
+    expected = torch.zeros(n, n)
+    for s in range(n):
+        for j in range(s, n - 1):
+            expected[s, j] = gamma ** (j - s)
+        expected[s, n - 1] = gamma ** (n - 1 - s) / (1 - gamma)  # absorbing last node (self-loop)
+    sr = agent.sr_matrix()  # (A, n, n)
+    err = (sr - expected).abs().max().item()
+    assert err < 0.06, err
+
+
+def test_q_prefers_goal_direction_after_reward():
+    n = 6
+    table = TransitionTable(n)
+    _fill_chain(table, n, all_right=False, goal_reward=1.0)
+    agent = DynaDSR(n, seed=1, gamma=0.9, lr=3e-3, tau=0.05)
+    _replay(agent, table, 1500)
+    q = agent.q_table()
+    assert bool((q[: n - 1, 0] > q[: n - 1, 2]).all()), q
+    assert bool((q[: n - 1, 0] > q[: n - 1, 1]).all())
+
+
+def _reference_sr(nets, flat_sr, node, a):
+    """Dense one-hot forward of SR net ``a`` of agent 0 written independently of the batched code."""
+    lay = nets.layout
+
+    def part(name):
+        off, shape = lay.sr[name]
+        return flat_sr[0, a, off : off + math.prod(shape)].reshape(shape)
+
+    x = torch.nn.functional.one_hot(node, lay.n).to(flat_sr.dtype)
+    h = torch.tanh(x @ part("w1") + part("b1"))
+    h = torch.tanh(h @ part("w2") + part("b2"))
+    return h @ part("w3") + part("b3")
+
+
+def test_target_terminal_flag_and_greedy_bootstrap():
+    agent = DynaDSR(4, seed=3, gamma=0.9)
+    loss = agent.loss_module
+    node, nxt = torch.tensor([[0, 1]]), torch.tensor([[1, 3]])
+    term = torch.tensor([[False, True]])
+    y = loss.targets(node, nxt, term)
+    nets, tgt = agent.networks, agent.target_networks
+    q_next = torch.stack(
+        [nets.reward_features(_reference_sr(nets, tgt.sr_flat, nxt[0], a)[None])[0] for a in range(4)]
+    )  # (A, K)
+    best = q_next.argmax(0)
+    boot = torch.stack(
+        [_reference_sr(nets, tgt.sr_flat, nxt[0, k : k + 1], int(best[k]))[0] for k in range(2)]
+    )
+    phi = torch.nn.functional.one_hot(node[0], 4).float()
+    assert torch.allclose(y[0], phi + 0.9 * boot, atol=1e-6)  # ignore_terminal=True: bootstraps
+    loss.ignore_terminal = False
+    y2 = loss.targets(node, nxt, term)
+    assert torch.allclose(y2[0, 1], phi[1]) and torch.allclose(y2[0, 0], y[0, 0])
+
+
+def test_soft_target_update_and_untouched_action_networks():
+    agent = DynaDSR(4, seed=0, tau=0.01)
+    assert torch.equal(agent.networks.sr_flat.data, agent.target_networks.sr_flat)  # identical init
+    old_online, old_target = agent.networks.sr_flat.detach().clone(), agent.target_networks.sr_flat.clone()
+    agent.learn(
+        torch.tensor([[0, 1, 2]]),
+        torch.tensor([[0, 0, 0]]),
+        torch.zeros(1, 3),
+        torch.tensor([[1, 2, 3]]),
+        torch.zeros(1, 3, dtype=torch.bool),
+    )
+    new_online = agent.networks.sr_flat.detach()
+    assert not torch.equal(new_online[:, 0], old_online[:, 0])
+    assert torch.equal(new_online[:, 1:], old_online[:, 1:])  # actions without samples: no step
+    assert torch.allclose(agent.target_networks.sr_flat, 0.99 * old_target + 0.01 * new_online, atol=1e-7)
+
+
+def test_reward_model_trained_on_next_state():
+    agent = DynaDSR(3, seed=0, lr=1e-2)
+    for _ in range(300):
+        agent.learn(
+            torch.tensor([[0, 1]]),
+            torch.tensor([[0, 2]]),
+            torch.tensor([[1.0, 0.0]]),
+            torch.tensor([[1, 0]]),
+            torch.zeros(1, 2, dtype=torch.bool),
+        )
+    r = agent.reward_vector()
+    assert abs(r[1].item() - 1.0) < 0.05 and abs(r[0].item()) < 0.05  # R(phi(s')) -> r
+
+
+def test_glorot_init_bounds():
+    agent = DynaDSR(50, seed=0)
+    w1 = agent.networks.views()["sr_w1"]
+    lim = math.sqrt(6 / (50 + 64))
+    assert w1.abs().max() <= lim and abs(w1.var().item() - lim**2 / 3) < 0.1 * lim**2 / 3
+    assert agent.networks.views()["sr_b1"].abs().max() == 0
+
+
+def test_fast_gradients_equal_loss_module_autograd():
+    agent = DynaDSR(5, seed=2, batch_size=(2,))
+    assert isinstance(agent.loss_module, LossModule)
+    gen = torch.Generator().manual_seed(0)
+    s, a = torch.randint(0, 5, (2, 16), generator=gen), torch.randint(0, 4, (2, 16), generator=gen)
+    s2, r = torch.randint(0, 5, (2, 16), generator=gen), torch.randn(2, 16, generator=gen)
+    term = torch.zeros(2, 16, dtype=torch.bool)
+    td = TensorDict(
+        {
+            "node": s,
+            "action": a,
+            "next": {"node": s2, "reward": r.unsqueeze(-1), "terminated": term.unsqueeze(-1)},
+        },
+        [2, 16],
+    )
+    out = agent.loss_module(td)
+    (out["loss_sr"] + out["loss_reward"]).backward()
+    _, _, g_sr, g_rw, _ = agent.loss_module.gradients(s, a, r, s2, term)
+    assert torch.allclose(agent.networks.sr_flat.grad, g_sr, atol=1e-6)
+    assert torch.allclose(agent.networks.rw_flat.grad, g_rw, atol=1e-6)
+
+
+def test_growth_keeps_learned_values_and_state_dict_roundtrip():
+    table = TransitionTable(4)
+    _fill_chain(table, 4, all_right=False, goal_reward=1.0)
+    agent = DynaDSR(4, seed=0)
+    _replay(agent, table, 30)
+    q_old, sr_old = agent.q_table().clone(), agent.sr_matrix().clone()
+    agent.q_values(torch.tensor(6))  # node 6 arrives: grows to 8
+    assert agent.n_states == 8
+    assert torch.allclose(agent.q_table()[:4], q_old, atol=1e-6)
+    assert torch.allclose(agent.sr_matrix()[:, :4, :4], sr_old, atol=1e-6)
+    _replay(agent, table, 5)
+    fresh = DynaDSR(4, seed=0)
+    fresh.load_state_dict(agent.state_dict())
+    assert fresh.n_states == 8 and torch.equal(fresh.q_table(), agent.q_table())
+
+
+def test_batched_agents_equal_separate_agents():
+    table_b = TransitionTable(6, batch_size=(3,))
+    gen = torch.Generator().manual_seed(5)
+    s, a = torch.randint(0, 6, (3, 30), generator=gen), torch.randint(0, 4, (3, 30), generator=gen)
+    s2 = torch.randint(0, 6, (3, 30), generator=gen)
+    table_b.write(s, a, torch.randn(3, 30, generator=gen), s2, torch.zeros(3, 30, dtype=torch.bool))
+    batched = DynaDSR(6, seed=[4, 5, 6], batch_size=(3,))
+    _replay(batched, table_b, 40, seed=10)
+    for b in range(3):
+        table = TransitionTable(6)
+        table.load_state_dict({k: v[b : b + 1] for k, v in table_b.state_dict().items()})
+        single = DynaDSR(6, seed=4 + b)
+        _replay(single, table, 40, seed=10 + b)
+        assert torch.allclose(single.q_table(), batched.q_table()[b], atol=1e-5)
+        assert torch.allclose(single.sr_matrix(), batched.sr_matrix()[b], atol=1e-5)
+
+
+def test_float64_and_readouts_shapes():
+    agent = DynaDSR(5, seed=0, dtype=torch.float64, batch_size=(2,))
+    agent.learn(
+        torch.tensor([[0], [1]]),
+        torch.tensor([[0], [1]]),
+        torch.zeros(2, 1),
+        torch.tensor([[1], [2]]),
+        torch.zeros(2, 1, dtype=torch.bool),
+    )
+    assert agent.q_table().dtype == torch.float64 and agent.q_table().shape == (2, 5, 4)
+    assert agent.sr_matrix().shape == (2, 4, 5, 5) and agent.greedy_sr_matrix().shape == (2, 5, 5)
+    assert agent.state_values().shape == (2, 5) and agent.reward_vector().shape == (2, 5)
+
+
+def test_dqn_baseline_uses_torchrl_dqnloss_and_learns_chain():
+    n = 5
+    agent = build_agent({"name": "dqn", "lr": 3e-3, "tau": 0.05, "max_nodes": 8}, n_states=n)
+    assert isinstance(agent, DQNAgent) and isinstance(agent.loss_module, DQNLoss)
+    table = TransitionTable(n)
+    _fill_chain(table, n, all_right=False, goal_reward=1.0)
+    table.terminal[0, n - 2, 0] = True  # entering the goal ends the trial
+    _replay(agent, table, 800)
+    q = agent.q_table()[: n - 1]
+    assert bool((q[:, 0] > q[:, 2]).all()), q

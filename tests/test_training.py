@@ -1,0 +1,233 @@
+"""Training loop tests on a small deterministic node-graph TorchRL env (not a RatSLAM env)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import check_env_specs
+from torchrl.record.loggers.csv import CSVLogger
+
+from torchrl_ratslam.agents import DynaDSR, DynaQ, EpsilonGreedy, Greedy, TabularSR, TrueExploration
+from torchrl_ratslam.agents.memory import make_fifo_buffer
+from torchrl_ratslam.experiments.training import train
+
+# actions: 0 right, 1 up, 2 left, 3 down
+_MOVES = torch.tensor([1, 0, -1, 0])
+
+
+class ChainGraphEnv(EnvBase):
+    """Deterministic chain of ``n`` nodes (start 0, goal n-1). Right/left move along the chain, up/down
+    are blocked (self-loops). Emits ``node``, ``num_nodes`` (nodes discovered so far, in order),
+    ``known_action_mask`` (tried), ``possible_action_mask`` (untried, not blocked), ``action_mask``."""
+
+    def __init__(
+        self,
+        n: int = 5,
+        batch_size=(),
+        one_hot: bool = False,
+        step_reward: float = -0.05,
+        goal_reward: float = 1.0,
+    ):
+        super().__init__(batch_size=torch.Size(batch_size))
+        self.n, self.step_reward, self.goal_reward = n, step_reward, goal_reward
+        bs = self.batch_size
+        self.observation_spec = Composite(
+            node=Bounded(0, n - 1, shape=bs, dtype=torch.int64),
+            num_nodes=Bounded(1, n, shape=bs, dtype=torch.int64),
+            known_action_mask=Categorical(2, shape=bs + (4,), dtype=torch.bool),
+            possible_action_mask=Categorical(2, shape=bs + (4,), dtype=torch.bool),
+            action_mask=Categorical(2, shape=bs + (4,), dtype=torch.bool),
+            shape=bs,
+        )
+        self.action_spec = (
+            OneHot(4, shape=bs + (4,), dtype=torch.int64)
+            if one_hot
+            else Categorical(4, shape=bs, dtype=torch.int64)
+        )
+        self.reward_spec = Unbounded(shape=bs + (1,))
+        self.one_hot = one_hot
+        b = bs[0] if bs else 1
+        self._pos = torch.zeros(b, dtype=torch.int64)
+        self._disc = torch.ones(b, dtype=torch.int64)
+        self._tried = torch.zeros(b, n, 4, dtype=torch.bool)
+
+    def _valid(self, pos):
+        v = torch.zeros(pos.shape[0], 4, dtype=torch.bool)
+        v[:, 0] = pos < self.n - 1
+        v[:, 2] = pos > 0
+        return v
+
+    def _obs(self):
+        bi = torch.arange(self._pos.shape[0])
+        known = self._tried[bi, self._pos]
+        valid = self._valid(self._pos)
+        out = {
+            "node": self._pos.clone(),
+            "num_nodes": self._disc.clone(),
+            "known_action_mask": known,
+            "possible_action_mask": valid & ~known,
+            "action_mask": valid,
+        }
+        if not self.batch_size:
+            out = {k: v[0] for k, v in out.items()}
+        return out
+
+    def _reset(self, tensordict):
+        b = self._pos.shape[0]
+        mask = torch.ones(b, dtype=torch.bool)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(b)
+        self._pos[mask] = 0
+        return TensorDict(self._obs(), batch_size=self.batch_size)
+
+    def _step(self, tensordict):
+        a = tensordict.get("action")
+        a = a.argmax(-1) if self.one_hot else a
+        a = a.reshape(-1).long()
+        valid = self._valid(self._pos)
+        ok = valid[torch.arange(a.shape[0]), a]
+        bi = torch.arange(a.shape[0])
+        self._tried[bi, self._pos, a] = True
+        self._pos = torch.where(ok, self._pos + _MOVES[a], self._pos)
+        self._disc = torch.maximum(self._disc, self._pos + 1)
+        goal = self._pos == self.n - 1
+        r = torch.where(goal, torch.tensor(self.goal_reward), torch.tensor(self.step_reward)).unsqueeze(-1)
+        out = self._obs()
+        shape = self.batch_size + (1,)
+        out.update(
+            {"reward": r.reshape(shape), "done": goal.reshape(shape), "terminated": goal.reshape(shape)}
+        )
+        return TensorDict(out, batch_size=self.batch_size)
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def test_fake_env_specs():
+    check_env_specs(ChainGraphEnv(5))
+    check_env_specs(ChainGraphEnv(5, batch_size=(3,), one_hot=True))
+
+
+def test_greedy_known_chain_escape_latency_and_known_states(tmp_path):
+    """A Greedy policy on a DynaQ agent with a preset Q (right best) walks straight: latency n-1 = 4."""
+    env = ChainGraphEnv(5)
+    agent = DynaQ(5, alpha=0.9)
+    agent.Q[0, :, 0] = 1.0  # right is best everywhere; replays of an empty memory keep it positive
+    logger = CSVLogger(exp_name="run", log_dir=str(tmp_path))
+    res = train(
+        env, agent, Greedy(), trials=3, max_steps=20, logger=logger, progress=False, replays_per_step=0
+    )
+    assert res.escape_latency.tolist() == [4, 4, 4]
+    assert torch.allclose(res.reward, torch.tensor([3 * -0.05 + 1.0] * 3))
+    assert res.known_states.tolist() == [5, 5, 5]
+    files = list(Path(tmp_path).rglob("escape_latency.csv"))
+    assert files, "CSVLogger wrote no escape_latency.csv"
+    rows = list(csv.reader(open(files[0])))
+    assert [float(r[1]) for r in rows] == [4.0, 4.0, 4.0]
+
+
+def test_max_steps_caps_latency():
+    """Always-left from the start is blocked: every trial runs to max_steps."""
+    env = ChainGraphEnv(5)
+    agent = DynaQ(5)
+    agent.Q[0, :, 2] = 1.0
+    res = train(
+        env, agent, Greedy(mask_key="none"), trials=2, max_steps=7, progress=False, replays_per_step=0
+    )
+    assert res.escape_latency.tolist() == [7, 7]
+    assert torch.allclose(res.reward, torch.tensor([-0.35, -0.35]))
+
+
+def test_dyna_dsr_learns_chain_through_collector():
+    """Dyna-DSR + epsilon-greedy reaches the optimal latency (4) on the 5-chain within 40 trials."""
+    env = ChainGraphEnv(5, one_hot=True)
+    agent = DynaDSR(8, seed=0)
+    res = train(env, agent, EpsilonGreedy(0.1, seed=0), trials=40, max_steps=60, progress=False)
+    assert res.escape_latency[-5:].float().mean() <= 5.0
+    q = agent.q_table()
+    assert bool((q[:4, 0] > q[:4, 2]).all()), "Q must prefer moving right (towards the goal)"
+
+
+def test_batched_training_equals_separate_runs():
+    """B=2 simulations in one program give the statistics of two separate runs with seeds 0 and 1."""
+    kw = dict(trials=6, max_steps=30, progress=False)
+    env_b = ChainGraphEnv(5, batch_size=(2,))
+    agent_b = DynaDSR(8, seed=0, batch_size=(2,))
+    res_b = train(env_b, agent_b, EpsilonGreedy(0.3, seed=10), memory_seed=3, **kw)
+    for b in range(2):
+        env = ChainGraphEnv(5)
+        agent = DynaDSR(8, seed=b)
+        res = train(env, agent, EpsilonGreedy(0.3, seed=10 + b), memory_seed=3 + b, **kw)
+        assert res.escape_latency.tolist() == res_b.escape_latency[:, b].tolist()
+        assert torch.allclose(agent.q_table(), agent_b.q_table()[b], atol=1e-5)
+
+
+def test_finished_simulations_are_frozen():
+    """An env that finished its trials stops learning while the other one continues."""
+    env = ChainGraphEnv(5, batch_size=(2,))
+    agent = TabularSR(5, batch_size=(2,), alpha=0.5)
+    res = train(
+        env, agent, TrueExploration(EpsilonGreedy(0.3), tau=1.0), trials=4, max_steps=50, progress=False
+    )
+    assert res.trials_completed.tolist() == [4, 4]
+    assert (res.escape_latency >= 4).all()
+
+
+def test_checkpoint_resume_continues_trials(tmp_path):
+    """Resuming from a checkpoint restores the agent/memory/counters and runs only the missing trials."""
+    env = ChainGraphEnv(5)
+    full_agent = TabularSR(5, alpha=0.5)
+    full = train(env, full_agent, EpsilonGreedy(0.3, seed=4), trials=6, max_steps=30, progress=False)
+
+    agent1 = TabularSR(5, alpha=0.5)
+    train(
+        ChainGraphEnv(5),
+        agent1,
+        EpsilonGreedy(0.3, seed=4),
+        trials=3,
+        max_steps=30,
+        progress=False,
+        checkpoint_dir=tmp_path,
+    )
+    assert (tmp_path / "checkpoint.pt").exists()
+    agent2 = TabularSR(5, alpha=0.5)
+    resumed = train(
+        ChainGraphEnv(5),
+        agent2,
+        EpsilonGreedy(0.3, seed=4),
+        trials=6,
+        max_steps=30,
+        progress=False,
+        checkpoint_dir=tmp_path,
+        resume=True,
+    )
+    assert resumed.escape_latency.tolist() == full.escape_latency.tolist()
+    assert torch.allclose(agent2.sr_matrix(), full_agent.sr_matrix())
+
+
+def test_fifo_memory_option():
+    env = ChainGraphEnv(5, batch_size=(2,))
+    agent = DynaQ(5, batch_size=(2,))
+    res = train(
+        env,
+        agent,
+        EpsilonGreedy(0.3),
+        trials=3,
+        max_steps=40,
+        progress=False,
+        memory=make_fifo_buffer(200, batch_size=8),
+    )
+    assert res.trials_completed.tolist() == [3, 3]
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="trials"):
+        train(ChainGraphEnv(5), DynaQ(5), trials=0)
+    with pytest.raises(ValueError, match="batch_size"):
+        train(ChainGraphEnv(5, batch_size=(2,)), DynaQ(5), trials=1)

@@ -1,0 +1,166 @@
+"""Shared plumbing of the node-state agents: batching, growth, Q -> action through a policy module."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from .memory import (
+    ACTION_KEY,
+    NEXT_NODE_KEY,
+    NODE_KEY,
+    NUM_NODES_KEY,
+    REWARD_KEY,
+    TERMINATED_KEY,
+    action_index,
+    as_batch_size,
+)
+from .policies import Greedy
+
+ACTION_VALUE_KEY = "action_value"
+
+
+def agent_seeds(seed: int | Sequence[int], batch_size: torch.Size) -> list[int]:
+    """Seeds of the agents: an int gives ``seed + b`` for agent ``b``; a sequence is used as is."""
+    n = batch_size[0] if batch_size else 1
+    if isinstance(seed, int):
+        return [int(seed) + b for b in range(n)]
+    seeds = [int(s) for s in seed]
+    if len(seeds) != n:
+        raise ValueError(f"seed: expected an int or {n} seeds (one per agent), got {len(seeds)}")
+    return seeds
+
+
+class NodeAgent(TensorDictModuleBase):
+    """Base class: reads ``node`` (and masks through its policy), writes ``action_value`` and ``action``.
+
+    Subclasses implement ``_q(node: (B, K)) -> (B, K, A)``, ``_grow(n)``, ``_learn(...)``.
+    Tensors given to the public methods carry the agent batch shape first: ``()`` or ``(B,)``.
+    """
+
+    def __init__(
+        self,
+        n_states: int,
+        *,
+        num_actions: int = 4,
+        batch_size=(),
+        policy: nn.Module | None = None,
+        grow: bool = True,
+        node_key: str = NODE_KEY,
+        device=None,
+    ) -> None:
+        super().__init__()
+        if int(n_states) < 1:
+            raise ValueError(f"n_states: expected >= 1, got {n_states}")
+        if int(num_actions) < 1:
+            raise ValueError(f"num_actions: expected >= 1, got {num_actions}")
+        self.batch_size = as_batch_size(batch_size)
+        self.num_actions = int(num_actions)
+        self.allow_grow = bool(grow)
+        self.node_key = node_key
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.policy = policy if policy is not None else Greedy()
+        self.in_keys = [node_key]
+        self.out_keys = [ACTION_VALUE_KEY, ACTION_KEY, "chosen_action_value"]
+
+    # ------------------------------------------------------------------ batching helpers
+    @property
+    def n_agents(self) -> int:
+        return self.batch_size[0] if self.batch_size else 1
+
+    def _to_bk(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        """(*batch_size, ...) -> (B, K)."""
+        if self.batch_size:
+            if x.ndim < 1 or x.shape[0] != self.batch_size[0]:
+                raise ValueError(
+                    f"{name}: expected leading dim {self.batch_size[0]} (agents), got {tuple(x.shape)}"
+                )
+            return x.reshape(x.shape[0], -1)
+        return x.reshape(1, -1)
+
+    def _from_bk(self, y: torch.Tensor, lead: torch.Size) -> torch.Tensor:
+        """(B, K, ...) -> (*lead, ...) where lead = (*batch_size, ...) is the original node shape."""
+        return y.reshape(*lead, *y.shape[2:])
+
+    # ------------------------------------------------------------------ capacity
+    @property
+    def n_states(self) -> int:
+        raise NotImplementedError
+
+    def ensure_capacity(self, max_index: int) -> None:
+        """Grow (doubling) so that node ``max_index`` fits; raises if growth is off."""
+        if max_index < self.n_states:
+            return
+        if not self.allow_grow:
+            raise ValueError(f"node {max_index} >= n_states {self.n_states} and grow=False")
+        self._grow(max(2 * self.n_states, max_index + 1))
+
+    def _check_nodes(self, node: torch.Tensor, name: str = "node") -> None:
+        if node.numel() and int(node.min().item()) < 0:
+            raise ValueError(f"{name}: node indices must be >= 0")
+        if node.numel():
+            self.ensure_capacity(int(node.max().item()))
+
+    # ------------------------------------------------------------------ public API
+    @torch.no_grad()
+    def q_values(self, node: torch.Tensor) -> torch.Tensor:
+        """Q-values of nodes: node (*batch_size, ...) -> (*batch_size, ..., A)."""
+        node = torch.as_tensor(node, device=self.device).long()
+        self._check_nodes(node)
+        return self._from_bk(self._q(self._to_bk(node, "node")), node.shape)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        node = tensordict.get(self.node_key)
+        if tuple(node.shape) != tuple(self.batch_size):
+            raise ValueError(
+                f"{self.node_key}: agent batch_size {tuple(self.batch_size)} needs node shape "
+                f"{tuple(self.batch_size)}, got {tuple(node.shape)} (env batch must match agents)"
+            )
+        tensordict.set(ACTION_VALUE_KEY, self.q_values(node))
+        return self.policy(tensordict)
+
+    def unpack(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """Transition tensordict (*batch_size, K) -> dict of (B, K) tensors."""
+        node = batch.get(NODE_KEY)
+        out = {
+            "node": self._to_bk(node.long(), "node"),
+            "action": self._to_bk(
+                action_index(batch.get(ACTION_KEY), self.num_actions, node.shape), "action"
+            ),
+            "next_node": self._to_bk(batch.get(NEXT_NODE_KEY).long(), "next node"),
+            "reward": self._to_bk(batch.get(REWARD_KEY).reshape(node.shape), "reward"),
+            "terminal": self._to_bk(batch.get(TERMINATED_KEY).reshape(node.shape).bool(), "terminated"),
+        }
+        nn_ = batch.get(NUM_NODES_KEY, None)
+        if nn_ is not None:
+            self.ensure_capacity(int(nn_.max().item()) - 1)
+        return out
+
+    def _active(self, active: torch.Tensor | None) -> torch.Tensor:
+        if active is None:
+            return torch.ones(self.n_agents, dtype=torch.bool, device=self.device)
+        return self._to_bk(torch.as_tensor(active, device=self.device).bool(), "active").reshape(-1)
+
+    def update(self, batch: TensorDictBase, active: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """One replay update from a sampled batch ``(*batch_size, K)``; ``active`` masks agents."""
+        t = self.unpack(batch)
+        self._check_nodes(torch.cat([t["node"], t["next_node"]], 1))
+        return self.learn(**t, active=active)
+
+    def observe(self, transition: TensorDictBase, active: torch.Tensor | None = None) -> None:
+        """Online update from the real transitions of one env step (default: none)."""
+        return None
+
+    def learn(self, node, action, reward, next_node, terminal, active=None) -> dict[str, torch.Tensor]:
+        """Replay update from (B, K) tensors."""
+        raise NotImplementedError
+
+    def _q(self, node: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _grow(self, n_new: int) -> None:
+        raise NotImplementedError

@@ -1,0 +1,286 @@
+"""Dyna-DSR (deep successor representation with a Dyna memory; CoBeL-RL semantics, DESIGN.md section 6)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from .base import NodeAgent, agent_seeds
+from .networks import BatchedSRNetworks
+from .optim import BlockAdam
+
+
+class DynaDSRLoss(LossModule):
+    """SR and reward-model losses of Dyna-DSR for B agents at once.
+
+    For a sampled ``(s, a, r, s')``: target ``y = phi(s) + gamma psi_target[a*](s')`` with
+    ``a* = argmax_a' R(psi_target[a'](s'))`` (no bootstrap at terminal transitions only when
+    ``ignore_terminal=False``); the SR loss of each action network is the MSE over the samples of that
+    action (Keras ``train_on_batch`` per network); the reward model's loss is the MSE of
+    ``R(phi(s'))`` against ``r``. Losses are summed over agents, so gradients stay per agent.
+
+    Args:
+        networks: online :class:`BatchedSRNetworks` (trainable). target: target networks.
+        gamma: discount. ignore_terminal: bootstrap at terminal transitions too (CoBeL-RL default True).
+        follow_up_state: use ``phi(s')`` instead of ``phi(s)`` in the target (CoBeL-RL's option).
+
+    Example:
+        >>> nets = BatchedSRNetworks(4, seeds=[0]); tgt = BatchedSRNetworks(4, seeds=[0], trainable=False)
+        >>> loss = DynaDSRLoss(nets, tgt, gamma=0.9)
+        >>> td = TensorDict({"node": torch.tensor([0, 1]), "action": torch.tensor([0, 2]),
+        ...                  "next": {"node": torch.tensor([1, 2]), "reward": torch.zeros(2, 1),
+        ...                           "terminated": torch.zeros(2, 1, dtype=torch.bool)}}, [2])
+        >>> sorted(loss(td).keys())
+        ['loss_reward', 'loss_sr']
+    """
+
+    def __init__(
+        self,
+        networks: BatchedSRNetworks,
+        target: BatchedSRNetworks,
+        *,
+        gamma: float = 0.9,
+        ignore_terminal: bool = True,
+        follow_up_state: bool = False,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= float(gamma) < 1.0:
+            raise ValueError(f"gamma: expected in [0, 1), got {gamma}")
+        self.networks = networks
+        self.target = target
+        self.gamma = float(gamma)
+        self.ignore_terminal = bool(ignore_terminal)
+        self.follow_up_state = bool(follow_up_state)
+
+    @torch.no_grad()
+    def targets(self, node, next_node, terminal) -> torch.Tensor:
+        """SR targets (B, K, n) for (B, K) transitions."""
+        nets, tgt = self.networks, self.target
+        psi_next = tgt.sr_nodes(next_node)  # (B, A, K, n)
+        values = nets.reward_features(psi_next)  # (B, A, K)
+        best = values.argmax(1)  # (B, K), first max on ties
+        boot = psi_next.gather(1, best[:, None, :, None].expand(-1, 1, -1, psi_next.shape[-1])).squeeze(1)
+        if not self.ignore_terminal:
+            boot = boot * (~terminal).to(boot.dtype).unsqueeze(-1)
+        feat = next_node if self.follow_up_state else node
+        phi = torch.nn.functional.one_hot(feat, nets.n_states).to(boot.dtype)
+        return phi + self.gamma * boot
+
+    def per_agent_losses(self, params: dict[str, torch.Tensor], node, action, reward, next_node, terminal):
+        """(loss_sr (B,), loss_reward (B,), counts (B, A)) with the given parameter views."""
+        nets = self.networks
+        y = self.targets(node, next_node, terminal)  # (B, K, n)
+        psi = nets.sr_nodes(node, params)  # (B, A, K, n)
+        onehot = torch.nn.functional.one_hot(action, nets.num_actions).to(psi.dtype)  # (B, K, A)
+        counts = onehot.sum(1)  # (B, A)
+        sq = (psi - y.unsqueeze(1)).pow(2).mean(-1)  # (B, A, K)
+        per_action = (sq * onehot.transpose(1, 2)).sum(-1) / counts.clamp(min=1)
+        loss_sr = per_action.sum(-1)
+        pred_r = nets.reward_nodes(next_node, params)  # (B, K)
+        loss_rw = (pred_r - reward.to(pred_r.dtype)).pow(2).mean(-1)
+        return loss_sr, loss_rw, counts
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        node = tensordict.get("node")
+        lead = node.shape
+        b = self.networks.n_agents
+
+        def bk(x):
+            return x.reshape(b, -1)
+
+        action = tensordict.get("action")
+        if action.shape == lead + (self.networks.num_actions,):
+            action = action.float().argmax(-1)
+        loss_sr, loss_rw, _ = self.per_agent_losses(
+            self.networks.views(*self.networks.blocks()),
+            bk(node.long()),
+            bk(action.long()),
+            bk(tensordict.get(("next", "reward")).reshape(lead)),
+            bk(tensordict.get(("next", "node")).long()),
+            bk(tensordict.get(("next", "terminated")).reshape(lead).bool()),
+        )
+        return TensorDict({"loss_sr": loss_sr.sum(), "loss_reward": loss_rw.sum()}, [])
+
+    def gradients(self, node, action, reward, next_node, terminal):
+        """Fast path: ``(loss_sr (B,), loss_reward (B,), grad_sr (B, A, P_sr), grad_rw (B, 1, P_rw),
+        active_sr (B, A))``; ``active_sr[b, a]`` is False when no sample of action ``a`` was drawn."""
+        nets = self.networks
+        views = nets.views()
+        leaves = {k: v.detach().requires_grad_(True) for k, v in views.items()}
+        with torch.enable_grad():
+            loss_sr, loss_rw, counts = self.per_agent_losses(
+                leaves, node, action, reward, next_node, terminal
+            )
+            grads = torch.autograd.grad((loss_sr + loss_rw).sum(), list(leaves.values()))
+        cache = getattr(self, "_grad_cache", None)
+        key = tuple(nets.sr_flat.shape) + tuple(nets.rw_flat.shape) + (nets.sr_flat.dtype,)
+        if cache is None or cache[0] != key:
+            g_sr, g_rw = torch.zeros_like(nets.sr_flat.detach()), torch.zeros_like(nets.rw_flat.detach())
+            cache = (key, g_sr, g_rw, list(nets.views(g_sr, g_rw).values()))
+            self._grad_cache = cache
+        torch._foreach_copy_(cache[3], list(grads))
+        return loss_sr.detach(), loss_rw.detach(), cache[1], cache[2], counts > 0
+
+
+class DynaDSR(NodeAgent):
+    """Dyna-DSR agent (DESIGN.md section 6): one SR network per action (online + target, initialised
+    identically), a reward model on ``phi(s')``, ``Q(s, a) = R(psi_a(s))``, soft target update ``tau``
+    after every replay, Adam (Keras form) on the MSE losses.
+
+    Args:
+        n_states: initial node capacity (input/output size; grows by doubling, keeping what was learned).
+        batch_size: ``()`` or ``(B,)`` independent agents in one tensor program.
+        seed: int (agent b gets ``seed + b``) or one seed per agent; drives the Glorot initialisation.
+        gamma, lr, tau, hidden, reward_model, ignore_terminal, follow_up_state: see :class:`DynaDSRLoss`.
+        dtype: float32 or float64 (the thesis's networks ran in float64).
+
+    Example:
+        >>> agent = DynaDSR(6, seed=0)
+        >>> agent.q_values(torch.tensor(2)).shape
+        torch.Size([4])
+        >>> agent.learn(torch.tensor([[0, 1]]), torch.tensor([[0, 0]]), torch.tensor([[0.0, 1.0]]),
+        ...             torch.tensor([[1, 2]]), torch.tensor([[False, False]]))["loss_sr"].shape
+        torch.Size([1])
+    """
+
+    def __init__(
+        self,
+        n_states: int,
+        *,
+        seed: int | Sequence[int] = 0,
+        gamma: float = 0.9,
+        lr: float = 1e-3,
+        tau: float = 0.01,
+        hidden: int = 64,
+        reward_model: str = "mlp",
+        ignore_terminal: bool = True,
+        follow_up_state: bool = False,
+        dtype=torch.float32,
+        **kwargs,
+    ) -> None:
+        super().__init__(n_states, **kwargs)
+        if not 0.0 < float(tau) <= 1.0:
+            raise ValueError(f"tau: expected in (0, 1], got {tau}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
+        self.seeds = agent_seeds(seed, self.batch_size)
+        self.tau = float(tau)
+        self.networks = BatchedSRNetworks(
+            n_states,
+            self.num_actions,
+            hidden,
+            seeds=self.seeds,
+            reward_model=reward_model,
+            dtype=dtype,
+            device=self.device,
+        )
+        self.target_networks = BatchedSRNetworks(
+            n_states,
+            self.num_actions,
+            hidden,
+            seeds=self.seeds,
+            reward_model=reward_model,
+            trainable=False,
+            dtype=dtype,
+            device=self.device,
+        )
+        self.loss_module = DynaDSRLoss(
+            self.networks,
+            self.target_networks,
+            gamma=gamma,
+            ignore_terminal=ignore_terminal,
+            follow_up_state=follow_up_state,
+        )
+        self.optimizer_sr = BlockAdam(
+            tuple(self.networks.sr_flat.shape), lr=lr, dtype=dtype, device=self.device
+        )
+        self.optimizer_reward = BlockAdam(
+            tuple(self.networks.rw_flat.shape), lr=lr, dtype=dtype, device=self.device
+        )
+
+    @property
+    def n_states(self) -> int:
+        return self.networks.n_states
+
+    def _grow(self, n_new: int) -> None:
+        nets = self.networks
+        sr_m, rw_m = nets.grown_blocks(
+            self.optimizer_sr.exp_avg, self.optimizer_reward.exp_avg, n_new, fill_new=False
+        )
+        sr_v, rw_v = nets.grown_blocks(
+            self.optimizer_sr.exp_avg_sq, self.optimizer_reward.exp_avg_sq, n_new, fill_new=False
+        )
+        self.optimizer_sr.exp_avg, self.optimizer_sr.exp_avg_sq = sr_m, sr_v
+        self.optimizer_reward.exp_avg, self.optimizer_reward.exp_avg_sq = rw_m, rw_v
+        nets.grow(n_new)
+        self.target_networks.grow(n_new)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        n_saved = self.networks.saved_state_count(state_dict, prefix + "networks.")
+        if n_saved is not None and n_saved > self.n_states:
+            self._grow(n_saved)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _q(self, node: torch.Tensor) -> torch.Tensor:
+        return self.networks.q_nodes(node)
+
+    def learn(self, node, action, reward, next_node, terminal, active=None):
+        """One replay update from (B, K) transitions (online step, then soft target update)."""
+        act = self._active(active)
+        self._check_nodes(torch.cat([node, next_node], 1))
+        loss_sr, loss_rw, g_sr, g_rw, groups = self.loss_module.gradients(
+            node, action, reward, next_node, terminal
+        )
+        nets, tgt = self.networks, self.target_networks
+        self.optimizer_sr.step(nets.sr_flat.data, g_sr, groups & act[:, None])
+        self.optimizer_reward.step(nets.rw_flat.data, g_rw, act[:, None])
+        with torch.no_grad():
+            if bool(act.all()):
+                tgt.sr_flat.lerp_(nets.sr_flat.data, self.tau)
+                tgt.rw_flat.lerp_(nets.rw_flat.data, self.tau)
+            else:
+                w = (self.tau * act.to(nets.sr_flat.dtype)).view(-1, 1, 1)
+                tgt.sr_flat.lerp_(nets.sr_flat.data, w)
+                tgt.rw_flat.lerp_(nets.rw_flat.data, w)
+        return {"loss_sr": loss_sr, "loss_reward": loss_rw}
+
+    # ------------------------------------------------------------------ read-outs
+    def _squeeze(self, x: torch.Tensor) -> torch.Tensor:
+        return x if self.batch_size else x[0]
+
+    @torch.no_grad()
+    def sr_matrix(self, action: int | None = None, *, target: bool = False) -> torch.Tensor:
+        """Deep SR rows of every node: (*batch_size, A, n, n), or (*batch_size, n, n) for one action."""
+        nets = self.target_networks if target else self.networks
+        nodes = torch.arange(self.n_states, device=self.device).expand(self.n_agents, -1)
+        psi = nets.sr_nodes(nodes)  # (B, A, n, n)
+        return self._squeeze(psi if action is None else psi[:, int(action)])
+
+    @torch.no_grad()
+    def greedy_sr_matrix(self) -> torch.Tensor:
+        """SR rows along the greedy action of each node (thesis Fig. 33): (*batch_size, n, n)."""
+        nodes = torch.arange(self.n_states, device=self.device).expand(self.n_agents, -1)
+        psi = self.networks.sr_nodes(nodes)
+        best = self.networks.reward_features(psi).argmax(1)  # (B, n)
+        rows = psi.gather(1, best[:, None, :, None].expand(-1, 1, -1, psi.shape[-1])).squeeze(1)
+        return self._squeeze(rows)
+
+    @torch.no_grad()
+    def q_table(self) -> torch.Tensor:
+        """Q(s, a) = R(psi_a(s)) for every node: (*batch_size, n, A)."""
+        nodes = torch.arange(self.n_states, device=self.device).expand(self.n_agents, -1)
+        return self._squeeze(self.networks.q_nodes(nodes))
+
+    @torch.no_grad()
+    def state_values(self) -> torch.Tensor:
+        """V(s) = max_a Q(s, a): (*batch_size, n)."""
+        return self.q_table().amax(-1)
+
+    @torch.no_grad()
+    def reward_vector(self) -> torch.Tensor:
+        """Reward model on each one-hot node, R(phi(s)): (*batch_size, n)."""
+        nodes = torch.arange(self.n_states, device=self.device).expand(self.n_agents, -1)
+        return self._squeeze(self.networks.reward_nodes(nodes))

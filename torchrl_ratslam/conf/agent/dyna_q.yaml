@@ -1,0 +1,12 @@
+# Dyna-Q baseline (CoBeL-RL): tabular Q, online + replayed updates from the (state, action) memory
+name: dyna_q
+gamma: 0.9
+alpha: 0.9
+ignore_terminal: false
+dtype: float32
+grow: true
+replay_batch_size: 32
+replays_per_step: 1
+memory: table
+seed: 0
+max_nodes: 64

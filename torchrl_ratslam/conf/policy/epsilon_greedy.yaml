@@ -1,0 +1,6 @@
+# epsilon-greedy over the action mask (thesis eps = 0.3); tau: true exploration (null = off)
+name: epsilon_greedy
+epsilon: 0.3
+tau: null
+mask_key: action_mask
+seed: 0
