@@ -49,7 +49,8 @@ class RatSLAMTransform(Transform):
             :class:`~torchrl_ratslam.transforms.MaxNodesExceeded` unless ``grow=True``.
         grow: let the graph grow past ``max_nodes`` (incompatible with ``one_hot``, whose spec is fixed).
         one_hot: also write a float one-hot ``observation`` of size ``max_nodes``.
-        pixels_key: image key: ``(..., H, W)``, ``(..., H, W, 3)``, ``(..., F, H, W)`` or ``(..., F, H, W, 3)``,
+        pixels_key: image key: ``(..., H, W)``, ``(..., H, W, 3)``, ``(..., F, H, W)`` or
+            ``(..., F, H, W, 3)``,
             uint8 or float in [0, 1].
         odometry_key, dt_key: optional ``(..., F, 2)`` (vtrans m/s, vrot rad/s) and ``(..., F)`` seconds.
             Missing odometry: RatSLAM's visual odometry (every frame is then matched, see ``view_frames``).
@@ -417,7 +418,8 @@ class RatSLAMTransform(Transform):
             raise ValueError(f"map file {str(path)!r} holds no RatSLAMTransform graph")
         if self._bs is not None and tuple(slam.batch_size) != tuple(self._bs):
             raise ValueError(
-                f"map file {str(path)!r} has batch size {tuple(slam.batch_size)}, the env has {tuple(self._bs)}"
+                f"map file {str(path)!r} has batch size {tuple(slam.batch_size)}, "
+                f"the env has {tuple(self._bs)}"
             )
         graph = TopologyGraph(slam.B, self.max_nodes, self.num_actions, self.grow, self.slam_device)
         graph.load_state_dict(

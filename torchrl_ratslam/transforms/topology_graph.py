@@ -84,7 +84,8 @@ class TopologyGraph:
         if need > self.capacity:
             if not self.grow:
                 raise MaxNodesExceeded(
-                    f"the map has {need} nodes but max_nodes={self.capacity}; raise max_nodes or pass grow=True"
+                    f"the map has {need} nodes but max_nodes={self.capacity}; "
+                    "raise max_nodes or pass grow=True"
                 )
             new_cap = max(need, 2 * self.capacity)
             nb = torch.full((self.B, new_cap, self.A), -1, dtype=torch.long, device=self.device)
