@@ -1,0 +1,28 @@
+# python -m torchrl_ratslam.train env=tolman agent=dyna_dsr policy=epsilon_greedy seed=0
+# Swap any group from the command line (env=blodgett ratslam=maze agent=tabular_sr policy=softmax
+# policy.beta=10) and sweep with -m (seed=0,1,2). Outputs go to hydra's run directory.
+defaults:
+  - env: tolman
+  - ratslam: maze
+  - agent: dyna_dsr
+  - policy: epsilon_greedy
+  - _self_
+
+seed: 0
+simulations: 1          # B independent simulations (env streams + agents) in one batched program
+trials: 10
+max_steps: null         # steps per trial; null: the env's own limit (env.max_steps)
+premap: false           # drive the maze's fixed exploration order before the trials (latent learning)
+transform:
+  max_nodes: 1024
+  min_range: 0.5        # thesis min_d (metres): a direction is possible when its range exceeds this
+  min_move: 0.25
+  view_frames: last     # last | all
+  clear_on_reset: false
+checkpoint_every: 1     # trials
+resume: false           # continue from checkpoint.pt + map.safetensors in the run directory
+progress: true
+plots: true
+hydra:
+  job:
+    chdir: false

@@ -1,0 +1,182 @@
+"""Train an SR agent on a RatSLAM-transformed maze (hydra entry point).
+
+    python -m torchrl_ratslam.train env=tolman agent=dyna_dsr policy=epsilon_greedy seed=0
+    python -m torchrl_ratslam.train env=blodgett policy=inhibition_greedy policy.beta=5 simulations=8
+    python -m torchrl_ratslam.train -m seed=0,1,2          # a sweep, one run directory per seed
+
+The env (``conf/env``) is wrapped in a :class:`~torchrl_ratslam.transforms.RatSLAMTransform` built from
+``conf/ratslam`` (a full RatSLAMConfig), the agent (``conf/agent``) and policy (``conf/policy``) come
+from :mod:`torchrl_ratslam.agents`, and :func:`~torchrl_ratslam.experiments.training.train` runs the trials
+through ``torchrl.collectors.Collector`` and the (state, action) table replay memory. The run directory
+receives ``train/`` (TorchRL CSV logs of escape latency, reward and known states per trial),
+``results.csv`` (one row per simulation and trial), ``checkpoint.pt`` (agent, memory, counters),
+``map.safetensors`` (the RatSLAM map and topology graph) and figures: ``learning_curve.png``,
+``experience_map.png``, ``sr_matrix.png``. ``resume=true hydra.run.dir=<that directory>`` continues a run.
+
+Example:
+    >>> from torchrl_ratslam.train import compose_config, run
+    >>> cfg = compose_config(["env=blodgett", "trials=2", "progress=false", "plots=false"])
+    >>> cfg.env.layout, cfg.agent.name
+    ('blodgett', 'dyna_dsr')
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs import TransformedEnv
+from torchrl.record.loggers.csv import CSVLogger
+
+from torchrl_ratslam.agents import build_agent, build_policy
+from torchrl_ratslam.envs import make_maze_env
+from torchrl_ratslam.experiments.training import TrainResult, agent_config, train
+from torchrl_ratslam.ratslam import RatSLAMConfig
+from torchrl_ratslam.transforms import RatSLAMTransform, premap
+
+__all__ = ["build_env", "compose_config", "main", "run"]
+
+CONF_DIR = str(Path(__file__).parent / "conf")
+MAP_NAME = "map.safetensors"
+
+
+def compose_config(overrides: list[str] | None = None, config_name: str = "train") -> DictConfig:
+    """The hydra config with ``overrides`` (for notebooks and tests; the CLI uses :func:`main`)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
+        return compose(config_name=config_name, overrides=list(overrides or []))
+
+
+def build_env(cfg: DictConfig) -> TransformedEnv:
+    """``conf/env`` as a natively batched TorchRL maze (``simulations`` streams) + RatSLAMTransform."""
+    env_kw: dict[str, Any] = OmegaConf.to_container(cfg.env, resolve=True)
+    env_kw.pop("_target_", None)
+    env_kw["backend"] = "torchrl"
+    env_kw["batch_size"] = int(cfg.simulations)
+    if env_kw.get("seed") is None:
+        env_kw["seed"] = int(cfg.seed)
+    if cfg.max_steps is not None:  # the maze truncates trials itself (keeps the transform un-cloned)
+        env_kw["max_steps"] = int(cfg.max_steps)
+    base = make_maze_env(**env_kw)
+    ratslam_cfg = RatSLAMConfig.from_dict(OmegaConf.to_container(cfg.ratslam, resolve=True))
+    t = cfg.transform
+    transform = RatSLAMTransform(
+        ratslam_cfg,
+        max_nodes=int(t.max_nodes),
+        grow=True,
+        min_range=float(t.min_range),
+        min_move=float(t.min_move),
+        view_frames=str(t.view_frames),
+        clear_on_reset=bool(t.clear_on_reset),
+    )
+    return TransformedEnv(base, transform)
+
+
+def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
+    """Build env, transform, agent and policy from ``cfg``, train, and write logs, map and figures."""
+    if int(cfg.simulations) < 1:
+        raise ValueError(f"simulations: expected >= 1, got {cfg.simulations}")
+    if int(cfg.trials) < 1:
+        raise ValueError(f"trials: expected >= 1, got {cfg.trials}")
+    out = Path(out_dir) if out_dir is not None else Path.cwd()
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(int(cfg.seed))
+    env = build_env(cfg)
+    transform = env.transform
+    map_path = out / MAP_NAME
+    if bool(cfg.resume) and map_path.exists():
+        env.reset()
+        transform.load(map_path)
+    elif bool(cfg.premap):
+        premap(env, progress=bool(cfg.progress))
+    B = int(cfg.simulations)
+    a_cfg = agent_config(cfg.agent)
+    agent = build_agent(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=int(cfg.seed))
+    policy = build_policy(cfg.policy, seed=int(cfg.seed))
+    logger = CSVLogger(exp_name="train", log_dir=str(out))
+
+    def save_map(_info: dict) -> None:
+        transform.save(map_path)
+
+    result = train(
+        env,
+        agent,
+        policy,
+        trials=int(cfg.trials),
+        max_steps=None,
+        replay_batch_size=a_cfg.replay_batch_size,
+        replays_per_step=a_cfg.replays_per_step,
+        logger=logger,
+        checkpoint_dir=out,
+        checkpoint_every=int(cfg.checkpoint_every),
+        resume=bool(cfg.resume),
+        progress=bool(cfg.progress),
+        seed=int(cfg.seed),
+        on_trial_end=save_map,
+    )
+    transform.save(map_path)
+    with open(out / "results.csv", "w", newline="") as f:
+        rows = result.rows()
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["env", "trial"])
+        writer.writeheader()
+        writer.writerows(rows)
+    if bool(cfg.plots):
+        _figures(cfg, env, agent, result, out)
+    env.close()
+    return result
+
+
+def _figures(cfg: DictConfig, env: TransformedEnv, agent, result: TrainResult, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_ratslam.experiments.plots import plot_experience_map, plot_learning_curve, plot_sr_matrix
+
+    name = f"{cfg.agent.name} / {cfg.policy.name} on {cfg.env.layout}"
+    fig = plot_learning_curve(result.escape_latency, title=name)
+    fig.savefig(out / "learning_curve.png", dpi=120)
+    plt.close(fig)
+    core = env.base_env.core
+    start = core.centers[core.starts[0]]
+    fig = plot_experience_map(env.transform, 0, world=core.world, origin=(float(start[0]), float(start[1])))
+    fig.savefig(out / "experience_map.png", dpi=120)
+    plt.close(fig)
+    n = int(env.transform.num_nodes.reshape(-1)[0])
+    sr = None
+    if hasattr(agent, "greedy_sr_matrix"):
+        sr = agent.greedy_sr_matrix()
+    elif hasattr(agent, "sr_matrix"):
+        sr = agent.sr_matrix()
+    if sr is not None:
+        sr = sr.reshape(-1, *sr.shape[-2:])[0]
+        fig = plot_sr_matrix(sr, n_nodes=n, title=f"SR along the greedy action ({cfg.agent.name})")
+        fig.savefig(out / "sr_matrix.png", dpi=120)
+        plt.close(fig)
+
+
+@hydra.main(version_base=None, config_path="conf", config_name="train")
+def main(cfg: DictConfig) -> None:
+    """CLI entry point (hydra): ``python -m torchrl_ratslam.train [overrides]``."""
+    from hydra.core.hydra_config import HydraConfig
+
+    out = Path(HydraConfig.get().runtime.output_dir)
+    result = run(cfg, out)
+    lat = result.escape_latency.double()
+    lat[lat < 0] = float("nan")
+    per_trial = lat.reshape(lat.shape[0], -1).nanmean(1)
+    print(
+        f"escape latency per trial (mean over {cfg.simulations} simulation(s)): "
+        f"{[round(float(v), 1) for v in per_trial]}"
+    )
+    print(f"outputs: {out}")
+
+
+if __name__ == "__main__":
+    main()
