@@ -194,3 +194,23 @@ def test_batched_env_matches_gym_env_and_partial_reset():
     out = benv.reset(td)
     assert out["ground_truth", "true_cell"][0] == benv.start_cells[0]
     assert out["ground_truth", "true_cell"][1] == cells[1]
+
+
+def test_render_cache_gives_the_renderer_images_and_keeps_noise_fresh():
+    import numpy as np
+
+    from torchrl_ratslam.envs import MazeConfig, MazeCore
+
+    cached = MazeCore(MazeConfig(layout="blodgett", frames_per_step=4), batch_size=2, rng_seed=0)
+    plain = MazeCore(
+        MazeConfig(layout="blodgett", frames_per_step=4, render_cache=0), batch_size=2, rng_seed=0
+    )
+    cached.reset()
+    plain.reset()
+    for a in ([0, 1], [1, 1], [2, 0], [0, 3], [1, 2]):
+        oc, op = cached.step(a), plain.step(a)
+        assert np.array_equal(oc["pixels"], op["pixels"])
+    assert 0 < len(cached._render_cache) <= 4096
+    noisy = MazeCore(MazeConfig(layout="blodgett", noise={"image_std": 5.0}), batch_size=1, rng_seed=0)
+    a, b = noisy.reset()["pixels"], noisy.reset()["pixels"]
+    assert not np.array_equal(a, b)  # same pose, fresh noise on the cached image

@@ -21,6 +21,7 @@ Example::
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 
@@ -60,6 +61,8 @@ class MazeConfig:
         max_steps: truncation limit per trial.
         seed: texture seed of the world (rendering is then a pure function of the pose).
         noise: SensorNoise or a dict of its fields.
+        render_cache: how many rendered panoramas to keep (keyed by pose; a maze revisits the same few
+            hundred poses, so steps mostly skip rendering). 0 disables. Image noise is added afterwards.
     """
 
     layout: str = "tolman"
@@ -80,6 +83,7 @@ class MazeConfig:
     max_steps: int = 1000
     seed: int = 0
     noise: SensorNoise | dict = field(default_factory=SensorNoise)
+    render_cache: int = 4096
 
     def __post_init__(self) -> None:
         if isinstance(self.noise, Mapping):
@@ -88,6 +92,8 @@ class MazeConfig:
             raise ValueError(f"noise must be a SensorNoise or dict, got {type(self.noise).__name__}")
         if not isinstance(self.layout, str):
             raise ValueError(f"layout must be a layout name {sorted(LAYOUTS)} or an ASCII layout string")
+        if not (isinstance(self.render_cache, (int, np.integer)) and self.render_cache >= 0):
+            raise ValueError(f"render_cache must be an int >= 0, got {self.render_cache!r}")
         for key in ("frames_per_step", "height", "width", "max_steps"):
             v = getattr(self, key)
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
@@ -148,6 +154,7 @@ class MazeCore:
         self.steps = np.zeros(batch_size, dtype=np.int64)
         self.start_ptr = np.zeros(batch_size, dtype=np.int64)
         self.last_obs: dict[str, np.ndarray] | None = None
+        self._render_cache: OrderedDict[tuple[float, float, float], np.ndarray] = OrderedDict()
         self.last_blocked = np.zeros(batch_size, dtype=bool)
 
     # ------------------------------------------------------------------ static maze facts
@@ -261,7 +268,7 @@ class MazeCore:
     def _observe(self, poses: np.ndarray, odo: np.ndarray, dt: np.ndarray, cell: np.ndarray) -> dict:
         b, f = poses.shape[:2]
         cfg = self.cfg
-        pix = self.renderer.render(poses.reshape(-1, 3)).reshape(b, f, cfg.height, cfg.width)
+        pix = self.render(poses.reshape(-1, 3)).reshape(b, f, cfg.height, cfg.width)
         pix = cfg.noise.image(pix, self.rng)
         odo = cfg.noise.odometry(odo, self.rng)
         rng_ = cfg.noise.ranges(self.range_table[cell], self.max_range, self.rng)
@@ -271,6 +278,30 @@ class MazeCore:
             "dt": dt.astype(np.float32),
             "ranges": rng_.astype(np.float32),
         }
+
+    def render(self, poses: np.ndarray) -> np.ndarray:
+        """Noise-free panoramas ``(N, H, W)`` for ``poses (N, 3)``, through the pose-keyed LRU cache."""
+        size = self.cfg.render_cache
+        if size == 0:
+            return self.renderer.render(poses)
+        th = np.mod(poses[:, 2], 2 * np.pi)
+        keys = [
+            (round(float(x), 6), round(float(y), 6), round(float(t), 6) % round(2 * np.pi, 6))
+            for x, y, t in zip(poses[:, 0], poses[:, 1], th, strict=True)
+        ]
+        cache = self._render_cache
+        missing = list(dict.fromkeys(k for k in keys if k not in cache))
+        if missing:
+            idx = [keys.index(k) for k in missing]
+            for k, img in zip(missing, self.renderer.render(poses[idx]), strict=True):
+                cache[k] = img
+            while len(cache) > size:
+                cache.popitem(last=False)
+        out = np.empty((len(keys), self.cfg.height, self.cfg.width), dtype=np.uint8)
+        for i, k in enumerate(keys):
+            out[i] = cache[k]
+            cache.move_to_end(k)
+        return out
 
     def reset(self, mask: np.ndarray | None = None, start_cell: int | None = None) -> dict[str, np.ndarray]:
         """Reset streams where ``mask`` (B,) is True (all by default)."""
