@@ -52,6 +52,8 @@ def test_bad_config_names_the_key(tmp_path):
         run(compose_config([*FAST, "trials=1", "ratslam.vt_match_threshold=-1"]), tmp_path)
     with pytest.raises(ValueError, match="simulations"):
         run(compose_config([*FAST, "simulations=0"]), tmp_path)
+    with pytest.raises(ValueError, match="logger"):
+        run(compose_config([*FAST, "trials=1", "logger=wandb"]), tmp_path)
 
 
 def test_cli_module_runs(tmp_path):

@@ -98,7 +98,7 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     a_cfg = agent_config(cfg.agent)
     agent = build_agent(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=int(cfg.seed))
     policy = build_policy(cfg.policy, seed=int(cfg.seed))
-    logger = CSVLogger(exp_name="train", log_dir=str(out))
+    logger = _logger(str(cfg.get("logger", "csv")), out)
 
     def save_map(_info: dict) -> None:
         transform.save(map_path)
@@ -129,6 +129,20 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         _figures(cfg, env, agent, result, out)
     env.close()
     return result
+
+
+def _logger(kind: str, out: Path):
+    """TorchRL logger for per-trial scalars: ``csv`` (default) or ``tensorboard`` (needs the package)."""
+    if kind == "csv":
+        return CSVLogger(exp_name="train", log_dir=str(out))
+    if kind == "tensorboard":
+        try:
+            from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+            return TensorboardLogger(exp_name="train", log_dir=str(out))
+        except (ImportError, ModuleNotFoundError) as e:
+            raise ValueError(f"logger=tensorboard needs the tensorboard package ({e})") from None
+    raise ValueError(f"logger: expected 'csv' or 'tensorboard', got {kind!r}")
 
 
 def _figures(cfg: DictConfig, env: TransformedEnv, agent, result: TrainResult, out: Path) -> None:

@@ -21,6 +21,7 @@ transform:
   clear_on_reset: false
 checkpoint_every: 1     # trials
 resume: false           # continue from checkpoint.pt + map.safetensors in the run directory
+logger: csv             # csv | tensorboard (pip install tensorboard)
 progress: true
 plots: true
 hydra:
