@@ -207,8 +207,13 @@ class RosBagDataset:
     """
 
     def __init__(self, path: str | Path, image_topic: str, odom_topic: str, grayscale: bool = True) -> None:
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
+        try:
+            from rosbags.highlevel import AnyReader
+            from rosbags.typesys import Stores, get_typestore
+        except ImportError:
+            raise DatasetError(
+                "RosBagDataset needs the 'rosbags' package: pip install 'torchrl-ratslam[data]'"
+            ) from None
 
         self.path = Path(path)
         if not self.path.exists():

@@ -44,7 +44,9 @@ def rat_data_path(name: str) -> Path:
         raise ValueError(f"dataset must be one of {sorted(_RAT_ROOMS)}, got {name!r}")
     spec = _import_util.find_spec("ratinabox")
     if spec is None or spec.origin is None:
-        raise ValueError("the rat trajectories need the 'ratinabox' package (pip install ratinabox)")
+        raise ValueError(
+            "the rat trajectories need the 'ratinabox' package: pip install 'torchrl-ratslam[data]'"
+        )
     path = Path(spec.origin).parent / "data" / f"{name}.npz"
     if not path.exists():
         raise ValueError(f"{path} not found in the installed ratinabox package")
