@@ -1,7 +1,8 @@
 """Dyna-DSR agent steps per second: action selection (agent + epsilon-greedy policy on a TensorDict),
 one memory write and one replay of 32 from the (state, action) table, on a 50-state grid maze (5 x 10).
 
-Usage: python benchmarks/bench_agents.py [--threads 1] [--steps 300] [--device cpu]
+Usage: python benchmarks/bench_agents.py [--threads 1] [--steps 300] [--repeat 3] [--device cpu]
+(``--repeat``: the best of that many timed runs is printed, which damps noise on a shared machine.)
 For scale (brief): CoBeL-RL 3.0.1's DynaDSR does about 156 steps/s on a 49-state open field (one thread,
 float64). Targets: >= 1,000 steps/s at B = 1 and >= 10,000 aggregate at B = 30.
 """
@@ -29,7 +30,7 @@ def grid_next(h: int = 5, w: int = 10) -> torch.Tensor:
     return torch.stack([right, up, left, down], 1)
 
 
-def bench(b: int, dtype, steps: int, device) -> float:
+def bench(b: int, dtype, steps: int, device, repeat: int = 1) -> float:
     nxt = grid_next().to(device)
     n = nxt.shape[0]
     agent = DynaDSR(n, seed=0, batch_size=(b,), dtype=dtype, device=device, policy=EpsilonGreedy(0.3))
@@ -52,14 +53,17 @@ def bench(b: int, dtype, steps: int, device) -> float:
 
     for _ in range(20):
         step()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return steps / (time.perf_counter() - t0)
+    best = 0.0
+    for _ in range(max(1, repeat)):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        best = max(best, steps / (time.perf_counter() - t0))
+    return best
 
 
 def main() -> None:
@@ -68,6 +72,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--batches", default="1,30")
+    ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -76,7 +81,7 @@ def main() -> None:
     print(f"{'B':>4} {'dtype':>8} {'steps/s (per agent)':>20} {'agent-steps/s (aggregate)':>26}")
     for dtype in (torch.float32, torch.float64):
         for b in [int(x) for x in args.batches.split(",")]:
-            sps = bench(b, dtype, args.steps, device)
+            sps = bench(b, dtype, args.steps, device, args.repeat)
             print(f"{b:>4} {str(dtype).split('.')[-1]:>8} {sps:>20.0f} {sps * b:>26.0f}")
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.objectives import DQNLoss, LossModule
@@ -218,3 +219,114 @@ def test_dqn_baseline_uses_torchrl_dqnloss_and_learns_chain():
     _replay(agent, table, 800)
     q = agent.q_table()[: n - 1]
     assert bool((q[:, 0] > q[:, 2]).all()), q
+
+
+def _reference_reward(nets, x):
+    """Reward model of agent 0 on feature rows x (R, n), written from the layout (independent)."""
+    lay, flat = nets.layout, nets.rw_flat.detach()
+
+    def part(name):
+        off, shape = lay.rw[name]
+        return flat[0, 0, off : off + math.prod(shape)].reshape(shape)
+
+    if lay.reward_model == "linear":
+        return x @ part("w")
+    h = torch.tanh(x @ part("w1") + part("b1"))
+    h = torch.tanh(h @ part("w2") + part("b2"))
+    return h @ part("w3") + part("b3")
+
+
+def _reference_losses(agent, node, action, reward, next_node, terminal):
+    """Dense per-sample losses of agent 0 from the one-hot reference forward (independent of the kernels):
+    (loss_sr, loss_reward) with the SR loss = sum over actions of the MSE over that action's samples."""
+    nets, tgt, lay = agent.networks, agent.target_networks, agent.networks.layout
+    loss = agent.loss_module
+    k = node.shape[1]
+    psi_next = torch.stack([_reference_sr(nets, tgt.sr_flat, next_node[0], a) for a in range(4)])  # (A, K, n)
+    best = torch.stack([_reference_reward(nets, psi_next[a]) for a in range(4)]).argmax(0)
+    boot = psi_next[best, torch.arange(k)]
+    if not loss.ignore_terminal:
+        boot = boot * (~terminal[0]).to(boot.dtype)[:, None]
+    feat = next_node[0] if loss.follow_up_state else node[0]
+    y = torch.nn.functional.one_hot(feat, lay.n).to(boot.dtype) + loss.gamma * boot
+    total = 0.0
+    for a in range(4):
+        sel = action[0] == a
+        if sel.any():
+            out = _reference_sr(nets, nets.sr_flat.detach(), node[0][sel], a)
+            total = total + (out - y[sel]).pow(2).mean()
+    pred_r = _reference_reward(nets, torch.nn.functional.one_hot(next_node[0], lay.n).to(boot.dtype))
+    return total, (pred_r - reward[0].to(pred_r.dtype)).pow(2).mean()
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"dtype": torch.float64, "reward_model": "linear"},
+        {"ignore_terminal": False, "follow_up_state": True},
+        {"dtype": torch.float64, "hidden": 8},
+    ],
+)
+def test_hand_written_gradients_match_autograd_and_reference_losses(kw):
+    b, n, k = 3, 7, 20
+    agent = DynaDSR(n, seed=11, batch_size=(b,), **kw)
+    dt = agent.networks.sr_flat.dtype
+    gen = torch.Generator().manual_seed(3)
+    s, s2 = torch.randint(0, n, (b, k), generator=gen), torch.randint(0, n, (b, k), generator=gen)
+    a = torch.randint(0, 3, (b, k), generator=gen)  # action 3 never drawn: its networks get no step
+    a[1, :4] = 3
+    r = torch.randn(b, k, generator=gen)
+    term = torch.rand(b, k, generator=gen) < 0.3
+    td = TensorDict(
+        {"node": s, "action": a, "next": {"node": s2, "reward": r[..., None], "terminated": term[..., None]}},
+        [b, k],
+    )
+    out = agent.loss_module(td)
+    (out["loss_sr"] + out["loss_reward"]).backward()
+    loss_sr, loss_rw, g_sr, g_rw, active = agent.loss_module.gradients(s, a, r, s2, term)
+    tol = 1e-10 if dt == torch.float64 else 1e-6
+    assert torch.allclose(agent.networks.sr_flat.grad, g_sr, atol=tol, rtol=1e-5)
+    assert torch.allclose(agent.networks.rw_flat.grad, g_rw, atol=tol, rtol=1e-5)
+    expected_active = torch.stack([torch.bincount(a[i], minlength=4) > 0 for i in range(b)])
+    assert torch.equal(active, expected_active) and active[1, 3] and not active[0, 3]
+    ref_sr, ref_rw = _reference_losses(agent, s, a, r, s2, term)
+    assert abs(loss_sr[0].item() - float(ref_sr)) < 1e-5 * max(1.0, float(ref_sr))
+    assert abs(loss_rw[0].item() - float(ref_rw)) < 1e-5 * max(1.0, float(ref_rw))
+
+
+def test_fixed_group_size_gives_same_update():
+    """max_group pads every per-action group to a fixed size (the no-sync path used off CPU)."""
+    gen = torch.Generator().manual_seed(1)
+    s, a = torch.randint(0, 6, (2, 32), generator=gen), torch.randint(0, 4, (2, 32), generator=gen)
+    s2, r = torch.randint(0, 6, (2, 32), generator=gen), torch.randn(2, 32, generator=gen)
+    term = torch.zeros(2, 32, dtype=torch.bool)
+    agent = DynaDSR(6, seed=0, batch_size=(2,), dtype=torch.float64)
+    l1, _, g1, _, _ = agent.loss_module.gradients(s, a, r, s2, term)
+    g1 = g1.clone()
+    l2, _, g2, _, _ = agent.loss_module.gradients(s, a, r, s2, term, max_group=32)
+    assert torch.allclose(l1, l2, atol=1e-12) and torch.allclose(g1, g2, atol=1e-12)
+
+
+def test_unpadded_checkpoint_of_earlier_layout_loads():
+    """Blocks saved before the row padding (length 2 n H + H^2 + 2 H + n) load into the padded layout."""
+    agent = DynaDSR(5, seed=0)
+    table = TransitionTable(5)
+    _fill_chain(table, 5, all_right=False, goal_reward=1.0)
+    _replay(agent, table, 10)
+    lay = agent.networks.layout
+    h, n = lay.hidden, 5
+    raw_sr = 2 * n * h + h * h + 2 * h + n  # SR MLP: w1, b1, w2, b2, w3, b3
+    raw_rw = n * h + h + h * h + h + h + 1  # reward MLP: w1, b1, w2, b2, w3, b3
+    assert lay.sr_size % h == 0 and lay.sr_size - raw_sr < h and lay.rw_size - raw_rw < h
+    old = {}
+    for key, v in agent.state_dict().items():
+        if key.endswith(("sr_flat", "optimizer_sr.exp_avg", "optimizer_sr.exp_avg_sq")):
+            v = v[..., :raw_sr]
+        elif key.endswith(("rw_flat", "optimizer_reward.exp_avg", "optimizer_reward.exp_avg_sq")):
+            v = v[..., :raw_rw]
+        old[key] = v.clone()
+    fresh = DynaDSR(5, seed=1)
+    fresh.load_state_dict(old)
+    assert torch.equal(fresh.q_table(), agent.q_table())
+    assert torch.equal(fresh.optimizer_sr.exp_avg, agent.optimizer_sr.exp_avg)

@@ -127,3 +127,53 @@ def test_fifo_buffer_layout():
     s = memory_sample(rb, torch.Size([2]))
     assert s.batch_size == (2, 4)
     assert (s["node"][0] < 10).all() and (s["node"][1] >= 10).all()  # each agent sees its own data
+
+
+def _py_uniform(seed: int, stream: int, counter: int, index: int) -> float:
+    """Draw ``index`` (0-based) of call ``counter`` of a stream, from the SplitMix64 definition in rng.py."""
+    golden, mul1, stream_mul = 0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0xD1B54A32D192ED03
+    base = _py_splitmix((seed * golden + ((stream * stream_mul) & M64)) & M64)
+    base = _py_splitmix(base ^ ((counter * mul1) & M64))
+    word = _py_splitmix((base + (index + 1) * golden) & M64)
+    return (word >> 11) * 2.0**-53
+
+
+def test_rng_prefetched_blocks_equal_the_counter_definition():
+    rng = BatchedRNG([3, 9], stream=7)
+    calls = [4, 4, 2, 4, 4, 4]  # size changes drop the prefetched block
+    counter = 0
+    for i, size in enumerate(calls * 3):
+        if i == 8:
+            rng.counter.add_(5)  # edited from outside: the block must be recomputed
+            counter += 5
+        if i == 13:
+            state = {k: v.clone() for k, v in rng.state_dict().items()}
+            state["counter"] += 2
+            rng.load_state_dict(state)
+            counter += 2
+        u = rng.uniform(size)
+        expected = [[_py_uniform(s, 7, counter, j) for j in range(size)] for s in (3, 9)]
+        assert u.tolist() == expected, i
+        counter += 1
+    assert rng.counter.tolist() == [counter, counter]
+
+
+def test_table_write_with_inactive_agents_leaves_them_untouched():
+    t = TransitionTable(4, batch_size=(3,))
+    t.write(
+        torch.tensor([0, 1, 2]),
+        torch.tensor([1, 1, 1]),
+        torch.tensor([1.0, 1.0, 1.0]),
+        torch.tensor([1, 2, 3]),
+        torch.tensor([False, True, False]),
+        active=torch.tensor([True, False, True]),
+    )
+    expected_r = torch.tensor([[0.9, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0.9, 0]])
+    assert torch.allclose(t.reward[:, :, 1], expected_r)
+    assert t.next_node[0, 0, 1] == 1 and t.next_node[1, 1, 1] == 1 and t.next_node[2, 2, 1] == 3
+    assert not t.terminal.any() and t.visited.sum() == 2 and t.num_states.tolist() == [2, 0, 4]
+    flat = torch.tensor([[1, 5], [5, 0], [9, 9]])  # pairs (s, a) = (0, 1), (1, 1), (2, 1)
+    g = t.gather(flat)
+    assert g["node"].tolist() == [[0, 1], [1, 0], [2, 2]] and g["action"].tolist() == [[1, 1], [1, 0], [1, 1]]
+    assert g["next_node"].tolist() == [[1, 1], [1, 0], [3, 3]]
+    assert g["reward"].tolist() == [[pytest.approx(0.9), 0.0], [0.0, 0.0], [pytest.approx(0.9)] * 2]

@@ -142,3 +142,17 @@ def test_build_policy_from_yaml_and_validation():
         build_policy({"name": "nope"})
     with pytest.raises(ValueError, match="unknown key"):
         build_policy({"name": "softmax", "temperature": 1.0})
+
+
+def test_epsilon_greedy_choice_from_given_uniforms():
+    """u0 < eps: the floor(u1 * count)-th allowed action; else the floor(u2 * ties)-th best allowed one."""
+    from torchrl_ratslam.agents.selection import epsilon_greedy
+
+    q = torch.tensor([[1.0, 5.0, 5.0, 5.0]] * 4 + [[0.0, 0.0, 0.0, 0.0]])
+    mask = torch.tensor([[True, False, True, True]] * 4 + [[False, False, False, False]])
+    u = torch.tensor(
+        [[0.1, 0.0, 0.9], [0.1, 0.99, 0.0], [0.5, 0.4, 0.49], [0.5, 0.0, 0.5], [0.9, 0.0, 0.76]],
+        dtype=torch.float64,
+    )
+    # rows 0-1 explore among {0, 2, 3}; rows 2-3 break the tie {2, 3}; row 4: empty mask = all allowed
+    assert epsilon_greedy(q, mask, u, 0.3).tolist() == [0, 3, 2, 3, 3]

@@ -100,10 +100,12 @@ class NodeAgent(TensorDictModuleBase):
         self._grow(max(2 * self.n_states, max_index + 1))
 
     def _check_nodes(self, node: torch.Tensor, name: str = "node") -> None:
-        if node.numel() and int(node.min().item()) < 0:
+        if not node.numel():
+            return
+        lo, hi = torch.stack(torch.aminmax(node)).tolist()  # one host read
+        if lo < 0:
             raise ValueError(f"{name}: node indices must be >= 0")
-        if node.numel():
-            self.ensure_capacity(int(node.max().item()))
+        self.ensure_capacity(int(hi))
 
     # ------------------------------------------------------------------ public API
     @torch.no_grad()

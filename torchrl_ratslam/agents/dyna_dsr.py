@@ -11,6 +11,7 @@ from torchrl.objectives import LossModule
 from .base import NodeAgent, agent_seeds
 from .networks import BatchedSRNetworks
 from .optim import BlockAdam
+from .sr_kernels import ReplayIndex, grouped_sr_grads, reward_grads, sr_targets
 
 
 class DynaDSRLoss(LossModule):
@@ -55,19 +56,25 @@ class DynaDSRLoss(LossModule):
         self.ignore_terminal = bool(ignore_terminal)
         self.follow_up_state = bool(follow_up_state)
 
+    def _index(self, node: torch.Tensor) -> ReplayIndex:
+        if not hasattr(self, "_index_cache"):
+            self._index_cache = {}
+        return ReplayIndex.of(self.networks, node.shape[1], node.device, self._index_cache)
+
     @torch.no_grad()
     def targets(self, node, next_node, terminal) -> torch.Tensor:
         """SR targets (B, K, n) for (B, K) transitions."""
-        nets, tgt = self.networks, self.target
-        psi_next = tgt.sr_nodes(next_node)  # (B, A, K, n)
-        values = nets.reward_features(psi_next)  # (B, A, K)
-        best = values.argmax(1)  # (B, K), first max on ties
-        boot = psi_next.gather(1, best[:, None, :, None].expand(-1, 1, -1, psi_next.shape[-1])).squeeze(1)
-        if not self.ignore_terminal:
-            boot = boot * (~terminal).to(boot.dtype).unsqueeze(-1)
-        feat = next_node if self.follow_up_state else node
-        phi = torch.nn.functional.one_hot(feat, nets.n_states).to(boot.dtype)
-        return phi + self.gamma * boot
+        return sr_targets(
+            self.networks,
+            self.target,
+            node,
+            next_node,
+            terminal,
+            gamma=self.gamma,
+            ignore_terminal=self.ignore_terminal,
+            follow_up_state=self.follow_up_state,
+            index=self._index(node),
+        )
 
     def per_agent_losses(self, params: dict[str, torch.Tensor], node, action, reward, next_node, terminal):
         """(loss_sr (B,), loss_reward (B,), counts (B, A)) with the given parameter views."""
@@ -104,25 +111,34 @@ class DynaDSRLoss(LossModule):
         )
         return TensorDict({"loss_sr": loss_sr.sum(), "loss_reward": loss_rw.sum()}, [])
 
-    def gradients(self, node, action, reward, next_node, terminal):
-        """Fast path: ``(loss_sr (B,), loss_reward (B,), grad_sr (B, A, P_sr), grad_rw (B, 1, P_rw),
-        active_sr (B, A))``; ``active_sr[b, a]`` is False when no sample of action ``a`` was drawn."""
+    def gradient_blocks(self) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Preallocated gradient blocks ``(g_sr (B, A, P_sr), g_rw (B, 1, P_rw), per-layer views)``,
+        rebuilt when the networks grow or change dtype/device; the padding entries stay zero."""
         nets = self.networks
-        views = nets.views()
-        leaves = {k: v.detach().requires_grad_(True) for k, v in views.items()}
-        with torch.enable_grad():
-            loss_sr, loss_rw, counts = self.per_agent_losses(
-                leaves, node, action, reward, next_node, terminal
-            )
-            grads = torch.autograd.grad((loss_sr + loss_rw).sum(), list(leaves.values()))
         cache = getattr(self, "_grad_cache", None)
-        key = tuple(nets.sr_flat.shape) + tuple(nets.rw_flat.shape) + (nets.sr_flat.dtype,)
+        key = (tuple(nets.sr_flat.shape), tuple(nets.rw_flat.shape), nets.sr_flat.dtype, nets.sr_flat.device)
         if cache is None or cache[0] != key:
             g_sr, g_rw = torch.zeros_like(nets.sr_flat.detach()), torch.zeros_like(nets.rw_flat.detach())
-            cache = (key, g_sr, g_rw, list(nets.views(g_sr, g_rw).values()))
+            cache = (key, g_sr, g_rw, nets.views(g_sr, g_rw))
             self._grad_cache = cache
-        torch._foreach_copy_(cache[3], list(grads))
-        return loss_sr.detach(), loss_rw.detach(), cache[1], cache[2], counts > 0
+        return cache[1], cache[2], cache[3]
+
+    @torch.no_grad()
+    def gradients(self, node, action, reward, next_node, terminal, max_group: int | None = None):
+        """Fast path (hand-written backward, :mod:`~torchrl_ratslam.agents.sr_kernels`): ``(loss_sr (B,),
+        loss_reward (B,), grad_sr (B, A, P_sr), grad_rw (B, 1, P_rw), active_sr (B, A))``;
+        ``active_sr[b, a]`` is False when no sample of action ``a`` was drawn. The gradient blocks are
+        reused by the next call. ``max_group``: fixed per-network group size (default: the largest group
+        on CPU, ``K`` elsewhere so that no host sync is needed)."""
+        nets = self.networks
+        g_sr, g_rw, views = self.gradient_blocks()
+        if max_group is None and node.device.type != "cpu":
+            max_group = node.shape[1]
+        idx = self._index(node)
+        y = self.targets(node, next_node, terminal)
+        loss_sr, counts = grouped_sr_grads(nets, views, node, action, y, max_group, idx)
+        loss_rw = reward_grads(nets, views, next_node, reward, idx)
+        return loss_sr, loss_rw, g_sr, g_rw, counts > 0
 
 
 class DynaDSR(NodeAgent):
@@ -219,6 +235,12 @@ class DynaDSR(NodeAgent):
         self.target_networks.grow(n_new)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        blocks = ("networks.", "target_networks.", "optimizer_sr.exp_avg", "optimizer_sr.exp_avg_sq")
+        sr_keys = [prefix + k + ("sr_flat" if k.endswith(".") else "") for k in blocks]
+        rw_keys = [prefix + k for k in ("networks.rw_flat", "target_networks.rw_flat")] + [
+            prefix + "optimizer_reward." + k for k in ("exp_avg", "exp_avg_sq")
+        ]
+        self.networks.pad_saved_blocks(state_dict, sr_keys, rw_keys)  # checkpoints without padding
         n_saved = self.networks.saved_state_count(state_dict, prefix + "networks.")
         if n_saved is not None and n_saved > self.n_states:
             self._grow(n_saved)
@@ -227,24 +249,30 @@ class DynaDSR(NodeAgent):
     def _q(self, node: torch.Tensor) -> torch.Tensor:
         return self.networks.q_nodes(node)
 
+    @torch.no_grad()
     def learn(self, node, action, reward, next_node, terminal, active=None):
         """One replay update from (B, K) transitions (online step, then soft target update)."""
-        act = self._active(active)
+        act = None if active is None else self._active(active)
+        all_active = act is None or bool(act.all())
         self._check_nodes(torch.cat([node, next_node], 1))
+        node, action, next_node = node.long(), action.long(), next_node.long()
         loss_sr, loss_rw, g_sr, g_rw, groups = self.loss_module.gradients(
             node, action, reward, next_node, terminal
         )
         nets, tgt = self.networks, self.target_networks
-        self.optimizer_sr.step(nets.sr_flat.data, g_sr, groups & act[:, None])
-        self.optimizer_reward.step(nets.rw_flat.data, g_rw, act[:, None])
-        with torch.no_grad():
-            if bool(act.all()):
-                tgt.sr_flat.lerp_(nets.sr_flat.data, self.tau)
-                tgt.rw_flat.lerp_(nets.rw_flat.data, self.tau)
-            else:
-                w = (self.tau * act.to(nets.sr_flat.dtype)).view(-1, 1, 1)
-                tgt.sr_flat.lerp_(nets.sr_flat.data, w)
-                tgt.rw_flat.lerp_(nets.rw_flat.data, w)
+        sr, rw = nets.sr_flat.detach(), nets.rw_flat.detach()
+        BlockAdam.step_many(
+            (self.optimizer_sr, self.optimizer_reward),
+            (sr, rw),
+            (g_sr, g_rw),
+            (groups if all_active else groups & act[:, None], None if all_active else act[:, None]),
+        )
+        if all_active:
+            torch._foreach_lerp_([tgt.sr_flat, tgt.rw_flat], [sr, rw], self.tau)
+        else:
+            w = (self.tau * act.to(sr.dtype)).view(-1, 1, 1)
+            tgt.sr_flat.lerp_(sr, w)
+            tgt.rw_flat.lerp_(rw, w)
         return {"loss_sr": loss_sr, "loss_reward": loss_rw}
 
     # ------------------------------------------------------------------ read-outs

@@ -181,30 +181,48 @@ class TransitionTable(nn.Module):
                 raise ValueError(
                     f"{name}: expected {t} entries per agent like node, got shape {tuple(x.shape)}"
                 )
-        if (a < 0).any() or (a >= self.num_actions).any():
-            raise ValueError(f"action: expected values in [0, {self.num_actions}), got {a.unique().tolist()}")
-        if (s < 0).any() or (s2 < 0).any():
-            raise ValueError("node/next_node: node indices must be >= 0")
-        known = torch.maximum(s, s2).amax(1) + 1
+        known = torch.maximum(s, s2).amax(1) + 1  # (B,)
         if num_nodes is not None:
             known = torch.maximum(known, self._agent_major(num_nodes.long(), "num_nodes").amax(1))
-        act = (
-            torch.ones(self.n_agents, dtype=torch.bool, device=s.device)
-            if active is None
-            else self._agent_major(active.bool(), "active").reshape(-1)
-        )
-        self.ensure_capacity(int(known.max().item()) - 1)
-        bi = torch.arange(self.n_agents, device=s.device)
+        lo_a, hi_a = torch.aminmax(a)
+        lo_a, hi_a, lo_s, hi = torch.stack([lo_a, hi_a, torch.minimum(s, s2).min(), known.max()]).tolist()
+        if lo_a < 0 or hi_a >= self.num_actions:
+            raise ValueError(f"action: expected values in [0, {self.num_actions}), got {a.unique().tolist()}")
+        if lo_s < 0:
+            raise ValueError("node/next_node: node indices must be >= 0")
+        act = None if active is None else self._agent_major(active.bool(), "active").reshape(-1)
+        self.ensure_capacity(int(hi) - 1)
+        base = self._agent_base()
+        rv, nv, tv, vv = (x.view(-1) for x in (self.reward, self.next_node, self.terminal, self.visited))
         for k in range(t):  # time steps are sequential writes, agents are vectorised
-            sk, ak = s[:, k], a[:, k]
-            old_r = self.reward[bi, sk, ak]
+            f = torch.add(base, s[:, k], alpha=self.num_actions).add_(a[:, k])  # (B,) flat (b, s, a)
+            old_r = rv.index_select(0, f)
             new_r = old_r + self.reward_rate * (r[:, k] - old_r)
-            self.reward[bi, sk, ak] = torch.where(act, new_r, old_r)
-            self.next_node[bi, sk, ak] = torch.where(act, s2[:, k], self.next_node[bi, sk, ak])
-            self.terminal[bi, sk, ak] = torch.where(act, term[:, k], self.terminal[bi, sk, ak])
-            self.visited[bi, sk, ak] |= act
-        self.num_states.copy_(torch.where(act, torch.maximum(self.num_states, known), self.num_states))
+            if act is None:
+                rv.index_copy_(0, f, new_r)
+                nv.index_copy_(0, f, s2[:, k])
+                tv.index_copy_(0, f, term[:, k])
+                vv.index_fill_(0, f, True)
+            else:
+                rv.index_copy_(0, f, torch.where(act, new_r, old_r))
+                nv.index_copy_(0, f, torch.where(act, s2[:, k], nv.index_select(0, f)))
+                tv.index_copy_(0, f, torch.where(act, term[:, k], tv.index_select(0, f)))
+                vv.index_copy_(0, f, vv.index_select(0, f) | act)
+        if act is None:
+            torch.maximum(self.num_states, known, out=self.num_states)
+        else:
+            self.num_states.copy_(torch.where(act, torch.maximum(self.num_states, known), self.num_states))
         return s * self.num_actions + a
+
+    def _agent_base(self) -> torch.Tensor:
+        """(B,) offset of agent b's table in the flattened (B * n * A) buffers (cached per capacity)."""
+        key = (self.n_agents, self.capacity, self.num_actions, self.next_node.device)
+        cache = getattr(self, "_base_cache", None)
+        if cache is None or cache[0] != key:
+            step = self.capacity * self.num_actions
+            cache = (key, torch.arange(self.n_agents, device=self.next_node.device) * step)
+            self._base_cache = cache
+        return cache[1]
 
     def write_tensordict(self, data: TensorDictBase) -> torch.Tensor:
         """Store a collector tensordict: ``node``, ``action``, ``("next", "node")``, ``("next", "reward")``,
@@ -237,15 +255,16 @@ class TransitionTable(nn.Module):
 
     def gather(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
         """flat pair indices (B, K) -> dict of (B, K) tensors: node, action, next_node, reward, terminal."""
-        s = flat // self.num_actions
-        a = flat % self.num_actions
-        bi = torch.arange(self.n_agents, device=flat.device)[:, None]
+        s = torch.div(flat, self.num_actions, rounding_mode="floor")
+        a = flat - s * self.num_actions
+        f = (self._agent_base()[:, None] + flat).view(-1)
+        shape = flat.shape
         return {
             "node": s,
             "action": a,
-            "next_node": self.next_node[bi, s, a],
-            "reward": self.reward[bi, s, a],
-            "terminal": self.terminal[bi, s, a],
+            "next_node": self.next_node.view(-1).index_select(0, f).view(shape),
+            "reward": self.reward.view(-1).index_select(0, f).view(shape),
+            "terminal": self.terminal.view(-1).index_select(0, f).view(shape),
         }
 
     def to_tensordict(self, flat: torch.Tensor) -> TensorDict:

@@ -6,7 +6,10 @@ the reward model of every agent (``"mlp"``: ``n -> H -> H -> 1`` with tanh, as i
 ``"linear"``: ``R(x) = w . x``, which makes ``Q = psi . w`` exactly Eq. 2.23). Weights use
 Glorot-uniform initialisation and biases start at zero (Keras defaults). Every per-layer tensor is a view
 into a block, so one Adam step and one soft target update touch two tensors, and the batched matrix
-products see ``(B * A)`` stacked matrices without copies.
+products see ``(B * A)`` stacked matrices without copies. Each block is padded (zeros, never trained)
+to a whole number of ``H``-wide rows and starts with the ``(n, H)`` input weights, so the input weights of
+every network are rows of one ``(-1, H)`` view of the block tensor: a one-hot input is one
+``index_select`` row, with no copy of the weights.
 """
 
 from __future__ import annotations
@@ -35,21 +38,38 @@ def _offsets(entries) -> tuple[dict[str, tuple[int, tuple[int, ...]]], int]:
     return out, off
 
 
+def _round_up(size: int, width: int) -> int:
+    return -(-size // width) * width
+
+
 class SRNetworkLayout:
-    """Offsets ``name -> (offset, shape)`` of each layer inside one SR block and one reward block."""
+    """Offsets ``name -> (offset, shape)`` of each layer inside one SR block and one reward block.
+
+    ``sr_size`` / ``rw_size`` are the block lengths, padded to a multiple of ``hidden`` (``sr_rows`` /
+    ``rw_rows`` rows of width ``hidden``); ``w1`` sits at offset 0. ``sr_raw_size`` / ``rw_raw_size`` are
+    the unpadded lengths (the layout of checkpoints written before the padding; they load).
+
+    Example:
+        >>> lay = SRNetworkLayout(50, 64, 4, "mlp")
+        >>> lay.sr["w1"], lay.sr_raw_size, lay.sr_size, lay.sr_rows
+        ((0, (50, 64)), 10674, 10688, 167)
+    """
 
     def __init__(self, n: int, hidden: int, num_actions: int, reward_model: str) -> None:
         h = hidden
         self.n, self.hidden, self.num_actions, self.reward_model = n, h, num_actions, reward_model
-        self.sr, self.sr_size = _offsets(
+        self.sr, self.sr_raw_size = _offsets(
             [("w1", (n, h)), ("b1", (h,)), ("w2", (h, h)), ("b2", (h,)), ("w3", (h, n)), ("b3", (n,))]
         )
         if reward_model == "mlp":
-            self.rw, self.rw_size = _offsets(
+            self.rw, self.rw_raw_size = _offsets(
                 [("w1", (n, h)), ("b1", (h,)), ("w2", (h, h)), ("b2", (h,)), ("w3", (h,)), ("b3", (1,))]
             )
         else:
-            self.rw, self.rw_size = _offsets([("w", (n,))])
+            self.rw, self.rw_raw_size = _offsets([("w", (n,))])
+        self.sr_size = _round_up(self.sr_raw_size, h)
+        self.rw_size = _round_up(self.rw_raw_size, h)
+        self.sr_rows, self.rw_rows = self.sr_size // h, self.rw_size // h
 
     def resized(self, n: int) -> SRNetworkLayout:
         return SRNetworkLayout(n, self.hidden, self.num_actions, self.reward_model)
@@ -163,8 +183,9 @@ class BatchedSRNetworks(nn.Module):
         return self._make_views(sr_flat, rw_flat)
 
     def _make_views(self, sr: torch.Tensor, rw: torch.Tensor) -> dict[str, torch.Tensor]:
-        b, a = sr.shape[0], self.num_actions
-        out = {}
+        b, a, h = sr.shape[0], self.num_actions, self.layout.hidden
+        # (B * A * sr_rows, H) and (B * rw_rows, H): row g * sr_rows + s is w1[s] of network g
+        out = {"sr_rows": sr.view(-1, h), "rw_rows": rw.view(-1, h)}
         for name, (off, shape) in self.layout.sr.items():
             out["sr_" + name] = sr[:, :, off : off + math.prod(shape)].view(b, a, *shape)
         for name, (off, shape) in self.layout.rw.items():
@@ -172,15 +193,23 @@ class BatchedSRNetworks(nn.Module):
         return out
 
     # ------------------------------------------------------------------ maths
+    def _row_base(self, b: int, device) -> torch.Tensor:
+        """(B, A, 1): row of ``w1[0]`` of every network in the ``sr_rows`` view (cached)."""
+        key = (b, self.num_actions, self.layout.sr_rows, device)
+        cache = getattr(self, "_row_base_cache", None)
+        if cache is None or cache[0] != key:
+            base = torch.arange(b * self.num_actions, device=device) * self.layout.sr_rows
+            cache = (key, base.view(b, self.num_actions, 1))
+            self._row_base_cache = cache
+        return cache[1]
+
     def sr_nodes(self, node: torch.Tensor, p: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """SR of one-hot nodes through every action network: node (B, K) -> psi (B, A, K, n)."""
         p = self.views() if p is None else p
         b, k = node.shape
         a, n, h = self.num_actions, self.n_states, self.layout.hidden
-        base = (torch.arange(b * a, device=node.device) * n).view(b, a, 1)
-        rows = (base + node[:, None, :]).reshape(-1)  # (B*A*K,)
-        w1 = p["sr_w1"].reshape(b * a * n, h)
-        x = torch.index_select(w1, 0, rows).view(b * a, k, h) + p["sr_b1"].reshape(b * a, 1, h)
+        rows = (self._row_base(b, node.device) + node[:, None, :]).reshape(-1)  # (B*A*K,)
+        x = torch.index_select(p["sr_rows"], 0, rows).view(b * a, k, h) + p["sr_b1"].reshape(b * a, 1, h)
         x = torch.tanh(x)
         x = torch.tanh(torch.baddbmm(p["sr_b2"].reshape(b * a, 1, h), x, p["sr_w2"].reshape(b * a, h, h)))
         out = torch.baddbmm(p["sr_b3"].reshape(b * a, 1, n), x, p["sr_w3"].reshape(b * a, h, n))
@@ -203,12 +232,11 @@ class BatchedSRNetworks(nn.Module):
         """Reward model on one-hot nodes: node (B, K) -> (B, K)."""
         p = self.views() if p is None else p
         b, k = node.shape
-        n = self.n_states
-        rows = (torch.arange(b, device=node.device).view(b, 1) * n + node).reshape(-1)
         if self.layout.reward_model == "linear":
-            return torch.index_select(p["rw_w"].reshape(b * n), 0, rows).view(b, k)
+            return torch.gather(p["rw_w"], 1, node)
+        rows = (torch.arange(b, device=node.device).view(b, 1) * self.layout.rw_rows + node).reshape(-1)
         h_dim = self.layout.hidden
-        x = torch.index_select(p["rw_w1"].reshape(b * n, h_dim), 0, rows).view(b, k, h_dim)
+        x = torch.index_select(p["rw_rows"], 0, rows).view(b, k, h_dim)
         h = torch.tanh(x + p["rw_b1"].unsqueeze(1))
         h = torch.tanh(torch.baddbmm(p["rw_b2"].unsqueeze(1), h, p["rw_w2"]))
         return torch.bmm(h, p["rw_w3"].unsqueeze(-1)).squeeze(-1) + p["rw_b3"]
@@ -261,19 +289,37 @@ class BatchedSRNetworks(nn.Module):
         self.layout = self.layout.resized(n_new)
         self._set_blocks(sr, rw)
 
-    def saved_state_count(self, state_dict, prefix: str) -> int | None:
-        """Node capacity of a saved state dict (None if it has no SR block)."""
-        key = prefix + "sr_flat"
+    def _saved_layout(self, state_dict, key: str) -> SRNetworkLayout | None:
         if key not in state_dict:
             return None
         size = state_dict[key].shape[-1]
         h = self.layout.hidden
-        n = (size - h * h - 2 * h) / (2 * h + 1)  # sr_size = 2 n h + h^2 + 2 h + n
-        if n != int(n) or n < 1:
-            raise ValueError(f"{key}: saved block of size {size} matches no state count for hidden={h}")
-        return int(n)
+        guess = int((size - h * h - 2 * h) // (2 * h + 1))  # raw sr size = 2 n h + h^2 + 2 h + n
+        for n in range(max(1, guess - 1), guess + 2):
+            lay = self.layout.resized(n)
+            if size in (lay.sr_size, lay.sr_raw_size):
+                return lay
+        raise ValueError(f"{key}: saved block of size {size} matches no state count for hidden={h}")
+
+    def saved_state_count(self, state_dict, prefix: str) -> int | None:
+        """Node capacity of a saved state dict (None if it has no SR block)."""
+        lay = self._saved_layout(state_dict, prefix + "sr_flat")
+        return None if lay is None else lay.n
+
+    def pad_saved_blocks(self, state_dict, sr_keys: Sequence[str], rw_keys: Sequence[str]) -> None:
+        """Pad blocks saved in the unpadded layout (checkpoints of earlier versions) in ``state_dict``."""
+        lay = self._saved_layout(state_dict, sr_keys[0])
+        if lay is None:
+            return
+        sizes = ((sr_keys, lay.sr_raw_size, lay.sr_size), (rw_keys, lay.rw_raw_size, lay.rw_size))
+        for keys, raw, size in sizes:
+            for key in keys:
+                t = state_dict.get(key)
+                if t is not None and t.shape[-1] == raw and raw != size:
+                    state_dict[key] = torch.nn.functional.pad(t, (0, size - raw))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        self.pad_saved_blocks(state_dict, [prefix + "sr_flat"], [prefix + "rw_flat"])
         n_saved = self.saved_state_count(state_dict, prefix)
         if n_saved is not None and n_saved > self.n_states:
             self.grow(n_saved)

@@ -26,6 +26,9 @@ class BlockAdam(nn.Module):
         >>> opt.step(p, torch.ones_like(p), active=torch.tensor([[True, False, True]] * 2))
         >>> p[0, 0, 0].item() < 0 and p[0, 1, 0].item() == 0, opt.steps[0].tolist()
         (True, [1.0, 0.0, 1.0])
+        >>> BlockAdam.step_many([opt], [p], [torch.ones_like(p)], [None])  # several at once
+        >>> opt.steps[0].tolist()
+        [2.0, 1.0, 2.0]
     """
 
     def __init__(
@@ -71,9 +74,7 @@ class BlockAdam(nn.Module):
             )
         return self._lists[1]
 
-    @torch.no_grad()
-    def step(self, param: torch.Tensor, grad: torch.Tensor, active: torch.Tensor | None = None) -> None:
-        """In-place update of ``param`` (B, G, P) from ``grad`` (B, G, P); ``active`` (B, G) bool."""
+    def _check(self, param: torch.Tensor, grad: torch.Tensor) -> None:
         if param.shape != self.exp_avg.shape or grad.shape != param.shape:
             raise ValueError(
                 f"param/grad: expected shape {tuple(self.exp_avg.shape)}, "
@@ -81,14 +82,28 @@ class BlockAdam(nn.Module):
             )
         if not (param.is_contiguous() and grad.is_contiguous()):
             raise ValueError("param/grad: expected contiguous (B, G, P) blocks")
+
+    def _prepare(self, param: torch.Tensor, grad: torch.Tensor, active: torch.Tensor | None):
+        """Advance the step counts of the active blocks; per-block lists of the blocks to update."""
         lists = self._block_lists(param, grad)
-        if active is not None and not bool(active.all()):
-            keep = active.reshape(-1).tolist()
-            lists = [[t for t, k in zip(lst, keep) if k] for lst in lists]
-            if not lists[0]:
-                return
+        if active is None:
+            self.steps.add_(1.0)
+            return lists
+        keep = active.reshape(-1).tolist()  # one host read; the common case is "all active"
+        if all(keep):
+            self.steps.add_(1.0)
+            return lists
+        self.steps.add_(active.reshape(self.steps.shape).to(self.steps.dtype))
+        return [[t for t, k in zip(lst, keep) if k] for lst in lists]
+
+    def _hyper(self) -> tuple[float, float, float, float]:
+        return self.lr, self.beta1, self.beta2, self.eps
+
+    @staticmethod
+    def _fused(lists, lr: float, beta1: float, beta2: float, eps: float) -> None:
         ps, gs, ms, vs, ss = lists
-        torch._foreach_add_(ss, 1.0)
+        if not ps:
+            return
         torch._fused_adam_(
             ps,
             gs,
@@ -97,15 +112,37 @@ class BlockAdam(nn.Module):
             [],
             ss,
             amsgrad=False,
-            lr=self.lr,
-            beta1=self.beta1,
-            beta2=self.beta2,
+            lr=lr,
+            beta1=beta1,
+            beta2=beta2,
             weight_decay=0.0,
-            eps=self.eps,
+            eps=eps,
             maximize=False,
             grad_scale=None,
             found_inf=None,
         )
+
+    @torch.no_grad()
+    def step(self, param: torch.Tensor, grad: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        """In-place update of ``param`` (B, G, P) from ``grad`` (B, G, P); ``active`` (B, G) bool."""
+        self._check(param, grad)
+        self._fused(self._prepare(param, grad, active), *self._hyper())
+
+    @staticmethod
+    @torch.no_grad()
+    def step_many(optimizers, params, grads, actives) -> None:
+        """:meth:`step` of several optimizers; those with equal hyper-parameters share one fused kernel
+        call (validation of every optimizer happens before any state changes)."""
+        for opt, p, g in zip(optimizers, params, grads, strict=True):
+            opt._check(p, g)
+        groups: dict[tuple, list] = {}
+        for opt, p, g, act in zip(optimizers, params, grads, actives, strict=True):
+            lists = opt._prepare(p, g, act)
+            acc = groups.setdefault(opt._hyper() + (p.dtype, p.device), [[], [], [], [], []])
+            for dst, src in zip(acc, lists):
+                dst.extend(src)
+        for key, lists in groups.items():
+            BlockAdam._fused(lists, *key[:4])
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         for name in ("exp_avg", "exp_avg_sq", "steps"):

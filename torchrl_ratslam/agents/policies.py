@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .rng import BatchedRNG
-from .selection import kth_true, masked_softmax, random_argmax, sample_categorical
+from .selection import epsilon_greedy, kth_true, masked_softmax, random_argmax, sample_categorical
 
 
 class ActionPolicy(TensorDictModuleBase):
@@ -145,9 +145,7 @@ class EpsilonGreedy(ActionPolicy):
         self.epsilon = float(epsilon)
 
     def _select(self, q, mask, node):
-        u = self.uniforms(q.shape[0], q.device)
-        explore = u[:, 0] < self.epsilon
-        return torch.where(explore, kth_true(mask, u[:, 1]), random_argmax(q, mask, u[:, 2]))
+        return epsilon_greedy(q, mask, self.uniforms(q.shape[0], q.device), self.epsilon)
 
 
 class Softmax(ActionPolicy):

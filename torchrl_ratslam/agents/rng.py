@@ -47,6 +47,11 @@ def splitmix64(z: torch.Tensor) -> torch.Tensor:
     return z ^ _srl(z, 31)
 
 
+def _same(a: tuple | None, b: tuple) -> bool:
+    """Cache keys ``(n, seeds, counter, seeds version, counter version)``: same tensors, same versions."""
+    return a is not None and a[0] == b[0] and a[1] is b[1] and a[2] is b[2] and a[3:] == b[3:]
+
+
 class BatchedRNG(nn.Module):
     """Independent uniform streams for ``B`` agents; state is two int64 buffers (saved in checkpoints).
 
@@ -62,6 +67,9 @@ class BatchedRNG(nn.Module):
         True
     """
 
+    #: target size (random words) of one prefetched block of draws
+    prefetch_words = 1 << 15
+
     def __init__(self, seeds: int | Sequence[int] | torch.Tensor, stream: int = 0, device=None) -> None:
         super().__init__()
         seeds_t = torch.as_tensor(seeds, dtype=torch.int64, device=device).reshape(-1)
@@ -71,26 +79,59 @@ class BatchedRNG(nn.Module):
         self.register_buffer("counter", torch.zeros_like(seeds_t))
         self.stream = int(stream)
         self._stream_key = _signed(self.stream * (_STREAM & _MASK64))
+        self._cache = None
 
     @property
     def batch(self) -> int:
         return self.seeds.numel()
 
-    def _keys(self, n: int) -> torch.Tensor:
-        """(B, n) int64 random words, advancing the counter by one."""
-        base = splitmix64(self.seeds * _GOLDEN + self._stream_key)
-        base = splitmix64(base ^ (self.counter * _MUL1))
-        idx = torch.arange(1, n + 1, dtype=torch.int64, device=self.seeds.device) * _GOLDEN
-        self.counter.add_(1)
-        return splitmix64(base[:, None] + idx[None, :])
+    def _words(self, n: int, draws: int) -> torch.Tensor:
+        """(B, draws, n) int64 random words of counters ``counter + 0 .. counter + draws - 1``."""
+        dev = self.seeds.device
+        base = splitmix64(self.seeds * _GOLDEN + self._stream_key)  # (B,)
+        ctr = self.counter[:, None] + torch.arange(draws, dtype=torch.int64, device=dev)  # (B, draws)
+        base = splitmix64(base[:, None] ^ (ctr * _MUL1))
+        idx = torch.arange(1, n + 1, dtype=torch.int64, device=dev) * _GOLDEN
+        return splitmix64(base[:, :, None] + idx)
+
+    def _cache_key(self, n: int) -> tuple | None:
+        s, c = self.seeds, self.counter
+        try:
+            return (n, s, c, s._version, c._version)
+        except RuntimeError:  # inference tensors keep no version counter: never reuse a block
+            return None
 
     def uniform(self, *shape: int) -> torch.Tensor:
-        """Uniforms in [0, 1), float64, shape ``(B, *shape)``."""
-        n = 1
-        for s in shape:
-            n *= int(s)
-        words = self._keys(max(n, 1))[:, :n]
-        return (_srl(words, 11).to(torch.float64) * (2.0**-53)).reshape(self.batch, *shape)
+        """Uniforms in [0, 1), float64, shape ``(B, *shape)``.
+
+        Draw ``c`` of a row depends only on ``(seed, stream, counter = c, index)``, so blocks of future
+        draws are computed ahead in one vectorised pass (fewer small ops per call); a block is dropped
+        whenever ``counter`` or ``seeds`` are changed or replaced from outside (``load_state_dict``,
+        in-place edits) or a draw of another size is asked for, so the numbers never depend on the
+        prefetching.
+        """
+        size = 1
+        for d in shape:
+            size *= int(d)
+        n = max(size, 1)
+        cache = self._cache
+        key = self._cache_key(n)
+        if key is None or cache is None or not _same(cache[0], key) or cache[2] >= cache[1].shape[1]:
+            draws = max(1, min(256, self.prefetch_words // (n * self.batch)))
+            block = _srl(self._words(n, draws), 11).to(torch.float64) * (2.0**-53)  # (B, draws, n)
+            cache = [None, block, 0]
+        out = cache[1][:, cache[2]]
+        self.counter.add_(1)
+        cache[2] += 1
+        cache[0] = self._cache_key(n)
+        self._cache = cache
+        if size != n:
+            out = out[:, :size]
+        return out if len(shape) == 1 else out.reshape(self.batch, *shape)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        self._cache = None
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def integers(self, high: torch.Tensor, n: int) -> torch.Tensor:
         """Integers uniform in ``[0, high_b)`` per agent, shape ``(B, n)``; ``high``: (B,) int64 >= 1."""

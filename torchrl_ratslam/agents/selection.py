@@ -15,18 +15,25 @@ def _valid(mask: torch.Tensor) -> torch.Tensor:
     return mask | ~mask.any(-1, keepdim=True)
 
 
+def _kth(valid: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """kth_true on a mask with at least one True per row (the running count first exceeds k at the
+    (k+1)-th True entry, so its index is the number of entries whose running count is <= k)."""
+    cum = valid.cumsum(-1)
+    count = cum[..., -1]
+    k = torch.minimum((u * count.to(u.dtype)).long(), count - 1)
+    return (cum <= k.unsqueeze(-1)).sum(-1)
+
+
 def kth_true(mask: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Pick one True entry per row uniformly: mask (..., A) bool, u (...) -> index (...) int64.
+
+    Entry ``floor(u * count)`` (0-based) of the True entries of each row is chosen.
 
     Example:
         >>> kth_true(torch.tensor([[False, True, True, False]]), torch.tensor([0.7])).item()
         2
     """
-    mask = _valid(mask)
-    count = mask.sum(-1)
-    k = torch.minimum((u * count.to(u.dtype)).long(), count - 1)
-    hit = (mask.cumsum(-1) == (k + 1).unsqueeze(-1)) & mask
-    return hit.to(torch.int8).argmax(-1)
+    return _kth(_valid(mask), u)
 
 
 def random_argmax(values: torch.Tensor, mask: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -39,10 +46,23 @@ def random_argmax(values: torch.Tensor, mask: torch.Tensor, u: torch.Tensor) -> 
         ...               torch.tensor([[True, True, True, False]]), torch.tensor([0.9])).item()
         2
     """
-    mask = _valid(mask)
-    v = values.masked_fill(~mask, float("-inf"))
-    best = v.max(-1, keepdim=True).values
-    return kth_true((v == best) & mask, u)
+    return _random_argmax_valid(values, _valid(mask), u)
+
+
+def _random_argmax_valid(values: torch.Tensor, valid: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    v = values.masked_fill(~valid, float("-inf"))
+    best = v.amax(-1, keepdim=True)
+    return _kth((v == best) & valid, u)
+
+
+def epsilon_greedy(values: torch.Tensor, mask: torch.Tensor, u: torch.Tensor, epsilon: float) -> torch.Tensor:
+    """``kth_true(mask, u[..., 1])`` where ``u[..., 0] < epsilon``, else ``random_argmax(values, mask,
+    u[..., 2])``: values, mask (..., A); u (..., 3) -> (...) int64 (both branches from one valid mask)."""
+    valid = _valid(mask)
+    v = values.masked_fill(~valid, float("-inf"))
+    ties = (v == v.amax(-1, keepdim=True)) & valid
+    both = _kth(torch.stack([valid, ties]), u[..., 1:].movedim(-1, 0))  # (2, ...): explore, greedy
+    return torch.where(u[..., 0] < epsilon, both[0], both[1])
 
 
 def sample_categorical(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

@@ -117,9 +117,15 @@ def train(
             "known_states": (k,)}`` for the trials that just ended.
 
     Example:
-        >>> result = train(env, DynaDSR(8), EpsilonGreedy(0.3), trials=10, max_steps=100)  # doctest: +SKIP
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_ratslam.agents import DynaDSR, EpsilonGreedy
+        >>> from torchrl_ratslam.envs import BatchedMazeEnv
+        >>> from torchrl_ratslam.transforms import RatSLAMTransform
+        >>> maze = BatchedMazeEnv(batch_size=1, layout="blodgett", frames_per_step=2, max_steps=20)
+        >>> env = TransformedEnv(maze, RatSLAMTransform("maze"))
+        >>> result = train(env, DynaDSR(32, batch_size=(1,)), EpsilonGreedy(0.3), trials=2, progress=False)
         >>> result.escape_latency.shape
-        torch.Size([10])
+        torch.Size([2, 1])
     """
     if int(trials) < 1:
         raise ValueError(f"trials: expected >= 1, got {trials}")
