@@ -8,7 +8,9 @@ Prints a table. Usage::
 Rows: pose cells for presets irat (11x11x36), openratslam (21x21x36), virtual_tour (80x80x35) at B = 1 and
 B = 32; local view matching with 1,000 and 3,000 stored 60x10 templates (+-5 shifts); experience map
 update with relaxation; visual odometry; and the full ``RatSLAM.step`` (B = 1 with 1,000 templates,
-B = 32 with 200 templates per stream, 21x21x36).
+B = 32 with 200 templates per stream, 21x21x36). With ``--transform`` (or ``--only-transform``) it also
+times :func:`bench_transform`: env + ``RatSLAMTransform("maze")`` steps per second on the Tolman maze
+(F = 8 frames per step, random actions, after a pre-map) at B = 1 and B = 30, next to the bare env.
 """
 
 from __future__ import annotations
@@ -141,21 +143,64 @@ def bench_full_step(rows, device, n, g):
         rows.append(("full RatSLAM.step", f"21x21x36, {count} templates/stream", B, ms, B / ms * 1e3))
 
 
+def transform_rate(
+    batch_size: int, seconds: float = 3.0, with_transform: bool = True, seed: int = 0
+) -> float:
+    """Aggregate env (+ RatSLAMTransform) steps per second on the Tolman maze, ``frames_per_step=8``,
+    random actions, after a pre-map (``torchrl_ratslam.transforms.premap``); ``step_and_maybe_reset``
+    loop, so episode ends (resets are teleports for the transform) are included."""
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_ratslam.envs import BatchedMazeEnv
+    from torchrl_ratslam.transforms import RatSLAMTransform, premap
+
+    env = BatchedMazeEnv(batch_size=batch_size, layout="tolman", frames_per_step=8, seed=seed)
+    if with_transform:
+        env = TransformedEnv(env, RatSLAMTransform("maze"))
+        premap(env, progress=False)
+    td = env.reset()
+    g = torch.Generator().manual_seed(seed)
+
+    def step(td):
+        td["action"] = torch.randint(0, 4, (batch_size,), generator=g)
+        return env.step_and_maybe_reset(td)[1]
+
+    td = step(td)  # warm-up
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        td = step(td)
+        n += 1
+    return n * batch_size / (time.perf_counter() - t0)
+
+
+def bench_transform(rows, seconds: float, batch_sizes=(1, 30)) -> None:
+    for B in batch_sizes:
+        for name, with_t in (("env only", False), ("env + transform", True)):
+            rate = transform_rate(B, seconds, with_transform=with_t)
+            rows.append((name, "Tolman F=8, random actions", B, 1e3 * B / rate, rate))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (0: leave torch's default)")
     ap.add_argument("--n", type=int, default=60, help="timed calls per row")
+    ap.add_argument("--transform", action="store_true", help="also time env + RatSLAMTransform")
+    ap.add_argument("--only-transform", action="store_true", help="time env + RatSLAMTransform only")
+    ap.add_argument("--seconds", type=float, default=3.0, help="seconds per transform row")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     rows: list[tuple] = []
-    bench_pose_cells(rows, args.device, args.n)
-    bench_local_view(rows, args.device, args.n, g)
-    bench_experience_map(rows, args.device, args.n, g)
-    bench_visual_odometry(rows, args.device, args.n, g)
-    bench_full_step(rows, args.device, max(10, args.n // 2), g)
+    if not args.only_transform:
+        bench_pose_cells(rows, args.device, args.n)
+        bench_local_view(rows, args.device, args.n, g)
+        bench_experience_map(rows, args.device, args.n, g)
+        bench_visual_odometry(rows, args.device, args.n, g)
+        bench_full_step(rows, args.device, max(10, args.n // 2), g)
+    if args.transform or args.only_transform:
+        bench_transform(rows, args.seconds)
     print(
         f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, device {args.device}, "
         f"threads {torch.get_num_threads()}"

@@ -228,3 +228,21 @@ def test_visual_odometry_translation_is_scaled_profile_difference():
     assert float(vtrans) == pytest.approx(1.0, abs=1e-4) and float(vrot) == 0.0
     vtrans, _ = vo.step(a + 0.2)  # 0.19 * 100 = 19 -> capped at vtrans_max
     assert float(vtrans) == pytest.approx(3.0)
+
+
+def test_uint8_template_is_exact_block_mean():
+    cfg = RatSLAMConfig(
+        template_x_size=7, template_y_size=3, vt_shift_match=1, vt_step_match=1, image_crop_x_min=1
+    )
+    lv = LocalViewCells(cfg, 2)
+    g = torch.Generator().manual_seed(5)
+    img = torch.randint(0, 256, (2, 10, 30, 3), generator=g, dtype=torch.uint8)
+    view = lv.preprocess(img)
+    # crop columns 1..29 -> blocks of 29 // 7 = 4 columns (28 used), rows 10 // 3 = 3 (9 used)
+    x = img[:, :9, 1:29].to(torch.float64).mean(-1) / 255.0
+    expect = x.reshape(2, 3, 3, 7, 4).mean(dim=(2, 4))
+    assert float((view.double() - expect).abs().max()) < 1e-7
+    grey = img[..., 0]
+    expect_grey = (grey[:, :9, 1:29].to(torch.float64) / 255.0).reshape(2, 3, 3, 7, 4).mean(dim=(2, 4))
+    assert float((lv.preprocess(grey).double() - expect_grey).abs().max()) < 1e-7
+    assert float((lv.preprocess(grey.float() / 255).double() - expect_grey).abs().max()) < 1e-6

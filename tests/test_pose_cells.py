@@ -271,3 +271,60 @@ def test_batched_equals_separate():
     for i, p in enumerate(singles):
         assert float((batched.activity[i] - p.activity[0]).abs().max()) < 1e-6
         assert torch.allclose(batched.centre[i], p.centre[0], atol=1e-5)
+
+
+def test_step_many_equals_repeated_steps():
+    cfg = RatSLAMConfig.from_preset("irat")
+    g = torch.Generator().manual_seed(3)
+    vt = torch.rand(2, 6, generator=g) * 0.04 - 0.01  # cells of 1.5 cm: up to ~2 cells per frame
+    vr = torch.rand(2, 6, generator=g) - 0.5
+    dt = torch.ones(2, 6)
+    a, b = PoseCellNetwork(cfg, batch_size=2), PoseCellNetwork(cfg, batch_size=2)
+    for pc in (a, b):  # stream 1 starts from a uniform field: its first frame dies and re-seeds
+        pc.reset(cell=torch.tensor([[2, 3, 4], [7, 1, 30]]))
+        pc.activity[1] = 1.0 / pc.activity[1].numel()
+    for f in range(6):
+        a.step(vt[:, f], vr[:, f], dt[:, f])
+    centre = b.step_many(vt, vr, dt)
+    assert torch.equal(a.activity, b.activity)
+    assert torch.equal(a.centre, centre) and torch.equal(b.centre, centre)
+    # the re-seeded stream restarted from its stored centre: one unit moved by the 6 frames only
+    assert float(b.activity[1].sum()) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_sparse_region_with_two_distant_packets_equals_full_grid():
+    cfg = RatSLAMConfig.from_preset("virtual_tour")  # 80 x 80 x 35
+    a = PoseCellNetwork(cfg, batch_size=1, method="auto", dtype=torch.float64)
+    b = PoseCellNetwork(cfg, batch_size=1, method="full", dtype=torch.float64)
+    for pc in (a, b):  # a second packet 40 cells away in x and y, same theta: only theta can be windowed
+        pc.reset(cell=torch.tensor([[5, 5, 10]]))
+        pc.activity[0, 45, 45, 10] = 0.8
+    regions = []
+    orig = a._packet_region
+    a._packet_region = lambda t, r: regions.append(orig(t, r)) or regions[-1]
+    for i in range(8):
+        vt = torch.tensor([0.6 if i % 2 else -0.9])
+        vr = torch.tensor([0.1])
+        a.step(vt, vr, torch.ones(1))
+        b.step(vt, vr, torch.ones(1))
+    used = [r for r in regions if r is not None]
+    assert used and all(r[0].shape[1:3] == (80, 80) and r[0].shape[3] < 35 for r in used)
+    assert float((a.activity - b.activity).abs().max()) < 1e-9
+    assert a.packet_count() == 2
+
+
+def test_sparse_region_is_no_larger_than_packet_plus_margins():
+    cfg = RatSLAMConfig.from_preset("virtual_tour")
+    pc = PoseCellNetwork(cfg, batch_size=1)
+    pc.reset(cell=torch.tensor([[40, 40, 17]]))
+    pc.step(torch.zeros(1), torch.zeros(1), torch.ones(1))  # one attractor step from a single cell
+    zero = torch.zeros(1, dtype=torch.float64)
+    flat, th_index = pc._packet_region(zero, zero)
+    # the block spans the packet's support (read off the non-zero cells) + kernel margin 3 + 2 + 1 cell
+    nz = pc.activity[0].nonzero()
+    ext = int((nz - torch.tensor([40, 40, 17])).abs().max())
+    assert 1 <= ext <= 5  # a point spreads at most 3 + 2 cells in one step; global inhibition trims it
+    size = 2 * (ext + 6) + 1
+    assert tuple(flat.shape) == (1, size, size, size)
+    assert th_index[0].tolist() == [(17 - size // 2 + k) % 35 for k in range(size)]
+    assert int(flat[0, size // 2, size // 2, size // 2]) == (40 * 80 + 40) * 35 + 17  # centred on the peak

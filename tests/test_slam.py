@@ -300,3 +300,49 @@ def test_inactive_streams_are_untouched_and_clear_restarts():
     assert slam.num_templates.tolist()[1] == 0 and slam.num_exps.tolist() == [n0, 0]
     out = slam.step(torch.stack([frames[0], frames[0]]), vtrans=0.0, vrot=0.0, dt=0.1)
     assert out["new_template"].tolist() == [False, True] and out["exp_id"][1].item() == 0
+
+
+def test_step_odometry_equals_odometry_only_steps():
+    frames = _loop_frames(12, seed=8, laps=1)
+    pair = [torch.stack([f, f.flip(1)]) for f in frames]
+    g = torch.Generator().manual_seed(8)
+    vt = torch.rand(2, 5, generator=g) * 2
+    vr = torch.rand(2, 5, generator=g) - 0.5
+    act = torch.tensor([True, False])
+    ref, fast = RatSLAM(CFG, batch_size=(2,)), RatSLAM(CFG, batch_size=(2,))
+    for i in range(4):
+        for slam in (ref, fast):
+            slam.step(pair[i], vtrans=1.0, vrot=0.3, dt=0.1)
+        for f in range(5):
+            ref.step(None, vtrans=vt[:, f], vrot=vr[:, f], dt=0.1, active=act if i == 2 else None)
+        centre = fast.step_odometry(vt, vr, 0.1, active=act if i == 2 else None)
+        assert _same_state(_state_copy(ref), _state_copy(fast)), i
+        assert torch.equal(centre, ref.pose_cells.centre)
+    assert ref.frame.tolist() == [4 + 20, 4 + 15]  # stream 1 was inactive for one batch of 5 frames
+
+
+def test_step_odometry_rejects_bad_input_before_changing_state():
+    slam = RatSLAM(CFG, batch_size=(2,))
+    slam.step(torch.stack(_loop_frames(12, seed=9, laps=1)[:2]), vtrans=1.0, vrot=0.0, dt=0.1)
+    before = _state_copy(slam)
+    for kwargs, match in (
+        (dict(vtrans=torch.ones(2, 3), vrot=torch.ones(2, 4)), "vrot"),
+        (dict(vtrans=torch.ones(3, 3), vrot=torch.ones(3, 3)), "vtrans"),
+        (dict(vtrans=torch.ones(2, 3), vrot=torch.ones(2, 3), dt=-1.0), "dt"),
+        (dict(vtrans=torch.full((2, 3), float("nan")), vrot=torch.ones(2, 3)), "vtrans"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            slam.step_odometry(**kwargs)
+        assert _same_state(before, _state_copy(slam))
+
+
+def test_step_flat_matches_step():
+    frames = _loop_frames(12, seed=10, laps=1)
+    a, b = RatSLAM(CFG, batch_size=(2, 1)), RatSLAM(CFG, batch_size=(2, 1))
+    for f in frames[:6]:
+        img = torch.stack([f, f.flip(1)])[:, None]
+        td = a.step(img, vtrans=1.0, vrot=0.2, dt=0.1)
+        flat = b.step_flat(img, vtrans=1.0, vrot=0.2, dt=0.1)
+        assert td.batch_size == torch.Size([2, 1]) and set(flat) == set(td.keys())
+        for k, v in flat.items():
+            assert v.shape[0] == 2 and torch.equal(v, td[k].reshape(2, *v.shape[1:])), k

@@ -296,3 +296,35 @@ def test_topology_graph_coarsening_and_plot():
     assert g.blocked[0, 3].tolist() == [False, False, True, False]
     ax = g.plot(0, poses, current=3, masks={"known": g.neighbours[0, :4] >= 0})
     assert len(ax.patches) + len(ax.texts) > 0
+
+
+def test_motion_frames_fast_path_equals_frame_by_frame_ratslam():
+    """view_frames="last": the transform's one-call path integration of the motion frames leaves RatSLAM
+    exactly where feeding every frame through RatSLAM.step (odometry-only, then the last frame) does."""
+    from torchrl_ratslam.ratslam import RatSLAM
+
+    env = _maze_env("blodgett", batch=2)
+    ref = RatSLAM("maze", batch_size=(2,))
+    g = torch.Generator().manual_seed(11)
+    td = env.reset()
+
+    def feed(obs, teleported):
+        px, odo, dt = obs["pixels"], obs["odometry"].double(), obs["dt"].double()
+        if teleported:
+            odo = torch.zeros_like(odo)
+        F = px.shape[1]
+        for f in range(F - 1):
+            ref.step(None, vtrans=odo[:, f, 0], vrot=odo[:, f, 1], dt=dt[:, f])
+        return ref.step(px[:, -1], vtrans=odo[:, -1, 0], vrot=odo[:, -1, 1], dt=dt[:, -1])
+
+    ref.teleport(True)
+    out = feed(td, teleported=True)
+    assert torch.equal(td["node"], out["exp_id"])
+    for _ in range(25):
+        td = env.step(td.set("action", torch.randint(0, 4, (2,), generator=g)))["next"]
+        out = feed(td, teleported=False)
+        assert torch.equal(td["node"], out["exp_id"])
+        assert torch.equal(td["node_pose"], out["pose"].float())
+    slam = env.transform.slam
+    for k, v in ref.state_dict().items():
+        assert torch.equal(v, slam.state_dict()[k]), k

@@ -231,6 +231,10 @@ class ExperienceMap:
         dt = self._vec("dt", dt, allow_scalar=True)
         if bool((dt < 0).any()):
             raise ValueError("ExperienceMap: dt has negative entries: expected dt >= 0")
+        self._integrate(vtrans, vrot, dt)
+
+    def _integrate(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> None:
+        """:meth:`integrate_odometry` on already validated ``(B,)`` tensors of this map's dtype/device."""
         facing = wrap_angle(self.accum_facing + vrot * dt)
         step = vtrans * dt
         self.accum_facing = facing
@@ -300,6 +304,14 @@ class ExperienceMap:
         allow = self._mask("allow_create", allow_create)
         act = self._mask("active", active)
         # from here on nothing can fail: inputs are valid
+        return self._update(pc, vt, vt_rad, allow, act)
+
+    def _update(
+        self, pc: torch.Tensor, vt: torch.Tensor, vt_rad: torch.Tensor, allow: torch.Tensor, act: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`update` on validated inputs: ``pc (B, 3)`` and ``vt_rad (B,)`` of this map's dtype,
+        ``vt (B,)`` int64 >= 0, ``allow`` / ``act`` (B,) bool, all on this map's device."""
+        B, dev = self.batch_size, self.device
         self._apply_rule(pc, vt, vt_rad, allow, act)
         self._relax(allow & act)
         self.prev_vt = torch.where(act, vt, self.prev_vt)
@@ -471,8 +483,8 @@ class ExperienceMap:
         )
         node_scale = self.config.exp_correction / deg.clamp(min=1.0)  # (M+1,)
         # per-link scales: the source end moves by +alpha/deg * error, the destination end by -alpha/deg
-        s_src = node_scale.index_select(0, gsrc)
-        s_dst = -node_scale.index_select(0, gdst)
+        scale = node_scale.index_select(0, idx).reshape(2, L)  # (source ends, destination ends)
+        scale[1].neg_()
         d = self.link_d[:, :Lm].reshape(-1)
         heading = self.link_heading[:, :Lm].reshape(-1)
         facing = self.link_facing[:, :Lm].reshape(-1)
@@ -486,7 +498,7 @@ class ExperienceMap:
         err = P.new_empty(3, L)
         ex, ey, ef = err[0], err[1], err[2]
         ang, trig, corr = P.new_empty(L), P.new_empty(L), P.new_empty(3, 2 * L)
-        c_src, c_dst = corr[:, :L], corr[:, L:]
+        corr_ends = corr.view(3, 2, L)  # corrections of the source ends, then of the destination ends
         inv_two_pi = 1.0 / _TWO_PI
         for _ in range(loops):
             torch.index_select(P, 1, idx, out=G)  # source ends, then destination ends
@@ -499,8 +511,7 @@ class ExperienceMap:
             ef.sub_(facing)  # facing error th_j - th_i - facing, wrapped to [-pi, pi]
             torch.mul(ef, inv_two_pi, out=trig)
             ef.sub_(trig.round_(), alpha=_TWO_PI)
-            torch.mul(err, s_src, out=c_src)
-            torch.mul(err, s_dst, out=c_dst)
+            torch.mul(err[:, None, :], scale, out=corr_ends)
             P.index_add_(1, idx, corr)
         P[2] = wrap_angle(P[2])
         poses = P[:, :M].T.reshape(B, Nm, 3)

@@ -5,7 +5,8 @@ per-stream counts. Matching is one set of tensor operations over all templates o
 
 1. Template of the current frame (DESIGN.md section 4): crop, grey (mean of RGB), block-mean resize to
    ``template_x_size x template_y_size`` (OpenRatSLAM block sizes: ``crop_width // template_x_size``;
-   the remainder columns/rows at the far edge are dropped), scale to [0, 1], then optional
+   the remainder columns/rows at the far edge are dropped), scale to [0, 1] (uint8 images: the exact
+   integer sum of each block divided by ``255 * pixels``), then optional
    ``vt_normalisation`` and ``vt_patch_normalise``.
 2. Candidates: templates whose mean differs from the current one by at most
    ``vt_match_threshold + 0.005`` (OpenRatSLAM's pre-filter).
@@ -148,13 +149,24 @@ class LocalViewCells:
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
         """Images ``(B, H, W[, 3])`` -> templates ``(B, ty, tx)`` in [0, 1]."""
         c = self.config
-        grey = image_to_grey(images.to(self.device), self.dtype)
-        H, W = grey.shape[-2:]
+        images = images.to(self.device)
+        rgb = images.dim() == 4
+        H, W = images.shape[1:3]
         self.check_image_size(H, W)
         x0, x1, y0, y1 = self.crop_bounds(H, W)
-        bx, by = (x1 - x0) // c.template_x_size, (y1 - y0) // c.template_y_size
-        crop = grey[:, y0 : y0 + by * c.template_y_size, x0 : x0 + bx * c.template_x_size]
-        view = crop.reshape(-1, c.template_y_size, by, c.template_x_size, bx).mean(dim=(2, 4))
+        ty, tx = c.template_y_size, c.template_x_size
+        bx, by = (x1 - x0) // tx, (y1 - y0) // ty
+        if images.dtype == torch.uint8:
+            # exact integer block sums (over the block's pixels and, for RGB, channels), one division
+            crop = images[:, y0 : y0 + by * ty, x0 : x0 + bx * tx]
+            nc = 3 if rgb else 1
+            s = crop.reshape(-1, ty * by, tx, bx * nc).sum(dim=3, dtype=torch.int32)
+            s = s.reshape(-1, ty, by, tx).sum(dim=2)
+            view = s.to(self.dtype) / (255.0 * by * bx * nc)
+        else:
+            grey = image_to_grey(images, self.dtype)
+            crop = grey[:, y0 : y0 + by * ty, x0 : x0 + bx * tx]
+            view = crop.reshape(-1, ty, by, tx, bx).mean(dim=(2, 4))
         if c.vt_normalisation > 0:
             mean = view.mean(dim=(1, 2), keepdim=True)
             scaled = torch.clamp(view * (c.vt_normalisation / mean.clamp(min=1e-12)), 0.0, 1.0)

@@ -20,8 +20,9 @@ convolutions, applied as small banded circulant matrix products along x, y and t
 products per step instead of a dense 7^3 / 5^3 stencil; equal to the dense convolution up to float
 rounding). On large grids
 (``method="auto"`` and more than 40,000 cells) the whole step runs on the sub-torus around the active
-packet whenever all non-zero activity lies inside it (activity outside the packet is exactly zero after
-global inhibition), which gives the same result as the full grid at a fraction of the cost.
+packet that holds all non-zero activity plus the distance the step can spread it (activity outside the
+packet is exactly zero after global inhibition), which gives the same result as the full grid at a
+fraction of the cost.
 
 Example:
     >>> import torch
@@ -43,7 +44,7 @@ from torchrl_ratslam.ratslam.config import RatSLAMConfig
 __all__ = ["PoseCellNetwork", "gaussian_kernel_1d", "circulant"]
 
 _SPARSE_MIN_CELLS = 40_000
-_PACKET_HALF_WIDTH = 8  # cells around the argmax searched for activity in sparse mode
+_ROLL_MAX_CELLS = 40_000  # up to this many cells a rolled copy is cheaper than shifted-slice updates
 
 
 def gaussian_kernel_1d(width: int, std: float, dtype=torch.float64) -> torch.Tensor:
@@ -111,6 +112,8 @@ class PoseCellNetwork:
         self._ke = gaussian_kernel_1d(config.pc_w_e_dim, config.pc_w_e_var)
         self._ki = gaussian_kernel_1d(config.pc_w_i_dim, config.pc_w_i_var)
         self._circ_cache: dict[tuple[str, int], torch.Tensor] = {}
+        self._tab: dict | None = None
+        self._centre_stale = False  # only inside step_many: the centre is read out after its last frame
         self.activity = torch.zeros(self.B, X, X, TH, device=self.device, dtype=dtype)
         self.centre = torch.zeros(self.B, 3, device=self.device, dtype=dtype)
         cap = max(1, int(capacity))
@@ -253,7 +256,7 @@ class PoseCellNetwork:
         """Attractor dynamics then path integration for speeds ``vtrans`` (m/s), ``vrot`` (rad/s)
         over ``dt`` (s), each (B,). Streams with ``active`` (B,) False keep their state.
         Returns the packet centre ``(B, 3)`` in cells."""
-        if active is not None:
+        if active is not None and not bool(active.all()):
             old_a, old_c = self.activity, self.centre
             self._step_all(vtrans, vrot, dt)
             act = active.to(self.device)
@@ -262,24 +265,45 @@ class PoseCellNetwork:
             return self.centre
         return self._step_all(vtrans, vrot, dt)
 
-    def _step_all(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    def step_many(
+        self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, active: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``F`` consecutive :meth:`step` calls for speeds ``vtrans``, ``vrot`` and ``dt``, each (B, F).
+
+        Gives exactly the state of ``F`` calls of :meth:`step`; the packet centre is read out only after
+        the last frame (a frame whose activity dies re-seeds at the centre of its input, as :meth:`step`
+        does). Returns the final centre ``(B, 3)``."""
+        F = vtrans.shape[1]
+        if active is not None and not bool(active.all()):
+            for f in range(F):
+                self.step(vtrans[:, f], vrot[:, f], dt[:, f], active=active)
+            return self.centre
+        for f in range(F):
+            self._step_all(vtrans[:, f], vrot[:, f], dt[:, f], read_centre=f == F - 1)
+        return self.centre
+
+    def _step_all(
+        self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, read_centre: bool = True
+    ) -> torch.Tensor:
         cfg = self.config
-        trans = (
-            vtrans.to(self.device, torch.float64) * dt.to(self.device, torch.float64)
-        ) / cfg.pc_cell_x_size
-        rot = (vrot.to(self.device, torch.float64) * dt.to(self.device, torch.float64)) / cfg.pc_c_size_th
-        region = self._packet_region(trans, rot) if self._use_sparse() else None
+        dt64 = dt.to(self.device, torch.float64)
+        trans = vtrans.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_cell_x_size)
+        rot = vrot.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_c_size_th)
         P = None
-        if region is not None:
-            sub = self._advance(self.activity[region], trans, rot, region[3][:, 0, 0, :], allow_reseed=False)
-            if sub is not None:
-                P = torch.zeros_like(self.activity)
-                P[region] = sub
+        if self._use_sparse():
+            region = self._packet_region(trans, rot)
+            if region is not None:
+                flat, th_index = region
+                sub = self._advance(torch.take(self.activity, flat), trans, rot, th_index, allow_reseed=False)
+                if sub is not None:
+                    P = torch.zeros_like(self.activity)
+                    P.view(-1).index_copy_(0, flat.reshape(-1), sub.reshape(-1))
         if P is None:
-            th_index = torch.arange(self.shape[2], device=self.device)[None, :].expand(self.B, -1)
-            P = self._advance(self.activity, trans, rot, th_index, allow_reseed=True)
+            P = self._advance(self.activity, trans, rot, self._tables()["th_index"], allow_reseed=True)
         self.activity = P
-        self.centre = self._find_centre(self.activity)
+        if read_centre:
+            self.centre = self._find_centre(P)
+        self._centre_stale = not read_centre
         return self.centre
 
     def _use_sparse(self) -> bool:
@@ -287,44 +311,85 @@ class PoseCellNetwork:
         return self.method == "auto" and X * Y * TH > _SPARSE_MIN_CELLS
 
     def _packet_region(self, trans: torch.Tensor, rot: torch.Tensor):
-        """Index tuple of a sub-torus (same extent for every stream) holding all non-zero activity
-        plus the margin the step can spread it by, or ``None`` when the full grid is needed."""
+        """A sub-torus (same extent for every stream, centred on each stream's argmax) holding all
+        non-zero activity plus the margin the step can spread it by, as ``(flat, th_index)``: the flat
+        indices ``(B, sx, sy, st)`` of its cells into ``activity`` and the theta layer of each of its
+        theta slots ``(B, st)``; or ``None`` when it would cover the full grid.
+
+        The extent is measured exactly on the per-axis slab maxima: every positive cell lies within
+        ``e_a`` cells (circularly) of the argmax along axis ``a``, where ``e_a`` is the farthest
+        positive slab of that axis. The sub-torus spans ``e_a + margin + shift`` cells either side
+        (``margin``: kernel half-widths; ``shift``: the path integration distance); an axis it would
+        wrap onto itself is taken whole. All activity the step creates then lies inside it, and the
+        circular convolutions on it equal those on the full grid."""
         B = self.B
         X, Y, TH = self.shape
-        P = self.activity
-        flat = P.reshape(B, -1).argmax(dim=1)
-        cx, cy, cth = flat // (Y * TH), (flat // TH) % Y, flat % TH
-        h = _PACKET_HALF_WIDTH
         margin = self.config.pc_w_e_dim // 2 + self.config.pc_w_i_dim // 2
         shift_xy = int(math.ceil(float(trans.abs().max()))) + 1
         shift_th = int(math.ceil(float(rot.abs().max()))) + 1
-        half = (h + margin + shift_xy, h + margin + shift_xy, h + margin + shift_th)
-        sizes = []
-        for n, hh in zip(self.shape, half, strict=True):
-            sizes.append(n if 2 * hh + 1 >= n else 2 * hh + 1)
-        if all(s == n for s, n in zip(sizes, self.shape, strict=True)):
+        pad = (margin + shift_xy, margin + shift_xy, margin + shift_th)
+        if all(2 * p + 1 >= n for p, n in zip(pad, self.shape, strict=True)):
             return None
-        # all non-zero cells must lie within +-h of the argmax on every windowed axis
-        ar = torch.arange(B, device=self.device)
-        offs = [torch.arange(-h, h + 1, device=self.device)] * 3
-        wx = (cx[:, None] + offs[0]) % X
-        wy = (cy[:, None] + offs[1]) % Y
-        wt = (cth[:, None] + offs[2]) % TH
-        inner = P[ar[:, None, None, None], wx[:, :, None, None], wy[:, None, :, None], wt[:, None, None, :]]
-        if not torch.equal((inner > 0).sum(dim=(1, 2, 3)), (P > 0).sum(dim=(1, 2, 3))):
+        P = self.activity
+        m = P.amax(dim=3)  # (B, X, Y)
+        cell = self._argmax_cell(P, m)
+        th_full = 2 * pad[2] + 1 >= TH
+        slabs = [m.amax(dim=2), m.amax(dim=1)]  # (B, X), (B, Y)
+        slabs.append(torch.zeros_like(P[:, 0, 0]) if th_full else P.reshape(B, X * Y, TH).amax(dim=1))
+        t = self._tables()
+        d = torch.remainder(t["pos"] - cell.index_select(1, t["axis"]), t["n"])  # (B, X+Y+TH)
+        dist = torch.where(torch.cat(slabs, dim=1) > 0, torch.minimum(d, t["n"] - d), 0)
+        ext = torch.stack([dist[:, :X].amax(), dist[:, X : X + Y].amax(), dist[:, X + Y :].amax()])
+        sizes = [
+            n if 2 * (e + p) + 1 >= n or (a == 2 and th_full) else 2 * (e + p) + 1
+            for a, (n, e, p) in enumerate(zip(self.shape, ext.tolist(), pad, strict=True))
+        ]
+        if sizes == list(self.shape):
             return None
         idx = []
-        for c, n, s in zip((cx, cy, cth), self.shape, sizes, strict=True):
+        for a, (n, s) in enumerate(zip(self.shape, sizes, strict=True)):
             if s == n:
-                idx.append(torch.arange(n, device=self.device)[None, :].expand(B, n))
+                idx.append(t["arange"][a][None, :].expand(B, n))
             else:
-                idx.append((c[:, None] + torch.arange(s, device=self.device) - s // 2) % n)
-        return (
-            ar[:, None, None, None],
-            idx[0][:, :, None, None],
-            idx[1][:, None, :, None],
-            idx[2][:, None, None, :],
-        )
+                idx.append(torch.remainder(cell[:, a : a + 1] + (t["arange"][a][:s] - s // 2), n))
+        stride = (Y * TH, TH, 1)
+        ix = (idx[0] * stride[0] + t["batch"][:, None] * (X * Y * TH))[:, :, None, None]
+        flat = ix + (idx[1] * stride[1])[:, None, :, None] + idx[2][:, None, None, :]
+        return flat, idx[2]
+
+    def _tables(self) -> dict:
+        """Per-grid constants, built once: index ranges, the packet read-out window and its angles,
+        and the per-position axis tables used by the sparse-region check."""
+        if self._tab is not None:
+            return self._tab
+        X, Y, TH = self.shape
+        dev, dt = self.device, self.dtype
+        r = self.config.pc_cells_to_avg
+        off = torch.arange(-r, r + 1, device=dev)
+        heading = torch.arange(TH, device=dev, dtype=torch.float64) * (2 * math.pi / TH)
+        heading = heading[None, :] + torch.tensor([[0.0], [math.pi]], dtype=torch.float64, device=dev)
+        win, trig = [], []
+        for n in self.shape:
+            pos = (torch.arange(n, device=dev)[:, None] + off[None, :]) % n  # (n, 2r+1)
+            ang = pos.to(dt) * (2 * math.pi / n)
+            win.append(pos)
+            trig.append(torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1))
+        self._tab = {
+            "batch": torch.arange(self.B, device=dev),
+            "arange": [torch.arange(n, device=dev) for n in self.shape],
+            "th_index": torch.arange(TH, device=dev)[None, :].expand(self.B, TH),
+            # per direction (forward, backwards): max(c, 0), max(-c, 0), |c| of c = (cos, sin)(heading)
+            "heading_w": _heading_weights(torch.stack([torch.cos(heading), torch.sin(heading)], dim=1), 1),
+            "win": torch.cat(win),  # (X+Y+TH, 2r+1) window positions around each centre coordinate
+            "trig": torch.cat(trig),  # (X+Y+TH, 2r+1, 2) sin, cos of those positions' angles
+            "base": torch.tensor([0, X, X + Y], device=dev),
+            "scale": torch.tensor([n / (2 * math.pi) for n in self.shape], device=dev, dtype=dt),
+            "dims": torch.tensor(self.shape, device=dev, dtype=dt),
+            "pos": torch.cat([torch.arange(n, device=dev) for n in self.shape]),
+            "axis": torch.cat([torch.full((n,), a, device=dev) for a, n in enumerate(self.shape)]),
+            "n": torch.cat([torch.full((n,), n, device=dev) for n in self.shape]),
+        }
+        return self._tab
 
     def _circ(self, which: str, n: int) -> torch.Tensor:
         key = (which, n)
@@ -333,13 +398,22 @@ class PoseCellNetwork:
             self._circ_cache[key] = circulant(k, n).to(self.device, self.dtype)
         return self._circ_cache[key]
 
-    def _conv3(self, P: torch.Tensor, which: str) -> torch.Tensor:
-        """Separable circular 3-D convolution of ``P (B, x, y, th)`` with kernel ``which`` ('e' or 'i')."""
+    def _conv3(self, P: torch.Tensor, which: str, subtract_from: torch.Tensor | None = None) -> torch.Tensor:
+        """Separable circular 3-D convolution of ``P (B, x, y, th)`` with kernel ``which`` ('e' or 'i');
+        with ``subtract_from`` (same shape) returns ``subtract_from - conv(P)``.
+
+        Each 1-D convolution is one batched matrix product ``C @ Q_b^T`` whose input is the previous
+        result viewed with the convolved axis last: the output has that axis first (after B), so three
+        products cycle the layout (x, y, th) -> (th, x, y) -> (y, th, x) -> (x, y, th) without copies."""
         B, nx, ny, nt = P.shape
-        Q = torch.matmul(self._circ(which, nx), P.reshape(B, nx, ny * nt)).reshape(B, nx, ny, nt)
-        Q = torch.matmul(self._circ(which, ny), Q.transpose(1, 2).reshape(B, ny, nx * nt))
-        Q = Q.reshape(B, ny, nx, nt).transpose(1, 2)
-        return torch.matmul(Q, self._circ(which, nt).T)
+        Q = torch.matmul(self._circ(which, nt), P.reshape(B, nx * ny, nt).transpose(1, 2))  # (B, th, x, y)
+        Q = torch.matmul(self._circ(which, ny), Q.reshape(B, nt * nx, ny).transpose(1, 2))  # (B, y, th, x)
+        Qt = Q.reshape(B, ny * nt, nx).transpose(1, 2)
+        Cx = self._circ(which, nx)
+        if subtract_from is None:
+            return torch.matmul(Cx, Qt).reshape(B, nx, ny, nt)
+        out = torch.baddbmm(subtract_from.reshape(B, nx, ny * nt), Cx.expand(B, nx, nx), Qt, alpha=-1.0)
+        return out.reshape(B, nx, ny, nt)
 
     def _advance(
         self,
@@ -351,86 +425,107 @@ class PoseCellNetwork:
     ) -> torch.Tensor | None:
         """Attractor + path integration on a torus-shaped block ``P (B, x, y, th)`` whose theta slots
         hold layers ``th_index (B, th)``. Returns ``None`` if activity died and ``allow_reseed`` is off."""
-        P = self._conv3(P, "e")
-        P = P - self._conv3(P, "i")
-        P = torch.clamp(P - self.config.pc_global_inhib, min=0.0)
+        E = self._conv3(P, "e")
+        P = self._conv3(E, "i", subtract_from=E)  # E - K_i * E
+        P = P.sub_(self.config.pc_global_inhib).clamp_(min=0.0)
         total = P.sum(dim=(1, 2, 3))
-        dead = total <= 0
-        if bool(dead.any()):
+        if float(total.min()) <= 0:
             if not allow_reseed:
                 return None
-            P = self._reseed(P, dead)
+            P = self._reseed(P, total <= 0)
             total = P.sum(dim=(1, 2, 3))
-        P = P / total[:, None, None, None]
-        P = self._rotate(P, rot)
-        P = self._translate(P, trans, th_index)
-        return P
+        if bool(rot.any()):
+            P = self._rotate(P, rot, scale=1.0 / total)  # normalisation folded into the rotation
+        else:
+            P = P.div_(total[:, None, None, None])
+        return self._translate(P, trans, th_index)
 
     def _reseed(self, P: torch.Tensor, dead: torch.Tensor) -> torch.Tensor:
         """Streams whose activity died (e.g. a uniform field) get one unit at their last centre."""
-        c = torch.round(self.centre).long() % torch.tensor(self.shape, device=self.device)
+        centre = self._find_centre(self.activity) if self._centre_stale else self.centre
+        c = torch.round(centre).long() % torch.tensor(self.shape, device=self.device)
         seed = torch.zeros_like(P)
         ar = torch.arange(self.B, device=self.device)
         seed[ar, c[:, 0], c[:, 1], c[:, 2]] = 1.0
         return torch.where(dead[:, None, None, None], seed, P)
 
-    def _rotate(self, P: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
-        """Shift along theta by ``rot (B,)`` cells: blend of floor and floor+1 circular shifts."""
-        if not bool((rot != 0).any()):
-            return P
-        B, _, _, th = P.shape
+    def _rotate(self, P: torch.Tensor, rot: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+        """Shift along theta by ``rot (B,)`` cells: ``out[k] = (1-f) P[k-s] + f P[k-s-1]`` with
+        ``s = floor(rot)``, ``f = rot - s`` (circular), optionally times ``scale (B,)``; one batched
+        matrix product with a per-stream two-band circulant."""
+        B, nx, ny, nt = P.shape
         fl = torch.floor(rot)
         frac = (rot - fl).to(P.dtype)
-        base = torch.arange(th, device=P.device)
-        out = []
-        for s in (fl.long(), fl.long() + 1):
-            idx = (base[None, :] - s[:, None]) % th  # out[k] = P[k - s]
-            out.append(P.gather(3, idx[:, None, None, :].expand_as(P)))
-        return out[0] * (1 - frac)[:, None, None, None] + out[1] * frac[:, None, None, None]
+        s = fl.long()
+        k = torch.arange(nt, device=P.device)
+        diff = (k[None, :] - k[:, None]) % nt  # diff[m, k] = (k - m) mod nt
+        w_lo, w_hi = 1 - frac, frac
+        if scale is not None:
+            w_lo, w_hi = w_lo * scale.to(P.dtype), w_hi * scale.to(P.dtype)
+        R = (diff == (s % nt)[:, None, None]) * w_lo[:, None, None]
+        R = R + (diff == ((s + 1) % nt)[:, None, None]) * w_hi[:, None, None]  # (B, m, k)
+        return torch.bmm(P.reshape(B, nx * ny, nt), R).reshape(B, nx, ny, nt)
 
     def _translate(self, P: torch.Tensor, trans: torch.Tensor, th_index: torch.Tensor) -> torch.Tensor:
         """Move each theta layer by ``trans (B,)`` cells along its heading (sub-stepped to <= 1 cell).
 
-        ``th_index (B, th)``: which layer each theta slot of ``P`` holds (all layers on the full grid)."""
-        if not bool((trans != 0).any()):
-            return P
-        heading = th_index.to(torch.float64) * (2 * math.pi / self.shape[2])
+        ``th_index (B, th)``: which layer each theta slot of ``P`` holds (all layers on the full grid).
+        Each sub-step moves a layer by ``d = v * (cos, sin)(heading)`` cells, ``v = |trans| / n_sub``
+        (heading + pi when ``trans < 0``), as a linear-interpolation shift along x, then along y
+        (:func:`_shift_axis`). Since ``v >= 0`` the weights are ``v`` times per-heading constants:
+        ``max(d, 0) = v max(c, 0)``, ``max(-d, 0) = v max(-c, 0)``, ``1 - |d| = 1 - v |c|``."""
         speed = trans.abs()
-        ang = heading + torch.where(trans < 0, math.pi, 0.0)[:, None]  # (B, th)
-        n_sub = torch.clamp(torch.ceil(speed), min=1).long()  # per-stream sub-steps (batched == separate)
-        step = speed / n_sub
-        dx_all = step[:, None] * torch.cos(ang)
-        dy_all = step[:, None] * torch.sin(ang)
-        for s in range(int(n_sub.max())):
-            live = (s < n_sub)[:, None].to(torch.float64)
-            dx = (dx_all * live).to(P.dtype)[:, None, None, :]
-            dy = (dy_all * live).to(P.dtype)[:, None, None, :]
-            P = _shift_axis(P, dx, 1)
-            P = _shift_axis(P, dy, 2)
+        top = float(speed.max())
+        if top == 0:
+            return P
+        n_max = max(math.ceil(top), 1)
+        backwards = (trans < 0).long()
+        if th_index is self._tables()["th_index"]:
+            cw = self._tables()["heading_w"][backwards]  # (B, 3, 2, TH)
+        else:
+            heading = th_index.to(torch.float64) * (2 * math.pi / self.shape[2])
+            ang = heading + backwards[:, None].to(torch.float64) * math.pi  # (B, th)
+            cw = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=1), dim=1)
+        n_sub = torch.clamp(torch.ceil(speed), min=1)  # per-stream sub-steps (batched == separate)
+        v = speed / n_sub
+        for s in range(n_max):
+            vs = (v * (s < n_sub)) if n_max > 1 else v
+            w = (vs[:, None, None, None] * cw).to(P.dtype)[:, :, :, None, None, :]  # (B, 3, 2, 1, 1, th)
+            pos, neg = w[:, 0], w[:, 1]
+            keep = 1 - w[:, 2]
+            P = _shift_axis(P, keep[:, 0], pos[:, 0], neg[:, 0], 1)
+            P = _shift_axis(P, keep[:, 1], pos[:, 1], neg[:, 1], 2)
         return P
 
     # ---------------------------------------------------------------------------------- read-out
-    def _find_centre(self, P: torch.Tensor) -> torch.Tensor:
+    def _argmax_cell(self, P: torch.Tensor, m: torch.Tensor | None = None) -> torch.Tensor:
+        """Cell ``(B, 3)`` of the first maximum of ``P (B, X, Y, TH)`` in flat order (= ``argmax``):
+        the first (x, y) whose theta row holds the maximum, then the first theta in that row."""
         B = P.shape[0]
-        X, Y, TH = self.shape
-        flat = P.reshape(B, -1).argmax(dim=1)
-        cx, cy, cth = flat // (Y * TH), (flat // TH) % Y, flat % TH
-        r = self.config.pc_cells_to_avg
-        off = torch.arange(-r, r + 1, device=P.device)
-        wx, wy, wt = (cx[:, None] + off) % X, (cy[:, None] + off) % Y, (cth[:, None] + off) % TH
-        ar = torch.arange(B, device=P.device)
-        win = P[ar[:, None, None, None], wx[:, :, None, None], wy[:, None, :, None], wt[:, None, None, :]]
-        out = []
-        for marg, w, n in (
-            (win.sum(dim=(2, 3)), wx, X),
-            (win.sum(dim=(1, 3)), wy, Y),
-            (win.sum(dim=(1, 2)), wt, TH),
-        ):
-            ang = w.to(P.dtype) * (2 * math.pi / n)
-            s = (marg * torch.sin(ang)).sum(dim=1)
-            c = (marg * torch.cos(ang)).sum(dim=1)
-            out.append(torch.remainder(torch.atan2(s, c) * (n / (2 * math.pi)), n))
-        return torch.stack(out, dim=1)
+        Y = P.shape[2]
+        if m is None:
+            m = P.amax(dim=3)
+        fxy = m.reshape(B, -1).argmax(dim=1)
+        cx = torch.div(fxy, Y, rounding_mode="floor")
+        cy = fxy - cx * Y
+        cth = P[self._tables()["batch"], cx, cy].argmax(dim=1)
+        return torch.stack([cx, cy, cth], dim=1)
+
+    def _find_centre(self, P: torch.Tensor) -> torch.Tensor:
+        """Packet centre ``(B, 3)``: argmax, then the wrapped +-``pc_cells_to_avg`` window around it,
+        its marginal sums along each axis and their circular means (in cells, in ``[0, n)``)."""
+        t = self._tables()
+        g = self._argmax_cell(P) + t["base"]  # rows of the per-axis window tables
+        w = t["win"][g]  # (B, 3, 2r+1)
+        win = P[
+            t["batch"][:, None, None, None],
+            w[:, 0, :, None, None],
+            w[:, 1, None, :, None],
+            w[:, 2, None, None, :],
+        ]
+        marg = torch.stack([win.sum(dim=(2, 3)), win.sum(dim=(1, 3)), win.sum(dim=(1, 2))], dim=1)
+        sc = (marg[..., None] * t["trig"][g]).sum(dim=2)  # (B, 3, 2): weighted sin, cos sums
+        return torch.remainder(torch.atan2(sc[..., 0], sc[..., 1]) * t["scale"], t["dims"])
 
     def packet_count(self, stream: int = 0, threshold: float = 1e-4) -> int:
         """Number of separate activity packets (connected components on the torus above ``threshold``)."""
@@ -479,16 +574,28 @@ class PoseCellNetwork:
         return fig
 
 
-def _shift_axis(P: torch.Tensor, d: torch.Tensor, dim: int) -> torch.Tensor:
-    """Linear-interpolation circular shift by ``d`` cells (|d| <= 1, broadcast over P) along ``dim``:
-    ``(1-|d|) P + max(d,0) roll(P,+1) + max(-d,0) roll(P,-1)``; conserves the total."""
-    pos = torch.clamp(d, min=0)
-    neg = torch.clamp(-d, min=0)
-    out = P * (1 - pos - neg)
-    if bool((pos != 0).any()):
-        out = out + torch.roll(P, 1, dims=dim) * pos
-    if bool((neg != 0).any()):
-        out = out + torch.roll(P, -1, dims=dim) * neg
+def _heading_weights(cs: torch.Tensor, dim: int) -> torch.Tensor:
+    """``max(c, 0)``, ``max(-c, 0)`` and ``|c|`` of direction components ``cs``, stacked at ``dim``."""
+    return torch.stack([torch.clamp(cs, min=0), torch.clamp(-cs, min=0), cs.abs()], dim=dim)
+
+
+def _shift_axis(
+    P: torch.Tensor, keep: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, dim: int
+) -> torch.Tensor:
+    """Linear-interpolation circular shift along ``dim`` with weights broadcast over ``P``:
+    ``keep * P + pos * roll(P, +1) + neg * roll(P, -1)`` (``keep = 1 - |d|``, ``pos = max(d, 0)``,
+    ``neg = max(-d, 0)`` for shifts ``|d| <= 1``); conserves the total. On large blocks the rolls are
+    read as shifted slices (the body plus the one wrapped slab) instead of rolled copies: fewer
+    memory passes, same arithmetic."""
+    out = P * keep
+    if P.numel() <= _ROLL_MAX_CELLS:
+        out.addcmul_(torch.roll(P, 1, dim), pos)
+        return out.addcmul_(torch.roll(P, -1, dim), neg)
+    n = P.shape[dim]
+    out.narrow(dim, 1, n - 1).addcmul_(P.narrow(dim, 0, n - 1), pos)
+    out.narrow(dim, 0, 1).addcmul_(P.narrow(dim, n - 1, 1), pos)
+    out.narrow(dim, 0, n - 1).addcmul_(P.narrow(dim, 1, n - 1), neg)
+    out.narrow(dim, n - 1, 1).addcmul_(P.narrow(dim, 0, 1), neg)
     return out
 
 

@@ -198,6 +198,24 @@ class RatSLAM:
         ``frozen`` (bool or batch-shaped bool tensor): localise only; no template, experience or link is
         created for those streams. ``active`` (default all): streams with False are left exactly as they
         are (their image and odometry are ignored; e.g. the streams of a batch that were not reset)."""
+        out = self.step_flat(image, vtrans, vrot, dt, frozen=frozen, active=active)
+        bs = tuple(self.batch_size)
+        return TensorDict(
+            {k: v.reshape(bs + tuple(v.shape[1:])) for k, v in out.items()}, batch_size=bs, device=self.device
+        )
+
+    def step_flat(
+        self,
+        image: Any,
+        vtrans: Any = None,
+        vrot: Any = None,
+        dt: Any = None,
+        *,
+        frozen: Any = None,
+        active: Any = None,
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`step`, returning its outputs as a plain dict of tensors with the streams flattened
+        (``(B,)`` or ``(B, 3)``) instead of a batch-shaped TensorDict (cheaper inside a loop)."""
         img = None if image is None else self._flat_image(image)
         vtrans_t = self._flat_scalar("vtrans", vtrans)
         vrot_t = self._flat_scalar("vrot", vrot)
@@ -234,15 +252,15 @@ class RatSLAM:
         self.pose_cells.on_view_template(tid, rad, active=seen)
         centre = self.pose_cells.step(vtrans_t, vrot_t, dt_t, active=act)
         em = self.experience_map
-        em.integrate_odometry(vtrans_t, vrot_t, dt_t)
+        em._integrate(vtrans_t.to(em.dtype), vrot_t.to(em.dtype), dt_t.to(em.dtype))
         em_vt = torch.where(seen, tid, em.prev_vt)
         em_active = act & (seen | (em.prev_vt >= 0))
-        em_out = em.update(
-            centre,
+        em_out = em._update(
+            centre.to(em.dtype),
             em_vt.clamp(min=0),
-            torch.where(seen, rad, torch.zeros_like(rad)),
-            allow_create=~frz,
-            active=em_active,
+            torch.where(seen, rad, torch.zeros_like(rad)).to(em.dtype),
+            ~frz,
+            em_active,
         )
         self.frame = self.frame + act.long()
         return self._output(
@@ -256,14 +274,77 @@ class RatSLAM:
             vrot=vrot_t,
         )
 
+    def step_odometry(self, vtrans: Any, vrot: Any, dt: Any = None, *, active: Any = None) -> torch.Tensor:
+        """``F`` odometry-only frames at once: the same state as ``F`` calls of
+        ``step(None, vtrans[..., f], vrot[..., f], dt[..., f], active=active)``, without their outputs.
+
+        ``vtrans`` (m/s), ``vrot`` (rad/s), ``dt`` (s; default ``1 / camera_hz``): tensors of shape
+        ``(*batch, F)`` (``dt`` may also be a scalar). Returns the pose-cell packet centre after the last
+        frame, ``(*batch, 3)``. Validation happens once, before any state changes.
+
+        Example:
+            >>> import torch
+            >>> from torchrl_ratslam.ratslam import RatSLAM
+            >>> slam = RatSLAM("maze", batch_size=(2,))
+            >>> slam.step_odometry(torch.full((2, 7), 0.125), torch.zeros(2, 7), 1.0).shape
+            torch.Size([2, 3])
+        """
+        bs = tuple(self.batch_size)
+        vt = self._frames_tensor("vtrans", vtrans)
+        F = vt.shape[1]
+        vr = self._frames_tensor("vrot", vrot, F)
+        d = (
+            torch.full((self.B, F), 1.0 / self.config.camera_hz, dtype=self.dtype, device=self.device)
+            if dt is None
+            else self._frames_tensor("dt", dt, F)
+        )
+        if bool((d < 0).any()):
+            raise ValueError("dt: negative time step")
+        act = ~self._flat_mask("active", False) if active is None else self._flat_mask("active", active)
+        # ---- all inputs valid: from here on state changes
+        if F == 0:
+            return self.pose_cells.centre.reshape(*bs, 3)
+        a = act[:, None]
+        vt, vr, d = vt * a, vr * a, d * a
+        all_active = bool(act.all())
+        centre = self.pose_cells.step_many(vt, vr, d, active=None if all_active else act)
+        em = self.experience_map
+        vt, vr, d = vt.to(em.dtype), vr.to(em.dtype), d.to(em.dtype)
+        for f in range(F):
+            em._integrate(vt[:, f], vr[:, f], d[:, f])
+        self.frame = self.frame + F * act.long()
+        return centre.reshape(*bs, 3)
+
+    def _frames_tensor(self, name: str, value: Any, frames: int | None = None) -> torch.Tensor:
+        """A ``(*batch, F)`` tensor (or, with ``frames`` given, also a scalar) as validated ``(B, F)``."""
+        t = torch.as_tensor(value, device=self.device)
+        if t.dtype == torch.bool or t.dtype.is_complex:
+            raise ValueError(f"{name}: dtype {t.dtype}, expected a real number or tensor")
+        t = t.to(self.dtype)
+        nb = len(self.batch_size)
+        if frames is not None and t.dim() == 0:
+            t = t.expand(self.B, frames)
+        elif (
+            t.dim() == nb + 1
+            and tuple(t.shape[:nb]) == tuple(self.batch_size)
+            and (frames is None or t.shape[-1] == frames)
+        ):
+            t = t.reshape(self.B, t.shape[-1])
+        else:
+            want = f"(*{tuple(self.batch_size)}, {'F' if frames is None else frames})"
+            raise ValueError(f"{name}: shape {tuple(t.shape)}, expected {want}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name}: contains NaN or inf")
+        return t
+
     def _odometry_only(
         self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, act: torch.Tensor
-    ) -> TensorDict:
+    ) -> dict[str, torch.Tensor]:
         """A frame without an image: path integration in the pose cells and the experience map's odometry
         accumulator only; no view is matched and the map makes no create / link / jump decision."""
         centre = self.pose_cells.step(vtrans, vrot, dt, active=act)
         em = self.experience_map
-        em.integrate_odometry(vtrans, vrot, dt)
+        em._integrate(vtrans.to(em.dtype), vrot.to(em.dtype), dt.to(em.dtype))
         self.frame = self.frame + act.long()
         cur = em.current
         pose = em.exp_pose[torch.arange(self.B, device=self.device), cur.clamp(min=0)]
@@ -284,8 +365,8 @@ class RatSLAM:
 
     def _output(
         self, *, template_id, new_template, vt_rad, vt_error, centre, em_out, vtrans, vrot
-    ) -> TensorDict:
-        out = {
+    ) -> dict[str, torch.Tensor]:
+        return {
             "template_id": template_id,
             "new_template": new_template,
             "vt_rad": vt_rad,
@@ -300,10 +381,6 @@ class RatSLAM:
             "num_templates": self.local_view.num_templates.clone(),
             "num_exps": self.experience_map.num_exps.clone(),
         }
-        bs = tuple(self.batch_size)
-        return TensorDict(
-            {k: v.reshape(bs + tuple(v.shape[1:])) for k, v in out.items()}, batch_size=bs, device=self.device
-        )
 
     def clear(self, mask: Any = True) -> None:
         """Forget everything the masked streams have mapped (templates, pose-cell associations,

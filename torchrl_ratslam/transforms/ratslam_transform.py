@@ -248,32 +248,46 @@ class RatSLAMTransform(Transform):
 
     # ---------------------------------------------------------------------------------- core
     def _run(self, frames: torch.Tensor, odo, dt, active: torch.Tensor, teleported: bool):
-        """Feed every frame of this step to RatSLAM; returns the last frame's output and the distance."""
+        """Feed every frame of this step to RatSLAM; returns the last frame's (flat) output and the
+        distance travelled ``(B,)``. With odometry and ``view_frames="last"`` the motion frames go to
+        :meth:`~torchrl_ratslam.ratslam.RatSLAM.step_odometry` in one call, then the last frame is a full
+        step; otherwise every frame is a :meth:`~torchrl_ratslam.ratslam.RatSLAM.step`."""
         slam = self.slam
         F = frames.shape[1]
-        dist = torch.zeros(slam.B, dtype=torch.float64, device=self.slam_device)
-        out = None
-        for f in range(F):
-            if odo is None:
-                vt = vr = None
-                d = None
-                image = frames[:, f]
-            else:
-                vt, vr, d = odo[:, f, 0], odo[:, f, 1], dt[:, f]
-                if teleported:
-                    vt, vr = torch.zeros_like(vt), torch.zeros_like(vr)
-                dist = dist + (vt * d).abs()
-                image = frames[:, f] if (self.view_frames == "all" or f == F - 1) else None
-            bs = tuple(self._bs)
-            out = slam.step(
-                None if image is None else image.reshape(*bs, *image.shape[1:]),
+        bs = tuple(self._bs)
+        act = active.reshape(bs)
+
+        def full_step(f: int, vt, vr, d):
+            return slam.step_flat(
+                frames[:, f].reshape(*bs, *frames.shape[2:]),
                 None if vt is None else vt.reshape(bs),
                 None if vr is None else vr.reshape(bs),
                 None if d is None else d.reshape(bs),
                 frozen=self.frozen,
-                active=active.reshape(bs),
+                active=act,
             )
-        return out.reshape(-1), dist
+
+        if odo is None:
+            out = None
+            for f in range(F):
+                out = full_step(f, None, None, None)
+            return out, torch.zeros(slam.B, dtype=torch.float64, device=self.slam_device)
+        vt, vr = odo[:, :, 0], odo[:, :, 1]  # (B, F)
+        if teleported:
+            vt, vr = torch.zeros_like(vt), torch.zeros_like(vr)
+        dist = (vt * dt).abs().cumsum(dim=1)[:, -1]  # frame by frame, in order
+        if self.view_frames == "all":
+            for f in range(F):
+                out = full_step(f, vt[:, f], vr[:, f], dt[:, f])
+            return out, dist
+        if F > 1:
+            slam.step_odometry(
+                vt[:, :-1].reshape(*bs, F - 1),
+                vr[:, :-1].reshape(*bs, F - 1),
+                dt[:, :-1].reshape(*bs, F - 1),
+                active=act,
+            )
+        return full_step(F - 1, vt[:, -1], vr[:, -1], dt[:, -1]), dist
 
     def _outputs(self, node: torch.Tensor, pose: torch.Tensor, ranges, env_mask) -> dict[str, torch.Tensor]:
         g = self.graph
@@ -324,7 +338,7 @@ class RatSLAMTransform(Transform):
         ranges = self._ranges(td)
         env_mask = self._env_mask(td)
         teleported = action is None
-        out, dist = self._run(frames, odo, dt, active, teleported)
+        out, dist = self._run(frames, odo, dt, active, teleported)  # out: flat (B, ...) tensors
         node = torch.where(active, out["exp_id"], self._node)
         n_exps = self.slam.experience_map.num_exps
         self.graph.check_capacity(n_exps)
