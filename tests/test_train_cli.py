@@ -18,7 +18,7 @@ def test_compose_swaps_groups_from_the_command_line():
     cfg = compose_config(["env=tolman", "agent=tabular_sr", "policy=inhibition_greedy", "policy.beta=10"])
     assert cfg.env.layout == "tolman" and cfg.agent.name == "tabular_sr"
     assert cfg.policy.name == "inhibition_greedy" and cfg.policy.beta == 10
-    assert cfg.ratslam.pc_dim_xy == 24  # the maze preset, every key overridable
+    assert cfg.ratslam.pc_dim_xy == 16  # the maze preset, every key overridable
     cfg = compose_config(["ratslam=irat", "ratslam.vt_match_threshold=0.05"])
     assert cfg.ratslam.pc_dim_xy == 11 and cfg.ratslam.vt_match_threshold == 0.05
 

@@ -13,8 +13,8 @@ vt_normalisation: 0.5
 vt_patch_normalise: 0
 vt_min_patch_normalisation_std: 0.0
 vt_panoramic: true
-pc_dim_xy: 24
-pc_dim_th: 36
+pc_dim_xy: 16
+pc_dim_th: 24
 pc_w_e_dim: 7
 pc_w_i_dim: 5
 pc_w_e_var: 1.0
