@@ -1,0 +1,1 @@
+"""Hydra configuration groups shipped with the package (env, ratslam, agent, policy) and train.yaml."""
