@@ -56,11 +56,12 @@ def test_bad_config_names_the_key(tmp_path):
         run(compose_config([*FAST, "trials=1", "logger=wandb"]), tmp_path)
 
 
-def test_cli_module_runs(tmp_path):
+@pytest.mark.parametrize("module", ["torchrl_ratslam.train", "torchrl_ratslam"])  # the README main job
+def test_cli_module_runs(tmp_path, module):
     cmd = [
         sys.executable,
         "-m",
-        "torchrl_ratslam.train",
+        module,
         *FAST,
         "trials=1",
         "plots=false",
