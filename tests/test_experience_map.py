@@ -710,3 +710,20 @@ def test_cuda_matches_cpu():
             )
         assert torch.equal(outs[0]["exp_id"], outs[1]["exp_id"].cpu())
         torch.testing.assert_close(outs[0]["pose"], outs[1]["pose"].cpu(), atol=1e-9, rtol=0, equal_nan=True)
+
+
+def test_one_pass_hand_worked_with_wrapped_facing_error_and_hub():
+    """One relaxation pass on a 3-node star (hub 0 of degree 2), hand-worked: link 0->1 with a facing
+    error that wraps (th_1 - th_0 - facing = 4.0 -> 4.0 - 2 pi), link 0->2 with a position error only."""
+    em = ExperienceMap(cfg(exp_correction=0.5), 1, dtype=torch.float64)
+    poses = [[0.0, 0.0, 0.0], [1.0, 0.0, 4.5], [0.0, 2.5, 0.0]]
+    _load_graph(em, poses, [0, 0], [1, 2], [1.0, 2.0], [0.0, PI / 2], [0.5, 0.0])
+    em.relax(1)
+    f1 = 4.0 - 2 * PI  # wrapped facing error of link 0->1; its position error is zero
+    e2 = np.array([0.0, 0.5])  # p_2 - (p_0 + 2 (cos, sin)(0 + pi/2))
+    hub = np.array([0.0, 0.0, 0.0]) + 0.5 / 2 * (np.array([0.0, 0.0, f1]) + np.array([*e2, 0.0]))
+    n1 = np.array([1.0, 0.0, 4.5]) - 0.5 * np.array([0.0, 0.0, f1])
+    n2 = np.array([0.0, 2.5, 0.0]) - 0.5 * np.array([*e2, 0.0])
+    expected = np.stack([hub, n1, n2])
+    expected[:, 2] = (expected[:, 2] + PI) % (2 * PI) - PI  # th stored in (-pi, pi]
+    np.testing.assert_allclose(em.poses(0).numpy(), expected, atol=1e-7)  # heading loads as float32

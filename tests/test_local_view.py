@@ -246,3 +246,62 @@ def test_uint8_template_is_exact_block_mean():
     expect_grey = (grey[:, :9, 1:29].to(torch.float64) / 255.0).reshape(2, 3, 3, 7, 4).mean(dim=(2, 4))
     assert float((lv.preprocess(grey).double() - expect_grey).abs().max()) < 1e-7
     assert float((lv.preprocess(grey.float() / 255).double() - expect_grey).abs().max()) < 1e-6
+
+
+def _column_bound_min(lv: LocalViewCells, view: torch.Tensor, s: int) -> float:
+    """Reference: least column-mean lower bound over stream ``s``'s pre-filtered templates and offsets
+    (what an unmatched stream reports), by loops; ``inf`` when no template passes the pre-filter."""
+    c = lv.config
+    cur = view[s].double()
+    best = math.inf
+    for t in range(int(lv.num_templates[s])):
+        T = lv.templates[s, t].double()
+        if abs(float(T.mean() - cur.mean())) > c.vt_match_threshold + 0.005:
+            continue
+        for o in lv.offsets.tolist():
+            shifted = torch.roll(cur, -o, dims=1)
+            best = min(best, float((shifted.mean(0) - T.mean(0)).abs().mean()))
+    return best
+
+
+@pytest.mark.parametrize(("tx", "step"), [(32, 1), (30, 1), (31, 1), (64, 2)])
+def test_panoramic_batched_matcher_equals_exhaustive_search(tx, step):
+    """Several streams at once (coarse block bound for tx = 32, 30, 64; none for the prime 31): exact
+    revisits, rotated and noisy revisits, novel views and views no template's mean is near."""
+    g = torch.Generator().manual_seed(11 + tx)
+    cfg = RatSLAMConfig(
+        vt_panoramic=True, template_x_size=tx, template_y_size=5, vt_step_match=step, vt_match_threshold=0.05
+    )
+    B = 4
+    lv = LocalViewCells(cfg, B)
+    base = [lv.preprocess(torch.stack([_smooth_image(g, 10, 2 * tx) for _ in range(B)])) for _ in range(12)]
+    for v in base:
+        lv.step_view(v)
+    kinds = {"matched": 0, "unmatched": 0, "no candidate": 0}
+    for i in range(24):
+        src = base[i % 12]
+        roll = step * int(torch.randint(0, tx // step, (1,), generator=g))
+        amp = (0.0, 0.03, 0.12, 0.6)[i % 4]
+        noise = amp * (torch.rand(src.shape, generator=g) - 0.5)
+        q = torch.clamp(torch.roll(src, roll, dims=2) + noise, 0, 1)
+        if i % 6 == 5:
+            q[1] = 1.0 if i % 12 == 5 else 0.0  # a flat white / black view: outside every template's mean
+        tid, err, rad = lv.match(q)
+        for s in range(B):
+            sub = LocalViewCells(cfg, 1)
+            sub.templates, sub.num_templates = lv.templates[s : s + 1], lv.num_templates[s : s + 1]
+            ref_id, ref_err, ref_rad = _exhaustive(sub, q[s : s + 1])
+            assert int(tid[s]) == ref_id
+            if ref_id >= 0:
+                kinds["matched"] += 1
+                assert float(err[s]) == pytest.approx(ref_err, abs=1e-6)
+                assert float(rad[s]) == pytest.approx(ref_rad, abs=1e-6)
+            else:
+                lb = _column_bound_min(lv, q, s)
+                kinds["unmatched" if math.isfinite(lb) else "no candidate"] += 1
+                if math.isfinite(lb):
+                    assert float(err[s]) == pytest.approx(lb, abs=1e-6)
+                else:
+                    assert math.isinf(float(err[s]))
+                assert float(rad[s]) == 0.0
+    assert all(n > 0 for n in kinds.values()), kinds

@@ -496,21 +496,24 @@ class ExperienceMap:
         gi, gj = G[:, :L], G[:, L:]
         th_i = gi[2]
         err = P.new_empty(3, L)
-        ex, ey, ef = err[0], err[1], err[2]
-        ang, trig, corr = P.new_empty(L), P.new_empty(L), P.new_empty(3, 2 * L)
+        ef = err[2]
+        # err -= coef * trig in one op: rows (d, d, facing) * (cos, sin, 1) of th_i + heading
+        coef = torch.stack([d, d, facing])  # (3, L)
+        trig = P.new_ones(3, L)
+        cos_row, sin_row = trig[0], trig[1]
+        ang, tmp, corr = P.new_empty(L), P.new_empty(L), P.new_empty(3, 2 * L)
         corr_ends = corr.view(3, 2, L)  # corrections of the source ends, then of the destination ends
         inv_two_pi = 1.0 / _TWO_PI
         for _ in range(loops):
             torch.index_select(P, 1, idx, out=G)  # source ends, then destination ends
             torch.sub(gj, gi, out=err)
             torch.add(th_i, heading, out=ang)
-            torch.cos(ang, out=trig)
-            ex.addcmul_(d, trig, value=-1.0)  # x error: p_j - p_i - d cos(th_i + heading)
-            torch.sin(ang, out=trig)
-            ey.addcmul_(d, trig, value=-1.0)
-            ef.sub_(facing)  # facing error th_j - th_i - facing, wrapped to [-pi, pi]
-            torch.mul(ef, inv_two_pi, out=trig)
-            ef.sub_(trig.round_(), alpha=_TWO_PI)
+            torch.cos(ang, out=cos_row)
+            torch.sin(ang, out=sin_row)
+            # x, y errors p_j - p_i - d (cos, sin)(th_i + heading); facing error th_j - th_i - facing
+            err.addcmul_(coef, trig, value=-1.0)
+            torch.mul(ef, inv_two_pi, out=tmp)  # wrap the facing error to [-pi, pi]
+            ef.sub_(tmp.round_(), alpha=_TWO_PI)
             torch.mul(err[:, None, :], scale, out=corr_ends)
             P.index_add_(1, idx, corr)
         P[2] = wrap_angle(P[2])

@@ -15,6 +15,12 @@ per-stream counts. Matching is one set of tensor operations over all templates o
    pairs whose bound is within the threshold can match; the full mean absolute difference is computed
    for those pairs only. The matched template is therefore the same as an exhaustive search's
    (ties: lowest template id, then lowest offset).
+4. Panoramic only, before step 3: a coarser bound on blocks of up to 8 columns (``|sum of differences|``
+   per block, again a lower bound) for every pair; the exact error ``e1`` of each stream's pair of least
+   coarse bound bounds that stream's best error from above, so only pairs whose bound is within
+   ``min(e1, threshold)`` are scored. Streams with ``e1`` above the threshold (they may end unmatched
+   and then report the least column bound) or with too many coarse survivors get the column bound of
+   step 3. Results equal steps 1-3 alone.
 
 Non-panoramic offsets ``o = 0..2S`` (step ``vt_step_match``, ``S = vt_shift_match``) compare current
 columns ``[S, X-S)`` with template columns ``[o, o+X-2S)``. Panoramic offsets ``o = 0..X-1`` compare
@@ -202,49 +208,87 @@ class LocalViewCells:
             return none, inf, zero
         prof = self.profiles[:, :T]
         cur_prof = view.mean(dim=1)  # (B, tx)
+        k = _block_size(tx) if c.vt_panoramic else 1
         if c.vt_panoramic:
-            cols = (torch.arange(tx, device=self.device)[None, :] + offs[:, None]) % tx  # (n_off, tx)
-            q = cur_prof[:, cols]  # (B, n_off, tx): current shifted by each offset
-            lb = torch.cdist(q, prof, p=1).transpose(1, 2) / tx  # (B, T, n_off)
+            # current[(c + o) mod tx] for c < tx is column c of the window at o of the view repeated twice
+            ext = torch.cat([cur_prof, cur_prof], dim=1)  # (B, 2 tx)
+            q = ext.unfold(1, tx, 1)[:, 0 : tx : c.vt_step_match]  # (B, n_off, tx), a strided view
+            lb = _block_l1(ext, prof, k, c.vt_step_match) if k > 1 else _column_l1(q, prof)
         else:
             S = self.shift
             w = tx - 2 * S
             q = cur_prof[:, None, S : tx - S]  # (B, 1, w)
             lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
-        cand = ok[:, :, None] & (lb <= thr + _LB_SLACK)  # (B, T, n_off)
-        lb_best = torch.where(ok[:, :, None], lb, torch.full_like(lb, math.inf)).amin(dim=(1, 2))
-        if not bool(cand.any()):
-            return none, lb_best, zero
-        b_idx, t_idx, o_idx = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
-        tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
-        cur = view[b_idx]
-        o = offs[o_idx]
-        if c.vt_panoramic:
-            cols = (torch.arange(tx, device=self.device)[None, :] + o[:, None]) % tx  # (K, tx)
-            shifted = cur.gather(2, cols[:, None, :].expand_as(cur))
-            err = (shifted - tmpl).abs().mean(dim=(1, 2))
+        lb_ok = lb.masked_fill_(~ok[:, :, None], math.inf)  # (B, T, n_off), inf where pre-filtered out
+        if k > 1:
+            # Coarse bound: the pair of least bound of each stream gives an exact error e1, an upper bound
+            # of that stream's best error; a pair whose lower bound exceeds it (plus slack) can neither
+            # win nor tie. Streams whose best error may exceed the threshold (they then report the column
+            # bound), or whose coarse bound leaves more exact errors to compute than a column bound costs,
+            # get the column bound.
+            e1 = self._least_bound_error(view, lb_ok)
+            bnd = (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)[:, None, None]  # (B, 1, 1)
+            cand = lb_ok <= bnd  # (B, T, n_off)
+            pairs = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
+            n_c = torch.bincount(pairs[0], minlength=B)
+            hard = ok.any(dim=1) & ((e1 > thr) | (n_c * c.template_y_size > T * n_off))
+            hard = hard.nonzero(as_tuple=True)[0]
+            if hard.numel():
+                lbf = _column_l1(q[hard], prof[hard]).masked_fill_(~ok[hard][:, :, None], math.inf)
+                lb_ok[hard] = lbf
+                cand[hard] = lbf <= bnd[hard]
+                pairs = cand.nonzero(as_tuple=True)
         else:
-            S = self.shift
-            w = tx - 2 * S
-            cols = o[:, None] + torch.arange(w, device=self.device)[None, :]  # (K, w)
-            part = tmpl.gather(2, cols[:, None, :].expand(-1, tmpl.shape[1], -1))
-            err = (cur[:, :, S : tx - S] - part).abs().mean(dim=(1, 2))
-        best = torch.full((B,), math.inf, dtype=err.dtype, device=self.device)
-        best = best.scatter_reduce(0, b_idx, err, reduce="amin")
-        K = err.numel()
-        pos = torch.arange(K, device=self.device)
-        first = torch.full((B,), K, dtype=torch.long, device=self.device)
-        first = first.scatter_reduce(0, b_idx, torch.where(err == best[b_idx], pos, K), reduce="amin")
-        matched = (best <= thr) & (first < K)
-        sel = first.clamp(max=K - 1)
-        best_id = torch.where(matched, t_idx[sel], none)
-        if c.vt_panoramic:
-            rad = offs[o_idx[sel]].to(self.dtype) / tx * (2 * math.pi)
-            rad = torch.where(rad > math.pi, rad - 2 * math.pi, rad)
-            rad = torch.where(matched, rad, zero)
+            cand = lb_ok <= thr + _LB_SLACK  # (B, T, n_off)
+            pairs = cand.nonzero(as_tuple=True) if bool(cand.any()) else None
+        if pairs is not None and pairs[0].numel():
+            b_idx, t_idx, o_idx = pairs
+            err = self._errors(view, b_idx, t_idx, o_idx)
+            best = torch.full((B,), math.inf, dtype=err.dtype, device=self.device)
+            best = best.scatter_reduce(0, b_idx, err, reduce="amin")
+            K = err.numel()
+            pos = torch.arange(K, device=self.device)
+            first = torch.full((B,), K, dtype=torch.long, device=self.device)
+            first = first.scatter_reduce(0, b_idx, torch.where(err == best[b_idx], pos, K), reduce="amin")
+            matched = (best <= thr) & (first < K)
+            sel = first.clamp(max=K - 1)
+            best_id = torch.where(matched, t_idx[sel], none)
+            if c.vt_panoramic:
+                rad = offs[o_idx[sel]].to(self.dtype) / tx * (2 * math.pi)
+                rad = torch.where(rad > math.pi, rad - 2 * math.pi, rad)
+                rad = torch.where(matched, rad, zero)
+            else:
+                rad = zero
         else:
-            rad = zero
+            best_id, best, rad = none, inf, zero
+            matched = torch.zeros(B, dtype=torch.bool, device=self.device)
+        # unmatched streams report the least column bound (coarse-only streams matched their e1 pair)
+        lb_best = lb_ok.flatten(1).amin(dim=1)
         return best_id, torch.where(matched, best, lb_best), rad
+
+    def _least_bound_error(self, view: torch.Tensor, lb: torch.Tensor) -> torch.Tensor:
+        """Exact error ``(B,)`` of a pair of least bound ``lb (B, T, n_off)`` of each stream."""
+        ar = torch.arange(self.B, device=self.device)
+        t = lb.amin(dim=2).argmin(dim=1)  # (B,) (cheaper than one argmin over T * n_off)
+        return self._errors(view, ar, t, lb[ar, t].argmin(dim=1))
+
+    def _errors(
+        self, view: torch.Tensor, b_idx: torch.Tensor, t_idx: torch.Tensor, o_idx: torch.Tensor
+    ) -> torch.Tensor:
+        """Exact mean absolute errors ``(K,)`` of ``view (B, ty, tx)`` of stream ``b_idx (K,)`` against
+        template ``t_idx (K,)`` at offset number ``o_idx (K,)`` (see the module docstring)."""
+        tx = self.config.template_x_size
+        tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
+        o = self.offsets[o_idx]
+        if self.config.vt_panoramic:
+            # current[(c + o) mod tx] for c < tx: columns [o, o + tx) of the view repeated twice
+            ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx)
+            shifted = ext.unfold(2, tx, 1)[b_idx, :, o]  # (K, ty, tx)
+            return (shifted - tmpl).abs().mean(dim=(1, 2))
+        S = self.shift
+        w = tx - 2 * S
+        part = tmpl.unfold(2, w, 1)[torch.arange(o.numel(), device=self.device), :, o]  # (K, ty, w)
+        return (view[b_idx, :, S : tx - S] - part).abs().mean(dim=(1, 2))
 
     # -------------------------------------------------------------------------------------- step
     def step(
@@ -362,6 +406,30 @@ class LocalViewCells:
         self.profiles = self._profiles(self.templates)
         self.num_templates = state["num_templates"].to(self.device).clone()
         self.current_id = state["current_id"].to(self.device).clone()
+
+
+def _block_size(tx: int) -> int:
+    """Columns per block of the coarse panoramic bound: the largest divisor of ``tx`` in 2..8 that leaves
+    at least two blocks, else 1 (no coarse bound)."""
+    return next((k for k in range(8, 1, -1) if tx % k == 0 and tx // k >= 2), 1)
+
+
+def _column_l1(q: torch.Tensor, prof: torch.Tensor) -> torch.Tensor:
+    """Column bound ``(B, T, n_off)``: ``sum_c |q[o, c] - prof[t, c]| / tx`` for ``q (B, n_off, tx)`` and
+    ``prof (B, T, tx)``."""
+    return torch.cdist(q, prof, p=1).transpose(1, 2) / q.shape[-1]
+
+
+def _block_l1(ext: torch.Tensor, prof: torch.Tensor, k: int, step: int) -> torch.Tensor:
+    """Coarse bound ``(B, T, n_off)``: ``sum_j |sum_{c in block j} (q[o, c] - prof[t, c])| / tx`` over the
+    ``tx / k`` blocks of ``k`` consecutive columns, where ``q[o, c] = ext[o + c]`` (``ext (B, 2 tx)``: the
+    current column profile twice, offsets ``0, step, ...``) and ``prof (B, T, tx)``. By the triangle
+    inequality it never exceeds the column bound, which never exceeds the exact error."""
+    B, T, tx = prof.shape
+    sums = ext.unfold(1, k, 1).sum(dim=2)  # (B, 2 tx - k + 1): sums[s] = ext[s] + ... + ext[s + k - 1]
+    qb = sums.unfold(1, tx - k + 1, 1)[:, 0:tx:step, ::k]  # (B, n_off, tx / k): sums[o + j k]
+    pb = prof.reshape(B, T, tx // k, k).sum(dim=3)
+    return torch.cdist(qb, pb, p=1).transpose(1, 2) / tx
 
 
 def _patch_normalise(view: torch.Tensor, p: int, min_std: float) -> torch.Tensor:
