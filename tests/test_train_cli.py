@@ -19,6 +19,7 @@ def test_compose_swaps_groups_from_the_command_line():
     assert cfg.env.layout == "tolman" and cfg.agent.name == "tabular_sr"
     assert cfg.policy.name == "inhibition_greedy" and cfg.policy.beta == 10
     assert cfg.ratslam.pc_dim_xy == 16  # the maze preset, every key overridable
+    assert cfg.policy.tau == 0.5 and cfg.simulations == 4  # main-job defaults (thesis rewarded task)
     cfg = compose_config(["ratslam=irat", "ratslam.vt_match_threshold=0.05"])
     assert cfg.ratslam.pc_dim_xy == 11 and cfg.ratslam.vt_match_threshold == 0.05
 

@@ -9,8 +9,10 @@ defaults:
   - _self_
 
 seed: 0
-simulations: 1          # B independent simulations (env streams + agents) in one batched program
-trials: 10
+simulations: 4          # B independent simulations (env streams + agents) in one batched program
+trials: 15
+policy:
+  tau: 0.5              # true exploration (thesis 5.1): a never-taken possible action with prob. tau; null: off
 max_steps: null         # steps per trial; null: the env's own limit (env.max_steps)
 premap: false           # drive the maze's fixed exploration order before the trials (latent learning)
 transform:
