@@ -26,3 +26,14 @@ def test_premapped_node_poses_are_the_true_cell_centres():
     assert bool(
         ((torch.remainder(th, np.pi / 2) < 1e-4) | (torch.remainder(th, np.pi / 2) > np.pi / 2 - 1e-4)).all()
     )
+
+
+def test_premap_drives_one_hot_gym_envs_too():
+    from torchrl.envs import GymWrapper
+
+    from torchrl_ratslam.envs import MazeEnv
+
+    maze = MazeEnv(layout="blodgett", frames_per_step=2)
+    env = TransformedEnv(GymWrapper(maze), RatSLAMTransform("maze"))  # GymWrapper default: one-hot actions
+    log = premap(env, actions=maze.exploration_actions(), progress=False, ground_truth_key=None)
+    assert int(log["num_nodes"][-1]) == maze.num_free_cells == 20

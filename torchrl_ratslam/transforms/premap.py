@@ -20,6 +20,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.data import OneHot
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -86,5 +87,4 @@ def premap(
 
 
 def _wants_one_hot(env: EnvBase) -> bool:
-    spec = env.full_action_spec["action"]
-    return spec.shape[-1:] == torch.Size([4]) and spec.dtype != torch.int64 or type(spec).__name__ == "OneHot"
+    return isinstance(env.full_action_spec["action"], OneHot)

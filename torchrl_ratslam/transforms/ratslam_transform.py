@@ -35,7 +35,7 @@ from torchrl_ratslam.ratslam import RatSLAM, RatSLAMConfig
 from torchrl_ratslam.ratslam.io import load_map_file, save_ratslam
 from torchrl_ratslam.transforms.topology_graph import MaxNodesExceeded, TopologyGraph
 
-__all__ = ["RatSLAMTransform"]
+__all__ = ["MaxNodesExceeded", "RatSLAMTransform"]
 
 _OUT = ("node", "num_nodes", "known_action_mask", "possible_action_mask", "action_mask", "node_pose")
 
@@ -483,5 +483,3 @@ class RatSLAMTransform(Transform):
         n = None if self.graph is None else self.graph.num_nodes.tolist()
         return f"RatSLAMTransform(max_nodes={self.max_nodes}, nodes={n}, view_frames={self.view_frames!r})"
 
-
-__all__ += ["MaxNodesExceeded"]
