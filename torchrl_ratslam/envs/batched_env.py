@@ -23,12 +23,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .maze import MazeConfig, MazeCore
+from .maze import MazeConfig, MazeCore, MazeFacts
 
 __all__ = ["BatchedMazeEnv"]
 
 
-class BatchedMazeEnv(EnvBase):
+class BatchedMazeEnv(MazeFacts, EnvBase):
     """B maze streams as one TorchRL env (see module docstring and :class:`MazeConfig` for kwargs).
 
     Example::
@@ -74,36 +74,6 @@ class BatchedMazeEnv(EnvBase):
             shape=(b,),
             device=dev,
         )
-
-    # maze facts ---------------------------------------------------------------------------------
-    @property
-    def free_cells(self) -> np.ndarray:
-        return self.core.free_cells
-
-    @property
-    def num_free_cells(self) -> int:
-        return self.core.num_free_cells
-
-    @property
-    def goal_cells(self) -> np.ndarray:
-        return self.core.goals
-
-    @property
-    def start_cells(self) -> np.ndarray:
-        return self.core.starts
-
-    def cell_index(self, row: int, col: int) -> int:
-        return self.core.cell_index(row, col)
-
-    def exploration_actions(self) -> list[int]:
-        return self.core.exploration_actions()
-
-    def exploration_order(self) -> list[int]:
-        return self.core.exploration_order()
-
-    def set_rewarded(self, rewarded: bool) -> None:
-        """Switch the goal reward on/off for all streams (unrewarded pre-exposure)."""
-        self.core.cfg.rewarded = bool(rewarded)
 
     # TorchRL API ----------------------------------------------------------------------------------
     def _obs_td(self, obs: dict[str, np.ndarray]) -> TensorDict:

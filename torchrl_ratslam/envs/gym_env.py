@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .maze import MazeConfig, MazeCore
+from .maze import MazeConfig, MazeCore, MazeFacts
 
 __all__ = ["MazeEnv", "observation_space"]
 
@@ -36,7 +36,7 @@ def observation_space(core: MazeCore) -> spaces.Dict:
     )
 
 
-class MazeEnv(gym.Env):
+class MazeEnv(MazeFacts, gym.Env):
     """Discrete(4) maze with panoramic frames, odometry and range sensors (see :class:`MazeConfig`).
 
     Ground truth (``true_cell``, ``true_pose``, ``blocked``) is only in ``info``. ``render()`` returns the
@@ -61,40 +61,6 @@ class MazeEnv(gym.Env):
         self.action_space = spaces.Discrete(4)
         self.observation_space = observation_space(self.core)
         self._obs: dict[str, np.ndarray] | None = None
-
-    # maze facts ---------------------------------------------------------------------------------
-    @property
-    def free_cells(self) -> np.ndarray:
-        return self.core.free_cells
-
-    @property
-    def num_free_cells(self) -> int:
-        return self.core.num_free_cells
-
-    @property
-    def goal_cells(self) -> np.ndarray:
-        return self.core.goals
-
-    @property
-    def start_cells(self) -> np.ndarray:
-        return self.core.starts
-
-    @property
-    def world(self):
-        return self.core.world
-
-    def cell_index(self, row: int, col: int) -> int:
-        return self.core.cell_index(row, col)
-
-    def exploration_actions(self) -> list[int]:
-        return self.core.exploration_actions()
-
-    def exploration_order(self) -> list[int]:
-        return self.core.exploration_order()
-
-    def set_rewarded(self, rewarded: bool) -> None:
-        """Switch the goal reward on/off (unrewarded pre-exposure) without rebuilding the env."""
-        self.core.cfg.rewarded = bool(rewarded)
 
     def ground_truth(self) -> dict[str, Any]:
         """true_cell (int), true_pose (3,) and blocked (bool) of the current state (evaluation only)."""

@@ -357,3 +357,54 @@ class MazeCore:
             "true_pose": self.pose_of(self.cell, self.heading),
             "blocked": self.last_blocked.copy(),
         }
+
+
+class MazeFacts:
+    """Maze facts and switches shared by :class:`~torchrl_ratslam.envs.MazeEnv` and
+    :class:`~torchrl_ratslam.envs.BatchedMazeEnv` (both keep their :class:`MazeCore` in ``self.core``).
+
+    Example:
+        >>> from torchrl_ratslam.envs import MazeEnv
+        >>> env = MazeEnv(layout="blodgett")
+        >>> env.num_free_cells, env.exploration_order()[19] == int(env.goal_cells[0])
+        (20, True)
+    """
+
+    core: MazeCore
+
+    @property
+    def free_cells(self) -> np.ndarray:
+        """(n, 2) row/col of the free cells, row-major (the ``true_cell`` index)."""
+        return self.core.free_cells
+
+    @property
+    def num_free_cells(self) -> int:
+        return self.core.num_free_cells
+
+    @property
+    def goal_cells(self) -> np.ndarray:
+        return self.core.goals
+
+    @property
+    def start_cells(self) -> np.ndarray:
+        return self.core.starts
+
+    @property
+    def world(self):
+        """The :class:`~torchrl_ratslam.envs.World` (walls, textures) the env renders."""
+        return self.core.world
+
+    def cell_index(self, row: int, col: int) -> int:
+        return self.core.cell_index(row, col)
+
+    def exploration_actions(self) -> list[int]:
+        """The fixed exploration tour (every cell and passable move) used to pre-map the maze."""
+        return self.core.exploration_actions()
+
+    def exploration_order(self) -> list[int]:
+        """Free-cell indices in first-visit order of the tour (the thesis's state numbers)."""
+        return self.core.exploration_order()
+
+    def set_rewarded(self, rewarded: bool) -> None:
+        """Switch the goal reward on/off for every stream (unrewarded pre-exposure)."""
+        self.core.cfg.rewarded = bool(rewarded)
