@@ -156,10 +156,8 @@ def train(
     table_memory = is_table_buffer(memory)
 
     trials = int(trials)
-    lat = torch.full((trials, n_env), -1, dtype=torch.int64)
-    rew = torch.full((trials, n_env), float("nan"))
-    known = torch.full((trials, n_env), -1, dtype=torch.int64)
-    done_trials = torch.zeros(n_env, dtype=torch.int64)
+    stats = _TrialStats.empty(trials, n_env)
+    lat, rew, known = stats.lat, stats.rew, stats.known
     ckpt_path = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if resume and ckpt_path is not None and ckpt_path.exists():
         state = torch.load(ckpt_path, map_location=agent.device, weights_only=False)
@@ -176,7 +174,7 @@ def train(
             state["reward"],
             state["known_states"],
         )
-        done_trials = state["trials_completed"].clone()
+        stats.done = state["trials_completed"].clone()
 
     if seed is not None:
         env.set_seed(int(seed))
@@ -189,8 +187,7 @@ def train(
         use_buffers=False,
         auto_register_policy_transforms=False,
     )
-    steps = torch.zeros(n_env, dtype=torch.int64)
-    reward_sum = torch.zeros(n_env, dtype=torch.float64)
+    done_trials = stats.done
     logged = int(done_trials.min())
     last_ckpt = logged
     bar = tqdm(
@@ -232,22 +229,7 @@ def train(
             agent.observe(data, act_arg)
             for _ in range(int(replays_per_step)):
                 agent.update(memory_sample(memory, batch), act_arg)
-            _account(
-                data,
-                batch,
-                active,
-                steps,
-                reward_sum,
-                done_trials,
-                lat,
-                rew,
-                known,
-                trials,
-                memory,
-                table_memory,
-                on_trial_end,
-                bar,
-            )
+            stats.account(data, active, _known_states(data, n_env, memory, table_memory), on_trial_end, bar)
             new_min = int(done_trials.min().clamp(max=trials))
             if logger is not None:
                 for t in range(logged, new_min):
@@ -290,61 +272,72 @@ def _agent_major(data: TensorDictBase, batch: torch.Size) -> TensorDictBase:
     return data.reshape(-1)
 
 
-def _account(
-    data,
-    batch,
-    active,
-    steps,
-    reward_sum,
-    done_trials,
-    lat,
-    rew,
-    known,
-    trials,
-    memory,
-    table_memory,
-    on_trial_end,
-    bar,
-) -> None:
-    """Per-step bookkeeping of trial statistics (data: (*batch, 1))."""
-    n_env = active.shape[0]
-    r = data.get(("next", "reward")).reshape(n_env, -1).sum(-1).double()
-    done = data.get(("next", "done")).reshape(n_env, -1).any(-1)
+def _known_states(data, n_env: int, memory, table_memory: bool) -> torch.Tensor:
+    """Known states per simulation (n_env,): the transform's ``num_nodes`` if present, else the table
+    memory's state count, else one more than the largest node index seen in this step."""
     num_nodes = data.get(("next", "num_nodes"), None)
     if num_nodes is not None:
-        n_known = num_nodes.reshape(n_env, -1)[:, -1].long()
-    elif table_memory:
-        n_known = memory.storage.table.num_states.reshape(-1).clone()
-    else:
-        n_known = (
-            torch.maximum(
-                data.get("node").reshape(n_env, -1).amax(-1),
-                data.get(("next", "node")).reshape(n_env, -1).amax(-1),
+        return num_nodes.reshape(n_env, -1)[:, -1].long()
+    if table_memory:
+        return memory.storage.table.num_states.reshape(-1).clone()
+    return (
+        torch.maximum(
+            data.get("node").reshape(n_env, -1).amax(-1),
+            data.get(("next", "node")).reshape(n_env, -1).amax(-1),
+        )
+        + 1
+    )
+
+
+@dataclass
+class _TrialStats:
+    """Per-simulation trial bookkeeping: results ``lat, rew, known (trials, n_env)`` (-1 / NaN: not run),
+    completed trials ``done (n_env,)`` and the running trial's ``steps`` and ``reward_sum (n_env,)``."""
+
+    lat: torch.Tensor
+    rew: torch.Tensor
+    known: torch.Tensor
+    done: torch.Tensor
+    steps: torch.Tensor
+    reward_sum: torch.Tensor
+
+    @classmethod
+    def empty(cls, trials: int, n_env: int) -> _TrialStats:
+        return cls(
+            lat=torch.full((trials, n_env), -1, dtype=torch.int64),
+            rew=torch.full((trials, n_env), float("nan")),
+            known=torch.full((trials, n_env), -1, dtype=torch.int64),
+            done=torch.zeros(n_env, dtype=torch.int64),
+            steps=torch.zeros(n_env, dtype=torch.int64),
+            reward_sum=torch.zeros(n_env, dtype=torch.float64),
+        )
+
+    def account(self, data, active: torch.Tensor, n_known: torch.Tensor, on_trial_end, bar) -> None:
+        """Add one step (``data (*batch, 1)``) for the ``active (n_env,)`` simulations; close the trials
+        that ended (done) and report them to ``on_trial_end``."""
+        n_env = active.shape[0]
+        r = data.get(("next", "reward")).reshape(n_env, -1).sum(-1).double()
+        ended = data.get(("next", "done")).reshape(n_env, -1).any(-1) & active
+        self.steps += active.long()
+        self.reward_sum += r * active.double()
+        if not bool(ended.any()):
+            return
+        envs = ended.nonzero().reshape(-1)
+        tr = self.done[envs]
+        self.lat[tr, envs] = self.steps[envs]
+        self.rew[tr, envs] = self.reward_sum[envs].float()
+        self.known[tr, envs] = n_known[envs]
+        if on_trial_end is not None:
+            on_trial_end(
+                {
+                    "env": envs.clone(),
+                    "trial": tr.clone(),
+                    "escape_latency": self.steps[envs].clone(),
+                    "reward": self.reward_sum[envs].clone(),
+                    "known_states": n_known[envs].clone(),
+                }
             )
-            + 1
-        )
-    steps += active.long()
-    reward_sum += r * active.double()
-    ended = done & active
-    if not bool(ended.any()):
-        return
-    envs = ended.nonzero().reshape(-1)
-    tr = done_trials[envs]
-    lat[tr, envs] = steps[envs]
-    rew[tr, envs] = reward_sum[envs].float()
-    known[tr, envs] = n_known[envs]
-    if on_trial_end is not None:
-        on_trial_end(
-            {
-                "env": envs.clone(),
-                "trial": tr.clone(),
-                "escape_latency": steps[envs].clone(),
-                "reward": reward_sum[envs].clone(),
-                "known_states": n_known[envs].clone(),
-            }
-        )
-    done_trials[envs] += 1
-    steps[envs] = 0
-    reward_sum[envs] = 0.0
-    bar.update(int(envs.numel()))
-    del trials
+        self.done[envs] += 1
+        self.steps[envs] = 0
+        self.reward_sum[envs] = 0.0
+        bar.update(int(envs.numel()))
