@@ -142,18 +142,8 @@ def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = No
     s = c.seed if seed is None else int(seed)
     common = {"batch_size": batch_size, "device": device}
     dtype = _DTYPES[c.dtype]
-    if c.name == "tabular_sr":
-        return TabularSR(
-            n_states,
-            alpha=c.alpha,
-            gamma=c.gamma,
-            dtype=dtype,
-            grow=c.grow,
-            ignore_terminal=bool(c.ignore_terminal),
-            **common,
-        )
-    if c.name == "dyna_q":
-        return DynaQ(
+    if c.name in ("tabular_sr", "dyna_q"):
+        return (TabularSR if c.name == "tabular_sr" else DynaQ)(
             n_states,
             alpha=c.alpha,
             gamma=c.gamma,

@@ -11,6 +11,15 @@ def _bk_index(b: int, device) -> torch.Tensor:
     return torch.arange(b, device=device)
 
 
+def _learning_rates(alpha: float, gamma: float, ignore_terminal: bool) -> tuple[float, float, bool]:
+    """Validated (alpha, gamma, ignore_terminal) of the tabular learners."""
+    if not 0.0 < float(alpha) <= 1.0:
+        raise ValueError(f"alpha: expected in (0, 1], got {alpha}")
+    if not 0.0 <= float(gamma) < 1.0:
+        raise ValueError(f"gamma: expected in [0, 1), got {gamma}")
+    return float(alpha), float(gamma), bool(ignore_terminal)
+
+
 class TabularSR(NodeAgent):
     """Tabular SR: ``M <- I``; for ``(s, a, r, s')``: ``M[s] += alpha (e_s + gamma M[s'] - M[s])`` and
     ``R[s'] += alpha (r - R[s'])``; ``V = M R``; ``Q(s, a) = V(T[s, a])`` through the learned transitions
@@ -42,11 +51,7 @@ class TabularSR(NodeAgent):
         **kwargs,
     ) -> None:
         super().__init__(n_states, **kwargs)
-        if not 0.0 < float(alpha) <= 1.0:
-            raise ValueError(f"alpha: expected in (0, 1], got {alpha}")
-        if not 0.0 <= float(gamma) < 1.0:
-            raise ValueError(f"gamma: expected in [0, 1), got {gamma}")
-        self.alpha, self.gamma, self.ignore_terminal = float(alpha), float(gamma), bool(ignore_terminal)
+        self.alpha, self.gamma, self.ignore_terminal = _learning_rates(alpha, gamma, ignore_terminal)
         b, n, a = self.n_agents, int(n_states), self.num_actions
         eye = torch.eye(n, dtype=dtype, device=self.device)
         self.register_buffer("M", eye.expand(b, n, n).clone())
@@ -151,11 +156,7 @@ class DynaQ(NodeAgent):
         **kwargs,
     ) -> None:
         super().__init__(n_states, **kwargs)
-        if not 0.0 < float(alpha) <= 1.0:
-            raise ValueError(f"alpha: expected in (0, 1], got {alpha}")
-        if not 0.0 <= float(gamma) < 1.0:
-            raise ValueError(f"gamma: expected in [0, 1), got {gamma}")
-        self.alpha, self.gamma, self.ignore_terminal = float(alpha), float(gamma), bool(ignore_terminal)
+        self.alpha, self.gamma, self.ignore_terminal = _learning_rates(alpha, gamma, ignore_terminal)
         self.register_buffer(
             "Q", torch.zeros(self.n_agents, int(n_states), self.num_actions, dtype=dtype, device=self.device)
         )
