@@ -18,6 +18,16 @@ from torchrl_ratslam.ratslam.experience_map import ExperienceMap, wrap_angle
 PI = math.pi
 
 
+@pytest.fixture(autouse=True, params=["numba", "torch"])
+def backend(request, monkeypatch):
+    """Every test runs on both implementations: the compiled CPU kernels and the tensor operations
+    (the CUDA path). ``auto`` resolves to numba on the CPU unless the environment says ``torch``."""
+    if request.param == "numba":
+        pytest.importorskip("numba")
+    monkeypatch.setenv("TORCHRL_RATSLAM_BACKEND", "auto" if request.param == "numba" else "torch")
+    return request.param
+
+
 def cfg(**kw) -> RatSLAMConfig:
     base = dict(pc_dim_xy=20, pc_dim_th=36, exp_delta_pc_threshold=1.0, exp_loops=0, exp_initial_em_deg=90.0)
     base.update(kw)

@@ -15,6 +15,7 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 
 __all__ = ["ExperienceMap", "wrap_angle"]
@@ -111,6 +112,7 @@ class ExperienceMap:
         dtype: torch.dtype = torch.float32,
         capacity: int = 64,
         link_capacity: int = 128,
+        backend: str = "auto",
     ) -> None:
         if not isinstance(config, RatSLAMConfig):
             raise ValueError(f"ExperienceMap: config must be a RatSLAMConfig, got {type(config).__name__}")
@@ -123,6 +125,7 @@ class ExperienceMap:
         self.batch_size = batch_size
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
+        self.backend = cpu_kernels.resolve_backend(backend, self.device, "ExperienceMap")
         self._init_capacity = capacity
         self._init_link_capacity = link_capacity
         self._allocate(capacity, link_capacity)
@@ -468,6 +471,22 @@ class ExperienceMap:
         n_links = torch.where(active, self.num_links, torch.zeros_like(self.num_links))
         Lm = int(n_links.max())
         if loops == 0 or Lm == 0:
+            return
+        if self.backend == "numba":
+            pose = self.exp_pose.contiguous().clone()
+            cpu_kernels.relax_links(
+                pose.numpy(),
+                self.link_src.contiguous().numpy(),
+                self.link_dst.contiguous().numpy(),
+                self.link_d.contiguous().numpy(),
+                self.link_heading.contiguous().numpy(),
+                self.link_facing.contiguous().numpy(),
+                n_links.numpy(),
+                active.contiguous().numpy(),
+                float(self.config.exp_correction),
+                int(loops),
+            )
+            self.exp_pose = pose
             return
         Nm = int(self.num_exps.max())
         M = B * Nm  # flattened nodes; index M is a dummy node that absorbs padding links

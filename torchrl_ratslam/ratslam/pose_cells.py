@@ -37,8 +37,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
+from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 
 __all__ = ["PoseCellNetwork", "gaussian_kernel_1d", "circulant"]
@@ -74,6 +76,9 @@ class PoseCellNetwork:
         batch_size: number of independent streams B.
         device, dtype: where and in which precision the activity lives (float32 default).
         method: ``"full"`` (full grid every step), or ``"auto"`` (sub-torus around the packet on large grids).
+        backend: ``"auto"`` (compiled numba kernels on the CPU, tensor operations elsewhere), ``"numba"``
+            or ``"torch"``; see :mod:`torchrl_ratslam.ratslam.cpu_kernels`. Both give the same results up
+            to float rounding.
 
     State: ``activity (B, X, Y, TH)``, ``centre (B, 3)`` (x, y, th in cells), view-template associations
     ``vt_cell (B, T, 3)`` (cell stored at template creation), ``vt_decay (B, T)``, ``num_vt (B,)``,
@@ -97,6 +102,7 @@ class PoseCellNetwork:
         dtype: torch.dtype = torch.float32,
         method: str = "auto",
         capacity: int = 64,
+        backend: str = "auto",
     ) -> None:
         if method not in ("auto", "full"):
             raise ValueError(f"PoseCellNetwork: method={method!r}, expected 'auto' or 'full'")
@@ -107,6 +113,7 @@ class PoseCellNetwork:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.method = method
+        self.backend = cpu_kernels.resolve_backend(backend, self.device, "PoseCellNetwork")
         X, TH = config.pc_dim_xy, config.pc_dim_th
         self.shape = (X, X, TH)
         self._ke = gaussian_kernel_1d(config.pc_w_e_dim, config.pc_w_e_var)
@@ -278,6 +285,9 @@ class PoseCellNetwork:
             for f in range(F):
                 self.step(vtrans[:, f], vrot[:, f], dt[:, f], active=active)
             return self.centre
+        if self.backend == "numba" and not self._use_sparse():
+            trans, rot = self._cells(vtrans, vrot, dt)
+            return self._frames_numba(trans, rot)
         for f in range(F):
             self._step_all(vtrans[:, f], vrot[:, f], dt[:, f], read_centre=f == F - 1)
         return self.centre
@@ -285,26 +295,100 @@ class PoseCellNetwork:
     def _step_all(
         self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, read_centre: bool = True
     ) -> torch.Tensor:
-        cfg = self.config
-        dt64 = dt.to(self.device, torch.float64)
-        trans = vtrans.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_cell_x_size)
-        rot = vrot.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_c_size_th)
+        trans, rot = self._cells(vtrans, vrot, dt)
+        numba = self.backend == "numba"
+        if numba and not self._use_sparse():
+            return self._frames_numba(trans[:, None], rot[:, None], read_centre)
         P = None
         if self._use_sparse():
             region = self._packet_region(trans, rot)
             if region is not None:
                 flat, th_index = region
-                sub = self._advance(torch.take(self.activity, flat), trans, rot, th_index, allow_reseed=False)
+                block = torch.take(self.activity, flat)
+                if numba:
+                    sub = self._block_numba(block, trans, rot, th_index)
+                else:
+                    sub = self._advance(block, trans, rot, th_index, allow_reseed=False)
                 if sub is not None:
                     P = torch.zeros_like(self.activity)
                     P.view(-1).index_copy_(0, flat.reshape(-1), sub.reshape(-1))
         if P is None:
+            if numba:  # the sub-torus activity died: the full grid re-seeds
+                return self._frames_numba(trans[:, None], rot[:, None], read_centre)
             P = self._advance(self.activity, trans, rot, self._tables()["th_index"], allow_reseed=True)
         self.activity = P
         if read_centre:
-            self.centre = self._find_centre(P)
+            if numba:
+                centre = self.centre.clone()
+                cpu_kernels.pose_cell_centres(P.numpy(), self.config.pc_cells_to_avg, centre.numpy())
+                self.centre = centre
+            else:
+                self.centre = self._find_centre(P)
         self._centre_stale = not read_centre
         return self.centre
+
+    def _cells(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor):
+        """Translation and rotation in cells (float64, same shape as the inputs)."""
+        cfg = self.config
+        dt64 = dt.to(self.device, torch.float64)
+        trans = vtrans.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_cell_x_size)
+        rot = vrot.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_c_size_th)
+        return trans, rot
+
+    def _kernel_consts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The 1-D kernels in the activity dtype and the (2, 3, 2, TH) heading weights, as numpy."""
+        t = self._tables()
+        if "np" not in t:
+            dt = self.activity.numpy().dtype
+            ke = self._ke.numpy().astype(dt)
+            ki = self._ki.numpy().astype(dt)
+            t["np"] = (ke, ki, np.ascontiguousarray(t["heading_w"].numpy()))
+        return t["np"]
+
+    def _frames_numba(self, trans: torch.Tensor, rot: torch.Tensor, read_centre: bool = True) -> torch.Tensor:
+        """``F`` full-grid frames (``trans``, ``rot`` (B, F) float64 cells) in one compiled call."""
+        ke, ki, cw = self._kernel_consts()
+        P = self.activity.contiguous().clone()
+        centre = self.centre.clone()
+        cpu_kernels.pose_cell_frames(
+            P.numpy(),
+            centre.numpy(),
+            ke,
+            ki,
+            float(self.config.pc_global_inhib),
+            trans.contiguous().numpy(),
+            rot.contiguous().numpy(),
+            cw,
+            int(self.config.pc_cells_to_avg),
+            bool(self._centre_stale),
+        )
+        self.activity = P
+        if read_centre:
+            self.centre = centre
+        self._centre_stale = not read_centre
+        return self.centre
+
+    def _block_numba(
+        self, block: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor, th_index: torch.Tensor
+    ) -> torch.Tensor | None:
+        """:meth:`_advance` of a sub-torus ``block (B, x, y, th)`` with the compiled kernel; ``None`` if
+        the activity of any stream died there."""
+        ke, ki, _ = self._kernel_consts()
+        heading = th_index.to(torch.float64) * (2 * math.pi / self.shape[2])  # (B, th)
+        ang = heading[:, None, :] + torch.tensor([0.0, math.pi], dtype=torch.float64)[None, :, None]
+        cw = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=2), dim=2)  # (B,2,3,2,th)
+        totals = np.empty(self.B)
+        cpu_kernels.pose_cell_block(
+            block.numpy(),
+            ke,
+            ki,
+            float(self.config.pc_global_inhib),
+            trans.contiguous().numpy(),
+            rot.contiguous().numpy(),
+            cw.contiguous().numpy(),
+            totals,
+        )
+        return None if float(totals.min()) <= 0 else block
 
     def _use_sparse(self) -> bool:
         X, Y, TH = self.shape

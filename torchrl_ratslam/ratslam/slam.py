@@ -48,6 +48,9 @@ class RatSLAM:
         device: torch device of all state (CPU or CUDA, same code).
         dtype: float32 (default) or float64 (for comparisons with the C++ reference).
         pose_cell_method: ``"auto"`` (sub-torus updates around the packet on large grids) or ``"full"``.
+        backend: ``"auto"`` (compiled numba kernels for the pose cells and the relaxation on the CPU,
+            tensor operations elsewhere), ``"numba"`` or ``"torch"``
+            (:mod:`~torchrl_ratslam.ratslam.cpu_kernels`; same results up to float rounding).
 
     :meth:`step` takes ``image (*batch, H, W)`` grey or ``(*batch, H, W, 3)`` RGB, uint8 (0..255) or
     float (0..1), and optional odometry ``vtrans`` (m/s), ``vrot`` (rad/s), ``dt`` (s; default
@@ -80,6 +83,7 @@ class RatSLAM:
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         pose_cell_method: str = "auto",
+        backend: str = "auto",
     ) -> None:
         if isinstance(config, str):
             config = RatSLAMConfig.from_preset(config)
@@ -100,9 +104,12 @@ class RatSLAM:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.pose_cell_method = pose_cell_method
+        self.backend = backend
         self.local_view = LocalViewCells(config, self.B, self.device, dtype)
-        self.pose_cells = PoseCellNetwork(config, self.B, self.device, dtype, method=pose_cell_method)
-        self.experience_map = ExperienceMap(config, self.B, self.device, dtype)
+        self.pose_cells = PoseCellNetwork(
+            config, self.B, self.device, dtype, method=pose_cell_method, backend=backend
+        )
+        self.experience_map = ExperienceMap(config, self.B, self.device, dtype, backend=backend)
         self.visual_odometry = VisualOdometry(config, self.B, self.device, dtype)
         self.image_shape: tuple[int, ...] | None = None
         self.frame = torch.zeros(self.B, dtype=torch.long, device=self.device)
@@ -435,7 +442,9 @@ class RatSLAM:
     ) -> None:
         """Restore from :meth:`state_dict`. Everything is validated on scratch modules first, so a bad
         state raises ``ValueError`` and leaves this instance unchanged."""
-        scratch = RatSLAM(self.config, self.batch_size, self.device, self.dtype, self.pose_cell_method)
+        scratch = RatSLAM(
+            self.config, self.batch_size, self.device, self.dtype, self.pose_cell_method, self.backend
+        )
         for prefix, mod in scratch._modules().items():
             sub = {k[len(prefix) + 1 :]: v for k, v in state.items() if k.startswith(prefix + ".")}
             mod.load_state_dict(sub)

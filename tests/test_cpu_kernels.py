@@ -1,0 +1,134 @@
+"""The compiled CPU kernels equal the tensor-operation reference (the CUDA path) step for step."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchrl_ratslam.ratslam import ExperienceMap, PoseCellNetwork, RatSLAM, RatSLAMConfig
+from torchrl_ratslam.ratslam.cpu_kernels import resolve_backend
+
+pytest.importorskip("numba")
+
+
+def _drive_pair(preset: str, B: int, dtype, frames: int, seed: int = 0, many: int = 1):
+    """The same random odometry and view-template sequence through both backends; returns the largest
+    activity and centre differences seen."""
+    cfg = RatSLAMConfig.from_preset(preset)
+    nets = [PoseCellNetwork(cfg, batch_size=B, dtype=dtype, backend=b) for b in ("numba", "torch")]
+    assert [n.backend for n in nets] == ["numba", "torch"]
+    g = torch.Generator().manual_seed(seed)
+    worst_a = worst_c = 0.0
+    for i in range(frames):
+        vt = (torch.rand(B, many, generator=g) * 2.5 - 0.5) * cfg.pc_cell_x_size
+        vr = (torch.rand(B, many, generator=g) - 0.5) * 4 * cfg.pc_c_size_th
+        dt = torch.ones(B, many)
+        if i % 5 == 2:
+            vid = torch.randint(0, 6, (B,), generator=g)
+            rad = torch.rand(B, generator=g, dtype=torch.float64) * math.pi
+            for n in nets:
+                n.on_view_template(vid, rad)
+        if many == 1:
+            cs = [n.step(vt[:, 0], vr[:, 0], dt[:, 0]) for n in nets]
+        else:
+            cs = [n.step_many(vt, vr, dt) for n in nets]
+        worst_a = max(worst_a, float((nets[0].activity - nets[1].activity).abs().max()))
+        d = (cs[0] - cs[1]).abs()
+        dims = torch.tensor(nets[0].shape, dtype=d.dtype)
+        worst_c = max(worst_c, float(torch.minimum(d, dims - d).max()))
+        for n in nets:  # both keep a unit of activity
+            assert abs(float(n.activity.sum()) - B) < 1e-4 * B
+    return worst_a, worst_c
+
+
+@pytest.mark.parametrize(
+    ("preset", "B", "dtype", "tol"),
+    [
+        ("irat", 2, torch.float32, 1e-6),
+        ("openratslam", 3, torch.float32, 1e-6),
+        ("openratslam", 2, torch.float64, 1e-12),
+        ("maze", 2, torch.float64, 1e-12),
+    ],
+)
+def test_pose_cell_kernel_equals_tensor_path(preset, B, dtype, tol):
+    act, centre = _drive_pair(preset, B, dtype, frames=40)
+    assert act < tol
+    assert centre < (1e-4 if dtype == torch.float32 else 1e-9)
+
+
+def test_pose_cell_kernel_sub_torus_equals_tensor_path():
+    """80 x 80 x 35 runs on the sub-torus around the packet in both implementations."""
+    act, centre = _drive_pair("virtual_tour", 2, torch.float64, frames=25, seed=3)
+    assert act < 1e-12 and centre < 1e-9
+
+
+def test_pose_cell_kernel_step_many_equals_tensor_path():
+    act, centre = _drive_pair("maze", 3, torch.float64, frames=12, seed=5, many=8)
+    assert act < 1e-12 and centre < 1e-9
+
+
+def test_relaxation_kernel_equals_tensor_path():
+    """A random map (chain plus loop-closure links, noisy geometry, three streams of different sizes)
+    relaxed for 30 passes by both implementations, one stream masked out."""
+    g = torch.Generator().manual_seed(1)
+    cfg = RatSLAMConfig(exp_loops=30)
+    maps = [ExperienceMap(cfg, batch_size=3, dtype=torch.float64, backend=b) for b in ("numba", "torch")]
+    for b, n in enumerate((12, 30, 5)):
+        pose = torch.randn(n, 3, generator=g, dtype=torch.float64)
+        pose[:, 2] = torch.remainder(pose[:, 2], 2 * math.pi) - math.pi
+        src = torch.cat([torch.arange(n - 1), torch.randint(0, n, (n // 2,), generator=g)])
+        dst = torch.cat([torch.arange(1, n), torch.randint(0, n, (n // 2,), generator=g)])
+        L = src.numel()
+        geo = torch.rand(3, L, generator=g, dtype=torch.float64)
+        for m in maps:
+            m._grow(n, L)
+            m.exp_pose[b, :n] = pose
+            m.num_exps[b] = n
+            m.link_src[b, :L], m.link_dst[b, :L] = src, dst
+            m.link_d[b, :L] = geo[0] * 2
+            m.link_heading[b, :L] = (geo[1] - 0.5) * 2 * math.pi
+            m.link_facing[b, :L] = (geo[2] - 0.5) * 2 * math.pi
+            m.num_links[b] = L
+    before = maps[0].exp_pose.clone()
+    mask = torch.tensor([True, True, False])
+    for m in maps:
+        m.relax(mask=mask)
+    a, b = maps[0].exp_pose, maps[1].exp_pose
+    diff = (a - b).abs()
+    diff[..., 2] = torch.minimum(diff[..., 2], 2 * math.pi - diff[..., 2])
+    assert float(diff.max()) < 1e-10
+    assert float((a[:2] - before[:2]).abs().max()) > 1e-3  # relaxation did move the active streams
+    assert torch.equal(a[2], before[2])  # the masked stream is untouched
+    assert float(a[..., 2].max()) <= math.pi and float(a[..., 2].min()) > -math.pi
+
+
+def test_full_slam_backends_agree():
+    """Whole RatSLAM frames (images, templates, map decisions) with both backends: same ids, poses."""
+    g = torch.Generator().manual_seed(2)
+    views = torch.randint(0, 255, (6, 16, 64), generator=g, dtype=torch.uint8)
+    slams = [RatSLAM("maze", batch_size=2, dtype=torch.float64, backend=b) for b in ("numba", "torch")]
+    vtrans, vrot = torch.tensor([0.3, 0.5]), torch.tensor([0.1, -0.2])
+    for i in range(60):
+        img = views[torch.tensor([i % 6, (i * 2) % 6])]
+        outs = [s.step(img, vtrans=vtrans, vrot=vrot, dt=1.0) for s in slams]
+        assert torch.equal(outs[0]["exp_id"], outs[1]["exp_id"])
+        assert torch.equal(outs[0]["template_id"], outs[1]["template_id"])
+        assert float((outs[0]["pose"] - outs[1]["pose"]).abs().max()) < 1e-8
+    assert int(slams[0].experience_map.num_links.min()) >= 3
+
+
+def test_backend_choice_and_errors(monkeypatch):
+    assert resolve_backend("auto", torch.device("cpu"), "X") == "numba"
+    assert resolve_backend("torch", torch.device("cpu"), "X") == "torch"
+    assert resolve_backend("auto", torch.device("cuda"), "X") == "torch"
+    with pytest.raises(ValueError, match="backend='numba' runs on the CPU only"):
+        resolve_backend("numba", torch.device("cuda"), "X")
+    with pytest.raises(ValueError, match="PoseCellNetwork: backend='fast'"):
+        PoseCellNetwork(RatSLAMConfig(), backend="fast")
+    monkeypatch.setenv("TORCHRL_RATSLAM_BACKEND", "torch")
+    assert PoseCellNetwork(RatSLAMConfig()).backend == "torch"
+    monkeypatch.setenv("TORCHRL_RATSLAM_BACKEND", "gpu")
+    with pytest.raises(ValueError, match="TORCHRL_RATSLAM_BACKEND='gpu'"):
+        resolve_backend("auto", torch.device("cpu"), "X")
