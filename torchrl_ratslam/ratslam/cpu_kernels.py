@@ -53,6 +53,7 @@ __all__ = [
     "pose_cell_frames",
     "pose_cell_block",
     "pose_cell_centres",
+    "view_template_injection",
     "relax_links",
 ]
 
@@ -94,102 +95,80 @@ def _jit(fn):
 
 
 # ------------------------------------------------------------------------------------------------------
-# pose cells: row-wise separable circular convolutions on one (nx, ny, nt) block
+# pose cells. A block (nx, ny, nt) is processed as nx * ny theta rows with a row flag each: a row whose
+# flag is False is zero, whatever its memory holds, and is never read; only the final write-back
+# materialises the zeros. Work is therefore proportional to the rows the packet occupies.
 @_jit
 def _conv_t(src, flag, w, dst, buf):
-    """``dst[x, y] = circular correlation of src[x, y, :] with w`` for flagged rows, zero elsewhere."""
+    """``dst[x, y] = circular correlation of src[x, y, :] with w`` for flagged rows."""
     nx, ny, nt = src.shape
     width = w.shape[0]
     h = width // 2
     for x in range(nx):
         for y in range(ny):
             if not flag[x, y]:
-                for t in range(nt):
-                    dst[x, y, t] = 0.0
                 continue
+            s = src[x, y]
             for j in range(nt + width - 1):
-                buf[j] = src[x, y, (j - h) % nt]
+                buf[j] = s[(j - h) % nt]
+            row = dst[x, y]
+            w0 = w[0]
             for t in range(nt):
-                acc = 0.0
-                for k in range(width):
-                    acc += w[k] * buf[t + k]
-                dst[x, y, t] = acc
+                row[t] = w0 * buf[t]
+            for k in range(1, width):
+                wk = w[k]
+                for t in range(nt):
+                    row[t] += wk * buf[t + k]
 
 
 @_jit
-def _conv_y(src, flag_in, w, dst, flag_out, acc):
-    """Circular correlation along y, row by row; rows whose every tap is an unflagged (zero) row are
-    zero and unflagged in ``flag_out``."""
+def _conv_xy(src, flag_in, w, axis, dst, flag_out):
+    """Circular correlation along x (``axis`` 0) or y (1), row by row: output row = weighted sum of the
+    flagged rows among its taps; flagged in ``flag_out`` when at least one tap was."""
     nx, ny, nt = src.shape
     width = w.shape[0]
     h = width // 2
     for x in range(nx):
         for y in range(ny):
             hit = False
-            for t in range(nt):
-                acc[t] = 0.0
+            row = dst[x, y]
             for k in range(width):
-                yy = (y + k - h) % ny
-                if flag_in[x, yy]:
-                    hit = True
-                    wk = w[k]
+                if axis == 0:
+                    xx, yy = (x + k - h) % nx, y
+                else:
+                    xx, yy = x, (y + k - h) % ny
+                if not flag_in[xx, yy]:
+                    continue
+                wk = w[k]
+                s = src[xx, yy]
+                if hit:
                     for t in range(nt):
-                        acc[t] += wk * src[x, yy, t]
+                        row[t] += wk * s[t]
+                else:
+                    for t in range(nt):
+                        row[t] = wk * s[t]
+                    hit = True
             flag_out[x, y] = hit
-            for t in range(nt):
-                dst[x, y, t] = acc[t]
 
 
 @_jit
-def _conv_x(src, flag_in, w, dst, flag_out, acc):
-    """Circular correlation along x, row by row (as :func:`_conv_y`)."""
-    nx, ny, nt = src.shape
-    width = w.shape[0]
-    h = width // 2
-    for x in range(nx):
-        for y in range(ny):
-            hit = False
-            for t in range(nt):
-                acc[t] = 0.0
-            for k in range(width):
-                xx = (x + k - h) % nx
-                if flag_in[xx, y]:
-                    hit = True
-                    wk = w[k]
-                    for t in range(nt):
-                        acc[t] += wk * src[xx, y, t]
-            flag_out[x, y] = hit
-            for t in range(nt):
-                dst[x, y, t] = acc[t]
-
-
-@_jit
-def _attract(P, ke, ki, g, out, s1, s2, f0, f1, f2, f3, buf, acc):
-    """``out = max(E - K_i * E - g, 0)`` with ``E = K_e * P`` on one block; returns the total (float64)
-    and leaves the non-zero-row flags of ``out`` in ``f2``. ``s1``, ``s2``: scratch blocks; ``f*``:
-    (nx, ny) bool scratch; ``buf``, ``acc``: row scratch."""
+def _attract(P, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf):
+    """``out = max(E - K_i * E - g, 0)`` with ``E = K_e * P`` (rows of ``P`` flagged in ``f_in``); returns
+    the total (float64) and the rows of ``out`` in ``f_out``. ``P`` may be ``out`` itself (it is read
+    before ``out`` is written). ``s1``, ``s2``: scratch blocks; ``f1``, ``f3``: scratch flags."""
     nx, ny, nt = P.shape
-    for x in range(nx):
-        for y in range(ny):
-            nz = False
-            for t in range(nt):
-                if P[x, y, t] != 0.0:
-                    nz = True
-                    break
-            f0[x, y] = nz
-    _conv_t(P, f0, ke, s1, buf)
-    _conv_y(s1, f0, ke, s2, f1, acc)
-    _conv_x(s2, f1, ke, out, f2, acc)  # out = E, rows flagged in f2
-    _conv_t(out, f2, ki, s1, buf)
-    _conv_y(s1, f2, ki, s2, f3, acc)  # s2 = (K_i along th, y) * E; f3 its rows
+    _conv_t(P, f_in, ke, s1, buf)
+    _conv_xy(s1, f_in, ke, 1, s2, f1)
+    _conv_xy(s2, f1, ke, 0, out, f_out)  # out = E
+    _conv_t(out, f_out, ki, s1, buf)
+    _conv_xy(s1, f_out, ki, 1, s2, f3)  # s2 = K_i along (th, y) of E
     width = ki.shape[0]
     h = width // 2
+    acc = buf[:nt]
     total = 0.0
     for x in range(nx):
         for y in range(ny):
-            if not f2[x, y]:  # E = 0 here, so E - K_i * E - g < 0: the cell is clipped to 0
-                for t in range(nt):
-                    out[x, y, t] = 0.0
+            if not f_out[x, y]:  # E = 0 here, so E - K_i * E - g < 0: the row is clipped to 0
                 continue
             for t in range(nt):
                 acc[t] = 0.0
@@ -197,25 +176,27 @@ def _attract(P, ke, ki, g, out, s1, s2, f0, f1, f2, f3, buf, acc):
                 xx = (x + k - h) % nx
                 if f3[xx, y]:
                     wk = ki[k]
+                    s = s2[xx, y]
                     for t in range(nt):
-                        acc[t] += wk * s2[xx, y, t]
+                        acc[t] += wk * s[t]
+            row = out[x, y]
             nz = False
             for t in range(nt):
-                v = out[x, y, t] - acc[t] - g
+                v = row[t] - acc[t] - g
                 if v > 0.0:
-                    out[x, y, t] = v
+                    row[t] = v
                     total += v
                     nz = True
                 else:
-                    out[x, y, t] = 0.0
-            f2[x, y] = nz
+                    row[t] = 0.0
+            f_out[x, y] = nz
     return total
 
 
 @_jit
 def _normalise_rotate(P, flag, total, rot, buf):
     """Divide by ``total`` (no rotation) or shift along theta by ``rot`` cells with the normalisation
-    folded into the two interpolation weights, on flagged rows (others are zero)."""
+    folded into the two interpolation weights, on flagged rows."""
     nx, ny, nt = P.shape
     one = P.dtype.type(1.0)
     tot = P.dtype.type(total)
@@ -223,8 +204,9 @@ def _normalise_rotate(P, flag, total, rot, buf):
         for x in range(nx):
             for y in range(ny):
                 if flag[x, y]:
+                    row = P[x, y]
                     for t in range(nt):
-                        P[x, y, t] = P[x, y, t] / tot
+                        row[t] = row[t] / tot
         return
     fl = math.floor(rot)
     s = int(fl)
@@ -236,10 +218,11 @@ def _normalise_rotate(P, flag, total, rot, buf):
         for y in range(ny):
             if not flag[x, y]:
                 continue
+            row = P[x, y]
             for t in range(nt):
-                buf[t] = P[x, y, t]
+                buf[t] = row[t]
             for t in range(nt):
-                P[x, y, t] = w_lo * buf[(t - s) % nt] + w_hi * buf[(t - s - 1) % nt]
+                row[t] = w_lo * buf[(t - s) % nt] + w_hi * buf[(t - s - 1) % nt]
 
 
 @_jit
@@ -255,22 +238,32 @@ def _shift(P, flag, keep, pos, neg, axis, dst, flag_out):
                 xm, ym, xp, yp = x, (y - 1) % ny, x, (y + 1) % ny
             a, b, c = flag[x, y], flag[xm, ym], flag[xp, yp]
             flag_out[x, y] = a or b or c
-            for t in range(nt):
-                v = P.dtype.type(0.0)
-                if a:
-                    v = P[x, y, t] * keep[t]
-                if b:
-                    v += P[xm, ym, t] * pos[t]
-                if c:
-                    v += P[xp, yp, t] * neg[t]
-                dst[x, y, t] = v
+            if not (a or b or c):
+                continue
+            row = dst[x, y]
+            if a:
+                src = P[x, y]
+                for t in range(nt):
+                    row[t] = src[t] * keep[t]
+            else:
+                for t in range(nt):
+                    row[t] = 0.0
+            if b:
+                src = P[xm, ym]
+                for t in range(nt):
+                    row[t] += src[t] * pos[t]
+            if c:
+                src = P[xp, yp]
+                for t in range(nt):
+                    row[t] += src[t] * neg[t]
 
 
 @_jit
-def _translate(P, flag, trans, cw, tmp, f_tmp):
+def _translate(P, flag, trans, cw, tmp, f_tmp, w3):
     """Move each theta slot by ``trans`` cells along its heading in ``ceil(|trans|)`` sub-steps of at most
     one cell; ``cw (2, 3, 2, nt)`` float64: per direction (forward, backwards) ``max(c, 0)``,
-    ``max(-c, 0)``, ``|c|`` of ``c = (cos, sin)(heading)``. Result in ``P``; flags in ``flag``."""
+    ``max(-c, 0)``, ``|c|`` of ``c = (cos, sin)(heading)``. Each sub-step shifts along x into ``tmp``
+    and along y back into ``P``; flags in ``flag``. ``w3 (3, nt)``: weight scratch."""
     speed = abs(trans)
     if speed == 0.0:
         return
@@ -278,33 +271,36 @@ def _translate(P, flag, trans, cw, tmp, f_tmp):
     back = 1 if trans < 0 else 0
     n_sub = max(int(math.ceil(speed)), 1)
     v = speed / n_sub
-    keep = np.empty(nt, P.dtype)
-    pos = np.empty(nt, P.dtype)
-    neg = np.empty(nt, P.dtype)
     one = P.dtype.type(1.0)
+    keep, pos, neg = w3[0], w3[1], w3[2]
     for _ in range(n_sub):
         for axis in range(2):
             for t in range(nt):
                 pos[t] = P.dtype.type(v * cw[back, 0, axis, t])
                 neg[t] = P.dtype.type(v * cw[back, 1, axis, t])
                 keep[t] = one - P.dtype.type(v * cw[back, 2, axis, t])
-            _shift(P, flag, keep, pos, neg, axis, tmp, f_tmp)
-            P[:, :, :] = tmp
-            flag[:, :] = f_tmp
+            if axis == 0:
+                _shift(P, flag, keep, pos, neg, 0, tmp, f_tmp)
+            else:
+                _shift(tmp, f_tmp, keep, pos, neg, 1, P, flag)
 
 
 @_jit
-def _centre(P, r, out):
-    """Packet centre of one stream's full grid ``P (X, Y, TH)`` into ``out (3,)``: first maximum in flat
-    order, the wrapped +-r window around it, its three marginals and their circular means (cells)."""
+def _centre(P, flag, r, out):
+    """Packet centre of one stream's full grid ``P (X, Y, TH)`` (rows flagged in ``flag``) into
+    ``out (3,)``: first maximum in flat order, the wrapped +-r window around it, its three marginals and
+    their circular means (cells)."""
     nx, ny, nt = P.shape
     best = -1.0
     cx = cy = ct = 0
     for x in range(nx):
         for y in range(ny):
+            if not flag[x, y]:
+                continue
+            row = P[x, y]
             for t in range(nt):
-                if P[x, y, t] > best:
-                    best = P[x, y, t]
+                if row[t] > best:
+                    best = row[t]
                     cx, cy, ct = x, y, t
     w = 2 * r + 1
     mx = np.zeros(w)
@@ -314,6 +310,8 @@ def _centre(P, r, out):
         xi = (cx + i - r) % nx
         for j in range(w):
             yj = (cy + j - r) % ny
+            if not flag[xi, yj]:
+                continue
             for k in range(w):
                 v = P[xi, yj, (ct + k - r) % nt]
                 mx[i] += v
@@ -337,6 +335,35 @@ def _centre(P, r, out):
 
 
 @_jit
+def _row_flags(P, flag):
+    """``flag[x, y]``: row ``P[x, y, :]`` has a non-zero entry."""
+    nx, ny, nt = P.shape
+    for x in range(nx):
+        for y in range(ny):
+            row = P[x, y]
+            m = abs(row[0])
+            for t in range(1, nt):  # a branch-free max vectorises; an early exit does not
+                m = max(m, abs(row[t]))
+            flag[x, y] = m != 0.0
+
+
+@_jit
+def _write_back(src, flag, dst):
+    """``dst = src`` on flagged rows, zero elsewhere."""
+    nx, ny, nt = src.shape
+    for x in range(nx):
+        for y in range(ny):
+            row = dst[x, y]
+            if flag[x, y]:
+                s = src[x, y]
+                for t in range(nt):
+                    row[t] = s[t]
+            else:
+                for t in range(nt):
+                    row[t] = 0.0
+
+
+@_jit
 def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
     """``F`` full-grid pose-cell frames for ``B`` streams, in place.
 
@@ -348,43 +375,52 @@ def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
         cw: ``(2, 3, 2, TH)`` float64 heading weights (see :func:`_translate`). r: read-out radius.
         stale: the stored centre is out of date (recompute it before it is needed for a re-seed).
 
-    A stream whose activity dies (total <= 0 after global inhibition) restarts with one unit at its
-    rounded current centre, as the torch path does."""
+    A stream whose activity dies (total <= 0 after global inhibition) restarts with one unit at the
+    rounded centre of its activity before that frame, as the torch path does."""
     B, nx, ny, nt = activity.shape
     F = trans.shape[1]
     dt = activity.dtype
     out = np.empty((nx, ny, nt), dt)
+    prev = np.empty((nx, ny, nt), dt)
     s1 = np.empty((nx, ny, nt), dt)
     s2 = np.empty((nx, ny, nt), dt)
-    f0 = np.empty((nx, ny), np.bool_)
+    f_in = np.empty((nx, ny), np.bool_)
+    f_prev = np.empty((nx, ny), np.bool_)
+    f_out = np.empty((nx, ny), np.bool_)
     f1 = np.empty((nx, ny), np.bool_)
-    f2 = np.empty((nx, ny), np.bool_)
     f3 = np.empty((nx, ny), np.bool_)
-    width = max(ke.shape[0], ki.shape[0])
-    buf = np.empty(nt + width, dt)
-    acc = np.empty(nt, dt)
+    buf = np.empty(nt + max(ke.shape[0], ki.shape[0]), dt)
+    w3 = np.empty((3, nt), dt)
     for b in range(B):
+        if F == 0:
+            continue
         P = activity[b]
+        _row_flags(P, f_in)
+        src = P
         for f in range(F):
-            total = _attract(P, ke, ki, g, out, s1, s2, f0, f1, f2, f3, buf, acc)
+            if f > 0:  # keep the activity before this frame, for a re-seed
+                _write_back(out, f_out, prev)
+                f_prev[:, :] = f_out
+                f_in[:, :] = f_out
+            total = _attract(src, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf)
             if total <= 0.0:
-                if stale or f > 0:
-                    _centre(P, r, centre[b])
-                for x in range(nx):
-                    for y in range(ny):
-                        f2[x, y] = False
-                out[:, :, :] = 0.0
+                if f > 0:
+                    _centre(prev, f_prev, r, centre[b])
+                elif stale:
+                    _centre(P, f_in, r, centre[b])
+                f_out[:, :] = False
                 ix = int(np.rint(centre[b, 0])) % nx
                 iy = int(np.rint(centre[b, 1])) % ny
                 it = int(np.rint(centre[b, 2])) % nt
+                out[ix, iy, :] = 0.0
                 out[ix, iy, it] = 1.0
-                f2[ix, iy] = True
+                f_out[ix, iy] = True
                 total = 1.0
-            _normalise_rotate(out, f2, total, rot[b, f], buf)
-            _translate(out, f2, trans[b, f], cw, s1, f1)
-            P[:, :, :] = out
-        if F > 0:
-            _centre(P, r, centre[b])
+            _normalise_rotate(out, f_out, total, rot[b, f], buf)
+            _translate(out, f_out, trans[b, f], cw, s1, f1, w3)
+            src = out
+        _write_back(out, f_out, P)
+        _centre(P, f_out, r, centre[b])
 
 
 @_jit
@@ -393,34 +429,90 @@ def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals):
 
     ``block (B, sx, sy, st)`` (C-contiguous), ``trans``/``rot (B,)`` float64 cells, ``cw (B, 2, 3, 2, st)``
     float64 heading weights of each theta slot. ``totals (B,)`` receives the activity total after global
-    inhibition; a stream with total <= 0 is left unnormalised (the caller falls back to the full grid)."""
+    inhibition; a stream with total <= 0 is left unchanged (the caller falls back to the full grid)."""
     B, nx, ny, nt = block.shape
     dt = block.dtype
     out = np.empty((nx, ny, nt), dt)
     s1 = np.empty((nx, ny, nt), dt)
     s2 = np.empty((nx, ny, nt), dt)
-    f0 = np.empty((nx, ny), np.bool_)
+    f_in = np.empty((nx, ny), np.bool_)
+    f_out = np.empty((nx, ny), np.bool_)
     f1 = np.empty((nx, ny), np.bool_)
-    f2 = np.empty((nx, ny), np.bool_)
     f3 = np.empty((nx, ny), np.bool_)
-    width = max(ke.shape[0], ki.shape[0])
-    buf = np.empty(nt + width, dt)
-    acc = np.empty(nt, dt)
+    buf = np.empty(nt + max(ke.shape[0], ki.shape[0]), dt)
+    w3 = np.empty((3, nt), dt)
     for b in range(B):
-        total = _attract(block[b], ke, ki, g, out, s1, s2, f0, f1, f2, f3, buf, acc)
+        _row_flags(block[b], f_in)
+        total = _attract(block[b], f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf)
         totals[b] = total
         if total <= 0.0:
             continue
-        _normalise_rotate(out, f2, total, rot[b], buf)
-        _translate(out, f2, trans[b], cw[b], s1, f1)
-        block[b] = out
+        _normalise_rotate(out, f_out, total, rot[b], buf)
+        _translate(out, f_out, trans[b], cw[b], s1, f1, w3)
+        _write_back(out, f_out, block[b])
 
 
 @_jit
 def pose_cell_centres(activity, r, centre):
     """Packet centres ``centre (B, 3)`` of full grids ``activity (B, X, Y, TH)`` (see :func:`_centre`)."""
+    nx, ny = activity.shape[1], activity.shape[2]
+    flag = np.empty((nx, ny), np.bool_)
     for b in range(activity.shape[0]):
-        _centre(activity[b], r, centre[b])
+        _row_flags(activity[b], flag)
+        _centre(activity[b], flag, r, centre[b])
+
+
+@_jit
+def view_template_injection(
+    activity,
+    centre,
+    vt_cell,
+    vt_decay,
+    num_vt,
+    current_vt,
+    vt_id,
+    vt_rad,
+    active,
+    decay0,
+    restore,
+    energy0,
+    excl,
+):
+    """:meth:`PoseCellNetwork.on_view_template` for every active stream, in place (the tables must already
+    hold a slot for each new template). ``vt_id (B,)`` int64, ``vt_rad (B,)`` float64 rad, ``active (B,)``
+    bool; ``decay0`` = ``vt_active_decay``, ``restore`` = ``pc_vt_restore``, ``energy0`` =
+    ``pc_vt_inject_energy``, ``excl`` = ``pc_vt_recent_exclusion``."""
+    B, nx, ny, nt = activity.shape
+    dt = activity.dtype
+    cap = vt_decay.shape[1]
+    for b in range(B):
+        if not active[b]:
+            continue
+        vt = vt_id[b]
+        slot = min(max(vt, 0), cap - 1)
+        if vt >= num_vt[b]:  # new template: remember where the packet is
+            for a in range(3):
+                vt_cell[b, slot, a] = centre[b, a]
+            vt_decay[b, slot] = decay0
+            num_vt[b] += 1
+        else:
+            n = num_vt[b]
+            old_enough = n <= excl or vt < n - excl
+            dec = vt_decay[b, slot]
+            if vt == current_vt[b]:
+                dec = dt.type(dec + dt.type(decay0))
+            vt_decay[b, slot] = dec
+            energy = dt.type(energy0 * (30.0 - math.exp(1.2 * dec)) / 30.0)
+            if old_enough and energy > 0:
+                th = vt_cell[b, slot, 2] + dt.type(vt_rad[b]) / dt.type(2 * math.pi) * dt.type(nt)
+                th = th % nt
+                ix = int(vt_cell[b, slot, 0]) % nx
+                iy = int(vt_cell[b, slot, 1]) % ny
+                ith = int(th) % nt
+                activity[b, ix, iy, ith] += energy
+        for i in range(num_vt[b]):
+            vt_decay[b, i] = max(vt_decay[b, i] - dt.type(restore), dt.type(decay0))
+        current_vt[b] = vt
 
 
 # ------------------------------------------------------------------------------------------------------

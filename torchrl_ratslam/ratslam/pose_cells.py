@@ -224,6 +224,23 @@ class PoseCellNetwork:
         is_new = active & (vt_id >= self.num_vt)
         known = active & ~is_new
         self._grow_vt(int((self.num_vt + is_new.long()).max()))
+        if self.backend == "numba":
+            cpu_kernels.view_template_injection(
+                self.activity.numpy(),
+                self.centre.numpy(),
+                self.vt_cell.numpy(),
+                self.vt_decay.numpy(),
+                self.num_vt.numpy(),
+                self.current_vt.numpy(),
+                vt_id.contiguous().numpy(),
+                vt_rad.to(self.device, torch.float64).contiguous().numpy(),
+                active.to(self.device).contiguous().numpy(),
+                float(cfg.vt_active_decay),
+                float(cfg.pc_vt_restore),
+                float(cfg.pc_vt_inject_energy),
+                int(cfg.pc_vt_recent_exclusion),
+            )
+            return
         # new template: remember where the packet is
         safe = vt_id.clamp(min=0, max=self.vt_cell.shape[1] - 1)
         cell_now = self.vt_cell[ar, safe]
@@ -305,7 +322,7 @@ class PoseCellNetwork:
             if region is not None:
                 flat, th_index = region
                 block = torch.take(self.activity, flat)
-                if numba:
+                if numba and block[0].numel() <= _SPARSE_MIN_CELLS:
                     sub = self._block_numba(block, trans, rot, th_index)
                 else:
                     sub = self._advance(block, trans, rot, th_index, allow_reseed=False)
@@ -313,8 +330,6 @@ class PoseCellNetwork:
                     P = torch.zeros_like(self.activity)
                     P.view(-1).index_copy_(0, flat.reshape(-1), sub.reshape(-1))
         if P is None:
-            if numba:  # the sub-torus activity died: the full grid re-seeds
-                return self._frames_numba(trans[:, None], rot[:, None], read_centre)
             P = self._advance(self.activity, trans, rot, self._tables()["th_index"], allow_reseed=True)
         self.activity = P
         if read_centre:
