@@ -2,7 +2,9 @@
 one memory write and one replay of 32 from the (state, action) table, on a 50-state grid maze (5 x 10).
 
 Usage: python benchmarks/bench_agents.py [--threads 1] [--steps 300] [--repeat 3] [--device cpu]
-(``--repeat``: the best of that many timed runs is printed, which damps noise on a shared machine.)
+[--backends numba,torch]
+(``--repeat``: the best of that many timed runs is printed, which damps noise on a shared machine;
+``--backends``: ``numba`` = the numba CPU replay kernel (the default on CPU), ``torch`` = the torch path.)
 For scale (brief): CoBeL-RL 3.0.1's DynaDSR does about 156 steps/s on a 49-state open field (one thread,
 float64). Targets: >= 1,000 steps/s at B = 1 and >= 10,000 aggregate at B = 30.
 """
@@ -17,6 +19,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ratslam.agents import BatchedRNG, DynaDSR, EpsilonGreedy, TransitionTable
+from torchrl_ratslam.agents.sr_numba import numba_enabled
 
 
 def grid_next(h: int = 5, w: int = 10) -> torch.Tensor:
@@ -30,10 +33,12 @@ def grid_next(h: int = 5, w: int = 10) -> torch.Tensor:
     return torch.stack([right, up, left, down], 1)
 
 
-def bench(b: int, dtype, steps: int, device, repeat: int = 1) -> float:
+def bench(b: int, dtype, steps: int, device, repeat: int = 1, numba: bool = True) -> float:
     nxt = grid_next().to(device)
     n = nxt.shape[0]
-    agent = DynaDSR(n, seed=0, batch_size=(b,), dtype=dtype, device=device, policy=EpsilonGreedy(0.3))
+    agent = DynaDSR(
+        n, seed=0, batch_size=(b,), dtype=dtype, device=device, policy=EpsilonGreedy(0.3), numba=numba
+    )
     table = TransitionTable(n, batch_size=(b,), device=device)
     table.num_states.fill_(n)
     rng = BatchedRNG(list(range(b)), stream=5, device=device)
@@ -73,16 +78,25 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--batches", default="1,30")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--backends", default="numba,torch")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     print(f"device={device} ({name}), torch threads={torch.get_num_threads()}, torch {torch.__version__}")
-    print(f"{'B':>4} {'dtype':>8} {'steps/s (per agent)':>20} {'agent-steps/s (aggregate)':>26}")
-    for dtype in (torch.float32, torch.float64):
-        for b in [int(x) for x in args.batches.split(",")]:
-            sps = bench(b, dtype, args.steps, device, args.repeat)
-            print(f"{b:>4} {str(dtype).split('.')[-1]:>8} {sps:>20.0f} {sps * b:>26.0f}")
+    head = f"{'backend':>8} {'B':>4} {'dtype':>8}"
+    print(f"{head} {'steps/s (per agent)':>20} {'agent-steps/s (aggregate)':>26}")
+    for backend in args.backends.split(","):
+        if backend not in ("numba", "torch"):
+            raise ValueError(f"--backends: expected 'numba' and/or 'torch', got {backend!r}")
+        if backend == "numba" and not numba_enabled():
+            print("numba: not available (or TORCHRL_RATSLAM_BACKEND=torch), skipped")
+            continue
+        for dtype in (torch.float32, torch.float64):
+            for b in [int(x) for x in args.batches.split(",")]:
+                sps = bench(b, dtype, args.steps, device, args.repeat, numba=backend == "numba")
+                name = str(dtype).split(".")[-1]
+                print(f"{backend:>8} {b:>4} {name:>8} {sps:>20.0f} {sps * b:>26.0f}")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchrl_ratslam.ratslam import ExperienceMap, PoseCellNetwork, RatSLAM, RatSLAMConfig
+from torchrl_ratslam.ratslam import ExperienceMap, LocalViewCells, PoseCellNetwork, RatSLAM, RatSLAMConfig
 from torchrl_ratslam.ratslam.cpu_kernels import resolve_backend
 
 pytest.importorskip("numba")
@@ -132,3 +132,21 @@ def test_backend_choice_and_errors(monkeypatch):
     monkeypatch.setenv("TORCHRL_RATSLAM_BACKEND", "gpu")
     with pytest.raises(ValueError, match="TORCHRL_RATSLAM_BACKEND='gpu'"):
         resolve_backend("auto", torch.device("cpu"), "X")
+
+
+@pytest.mark.parametrize("shape", [(3, 64, 256), (2, 64, 256, 3), (2, 240, 320)])
+def test_block_means_kernel_equals_tensor_path(shape):
+    """uint8 images (grey or RGB, also a strided frame slice) give bit-identical template views."""
+    preset = "irat" if shape[1] == 240 else "maze"
+    cfg = RatSLAMConfig.from_preset(preset)
+    fast = LocalViewCells(cfg, shape[0], backend="numba")
+    ref = LocalViewCells(cfg, shape[0], backend="torch")
+    g = torch.Generator().manual_seed(4)
+    frames = torch.randint(0, 256, (shape[0], 2, *shape[1:]), generator=g, dtype=torch.uint8)
+    for x in (frames[:, 0].contiguous(), frames[:, 1]):
+        assert torch.equal(fast.preprocess(x), ref.preprocess(x))
+    # the block mean of a constant image is that constant / 255, exactly as a hand computation says
+    const = torch.full(shape, 51, dtype=torch.uint8)
+    view = fast.preprocess(const) if cfg.vt_normalisation == 0 else None
+    if view is not None:
+        assert torch.allclose(view, torch.full_like(view, 0.2))

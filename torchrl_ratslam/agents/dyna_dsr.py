@@ -12,6 +12,7 @@ from .base import NodeAgent, agent_seeds
 from .networks import BatchedSRNetworks
 from .optim import BlockAdam
 from .sr_kernels import ReplayIndex, grouped_sr_grads, reward_grads, sr_targets
+from .sr_numba import numba_enabled, q_numba, replay_numba
 
 
 class DynaDSRLoss(LossModule):
@@ -152,6 +153,11 @@ class DynaDSR(NodeAgent):
         seed: int (agent b gets ``seed + b``) or one seed per agent; drives the Glorot initialisation.
         gamma, lr, tau, hidden, reward_model, ignore_terminal, follow_up_state: see :class:`DynaDSRLoss`.
         dtype: float32 or float64 (the thesis's networks ran in float64).
+        numba: replay through the numba CPU kernel (:mod:`~torchrl_ratslam.agents.sr_numba`, same numbers
+            as the torch path). ``None`` (default): on CPU when numba is importable and the environment
+            variable ``TORCHRL_RATSLAM_BACKEND`` is not ``torch`` (float64: only up to 4 agents, where it is
+            faster); ``False`` forces the torch path. The kernel splits the agents over
+            ``torch.get_num_threads()`` threads (results do not depend on it).
 
     Example:
         >>> agent = DynaDSR(6, seed=0)
@@ -175,6 +181,7 @@ class DynaDSR(NodeAgent):
         ignore_terminal: bool = True,
         follow_up_state: bool = False,
         dtype=torch.float32,
+        numba: bool | None = None,
         **kwargs,
     ) -> None:
         super().__init__(n_states, **kwargs)
@@ -184,6 +191,9 @@ class DynaDSR(NodeAgent):
             raise ValueError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
         self.seeds = agent_seeds(seed, self.batch_size)
         self.tau = float(tau)
+        # float64 tanh in the kernel is libm's scalar tanh: above 4 agents the torch path is faster
+        auto = numba_enabled() and (dtype == torch.float32 or self.n_agents <= 4)
+        self.use_numba = auto if numba is None else bool(numba) and numba_enabled()
         self.networks = BatchedSRNetworks(
             n_states,
             self.num_actions,
@@ -247,6 +257,8 @@ class DynaDSR(NodeAgent):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _q(self, node: torch.Tensor) -> torch.Tensor:
+        if self.use_numba and node.device.type == "cpu":
+            return q_numba(self, node)
         return self.networks.q_nodes(node)
 
     @torch.no_grad()
@@ -256,6 +268,14 @@ class DynaDSR(NodeAgent):
         all_active = act is None or bool(act.all())
         self._check_nodes(torch.cat([node, next_node], 1))
         node, action, next_node = node.long(), action.long(), next_node.long()
+        if self.use_numba and node.device.type == "cpu":
+            if terminal is None:
+                terminal = torch.zeros_like(node, dtype=torch.bool)
+            loss_sr, loss_rw = replay_numba(
+                self, node, action, reward.reshape(node.shape), next_node, terminal.reshape(node.shape),
+                None if all_active else act, threads=min(torch.get_num_threads(), max(1, self.n_agents // 4)),
+            )  # fmt: skip
+            return {"loss_sr": loss_sr, "loss_reward": loss_rw}
         loss_sr, loss_rw, g_sr, g_rw, groups = self.loss_module.gradients(
             node, action, reward, next_node, terminal
         )

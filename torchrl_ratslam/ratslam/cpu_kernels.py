@@ -41,19 +41,24 @@ import os
 import numpy as np
 
 try:  # numba is a core dependency; the torch path still works where it cannot be imported
-    from numba import njit
+    import numba
+    from numba import njit, prange
 
     _HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only on installs without numba
     _HAVE_NUMBA = False
+    prange = range
 
 __all__ = [
     "available",
     "resolve_backend",
     "pose_cell_frames",
+    "pose_cell_frames_parallel",
+    "threads_for",
     "pose_cell_block",
     "pose_cell_centres",
     "view_template_injection",
+    "block_means_u8",
     "relax_links",
 ]
 
@@ -94,6 +99,35 @@ def _jit(fn):
     return njit(cache=True, nogil=True)(fn) if _HAVE_NUMBA else fn
 
 
+def _jit_parallel(fn):
+    return njit(cache=True, nogil=True, parallel=True)(fn) if _HAVE_NUMBA else fn
+
+
+def threads_for(batch: int) -> int:
+    """Threads for a call over ``batch`` streams: torch's intra-op thread count (``torch.set_num_threads``),
+    at most one per stream and at most numba's pool; sets numba's count and returns it."""
+    import torch
+
+    n = max(1, min(torch.get_num_threads(), batch, numba.config.NUMBA_NUM_THREADS))
+    if n > 1:
+        numba.set_num_threads(n)
+    return n
+
+
+def _jit_inline(fn):
+    return njit(cache=True, nogil=True, inline="always")(fn) if _HAVE_NUMBA else fn
+
+
+@_jit_inline
+def _wrap(i, n):
+    """``i mod n`` for ``i`` a few periods off at most (no integer division on the hot paths)."""
+    while i < 0:
+        i += n
+    while i >= n:
+        i -= n
+    return i
+
+
 # ------------------------------------------------------------------------------------------------------
 # pose cells. A block (nx, ny, nt) is processed as nx * ny theta rows with a row flag each: a row whose
 # flag is False is zero, whatever its memory holds, and is never read; only the final write-back
@@ -109,8 +143,16 @@ def _conv_t(src, flag, w, dst, buf):
             if not flag[x, y]:
                 continue
             s = src[x, y]
-            for j in range(nt + width - 1):
-                buf[j] = s[(j - h) % nt]
+            if nt >= width:  # buf = row[-h:] + row + row[:width - 1 - h], as three contiguous copies
+                for t in range(h):
+                    buf[t] = s[nt - h + t]
+                for t in range(nt):
+                    buf[h + t] = s[t]
+                for t in range(width - 1 - h):
+                    buf[h + nt + t] = s[t]
+            else:
+                for j in range(nt + width - 1):
+                    buf[j] = s[_wrap(j - h, nt)]
             row = dst[x, y]
             w0 = w[0]
             for t in range(nt):
@@ -122,67 +164,144 @@ def _conv_t(src, flag, w, dst, buf):
 
 
 @_jit
-def _conv_xy(src, flag_in, w, axis, dst, flag_out):
-    """Circular correlation along x (``axis`` 0) or y (1), row by row: output row = weighted sum of the
-    flagged rows among its taps; flagged in ``flag_out`` when at least one tap was."""
+def _conv_y(src, flag_in, w, dst, flag_out, pad):
+    """Circular correlation along y, one x-plane at a time: the plane's rows are copied into ``pad``
+    (``(ny + width - 1, nt)``, wrapped, unflagged rows as zeros) so that each tap is one contiguous
+    multiply-add over the whole plane. Output planes are dense (every row written); ``flag_out`` marks
+    the rows that have at least one flagged tap."""
     nx, ny, nt = src.shape
     width = w.shape[0]
     h = width // 2
+    n = ny * nt
+    pf = pad.reshape(pad.size)
     for x in range(nx):
+        hit = False
         for y in range(ny):
-            hit = False
-            row = dst[x, y]
+            if flag_in[x, y]:
+                hit = True
+                break
+        if not hit:
+            for y in range(ny):
+                flag_out[x, y] = False
+            continue
+        for j in range(ny + width - 1):
+            yy = _wrap(j - h, ny)
+            if flag_in[x, yy]:
+                for t in range(nt):
+                    pad[j, t] = src[x, yy, t]
+            else:
+                for t in range(nt):
+                    pad[j, t] = 0.0
+        o = dst[x].reshape(n)
+        w0 = w[0]
+        for i in range(n):
+            o[i] = w0 * pf[i]
+        for k in range(1, width):
+            wk = w[k]
+            off = k * nt
+            for i in range(n):
+                o[i] += wk * pf[off + i]
+        for y in range(ny):
+            any_tap = False
             for k in range(width):
-                if axis == 0:
-                    xx, yy = (x + k - h) % nx, y
-                else:
-                    xx, yy = x, (y + k - h) % ny
-                if not flag_in[xx, yy]:
-                    continue
-                wk = w[k]
-                s = src[xx, yy]
-                if hit:
-                    for t in range(nt):
-                        row[t] += wk * s[t]
-                else:
-                    for t in range(nt):
-                        row[t] = wk * s[t]
-                    hit = True
-            flag_out[x, y] = hit
+                if flag_in[x, _wrap(y + k - h, ny)]:
+                    any_tap = True
+                    break
+            flag_out[x, y] = any_tap
 
 
 @_jit
-def _attract(P, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf):
+def _conv_x(src, flag_in, w, dst, flag_out, plane):
+    """Circular correlation along x, one whole (ny, nt) plane per tap. ``src`` must hold valid (dense)
+    planes wherever a row of the plane is flagged (the output of :func:`_conv_y`). Output planes with at
+    least one flagged input plane are dense; ``flag_out`` marks rows with a flagged tap. ``plane``:
+    (nx,) bool scratch."""
+    nx, ny, nt = src.shape
+    width = w.shape[0]
+    h = width // 2
+    n = ny * nt
+    for x in range(nx):
+        hit = False
+        for y in range(ny):
+            if flag_in[x, y]:
+                hit = True
+                break
+        plane[x] = hit
+    for x in range(nx):
+        o = dst[x].reshape(n)
+        first = True
+        for k in range(width):
+            xx = _wrap(x + k - h, nx)
+            if not plane[xx]:
+                continue
+            wk = w[k]
+            sp = src[xx].reshape(n)
+            if first:
+                for i in range(n):
+                    o[i] = wk * sp[i]
+                first = False
+            else:
+                for i in range(n):
+                    o[i] += wk * sp[i]
+        for y in range(ny):
+            any_tap = False
+            if not first:
+                for k in range(width):
+                    if flag_in[_wrap(x + k - h, nx), y]:
+                        any_tap = True
+                        break
+            flag_out[x, y] = any_tap
+
+
+@_jit
+def _attract(P, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane):
     """``out = max(E - K_i * E - g, 0)`` with ``E = K_e * P`` (rows of ``P`` flagged in ``f_in``); returns
     the total (float64) and the rows of ``out`` in ``f_out``. ``P`` may be ``out`` itself (it is read
-    before ``out`` is written). ``s1``, ``s2``: scratch blocks; ``f1``, ``f3``: scratch flags."""
+    before ``out`` is written). ``s1``, ``s2``: scratch blocks; ``f1``, ``f3``: scratch flags; ``buf``:
+    row scratch; ``pad``: (ny + width - 1, nt) scratch; ``plane``: (nx,) bool scratch."""
     nx, ny, nt = P.shape
     _conv_t(P, f_in, ke, s1, buf)
-    _conv_xy(s1, f_in, ke, 1, s2, f1)
-    _conv_xy(s2, f1, ke, 0, out, f_out)  # out = E
+    _conv_y(s1, f_in, ke, s2, f1, pad)
+    _conv_x(s2, f1, ke, out, f_out, plane)  # out = E, rows flagged in f_out
     _conv_t(out, f_out, ki, s1, buf)
-    _conv_xy(s1, f_out, ki, 1, s2, f3)  # s2 = K_i along (th, y) of E
+    _conv_y(s1, f_out, ki, s2, f3, pad)  # s2 = K_i along (th, y) of E, dense planes
+    for x in range(nx):
+        hit = False
+        for y in range(ny):
+            if f3[x, y]:
+                hit = True
+                break
+        plane[x] = hit
     width = ki.shape[0]
     h = width // 2
-    acc = buf[:nt]
+    n = ny * nt
+    acc = pad.reshape(pad.size)[:n]
     total = 0.0
     for x in range(nx):
+        rows = False
         for y in range(ny):
-            if not f_out[x, y]:  # E = 0 here, so E - K_i * E - g < 0: the row is clipped to 0
+            if f_out[x, y]:
+                rows = True
+                break
+        if not rows:  # E = 0 on this plane, so E - K_i * E - g < 0: clipped to 0
+            continue
+        for i in range(n):
+            acc[i] = 0.0
+        for k in range(width):
+            xx = _wrap(x + k - h, nx)
+            if plane[xx]:
+                wk = ki[k]
+                sp = s2[xx].reshape(n)
+                for i in range(n):
+                    acc[i] += wk * sp[i]
+        for y in range(ny):
+            if not f_out[x, y]:
                 continue
-            for t in range(nt):
-                acc[t] = 0.0
-            for k in range(width):
-                xx = (x + k - h) % nx
-                if f3[xx, y]:
-                    wk = ki[k]
-                    s = s2[xx, y]
-                    for t in range(nt):
-                        acc[t] += wk * s[t]
             row = out[x, y]
+            base = y * nt
             nz = False
             for t in range(nt):
-                v = row[t] - acc[t] - g
+                v = row[t] - acc[base + t] - g
                 if v > 0.0:
                     row[t] = v
                     total += v
@@ -209,11 +328,12 @@ def _normalise_rotate(P, flag, total, rot, buf):
                         row[t] = row[t] / tot
         return
     fl = math.floor(rot)
-    s = int(fl)
+    s = int(fl) % nt
     frac = P.dtype.type(rot - fl)
     scale = one / tot
     w_lo = (one - frac) * scale
     w_hi = frac * scale
+    lo = nt - s  # buf holds the row twice: row[(t - s) mod nt] = buf[t + lo]
     for x in range(nx):
         for y in range(ny):
             if not flag[x, y]:
@@ -221,8 +341,9 @@ def _normalise_rotate(P, flag, total, rot, buf):
             row = P[x, y]
             for t in range(nt):
                 buf[t] = row[t]
+                buf[t + nt] = row[t]
             for t in range(nt):
-                row[t] = w_lo * buf[(t - s) % nt] + w_hi * buf[(t - s - 1) % nt]
+                row[t] = w_lo * buf[t + lo] + w_hi * buf[t + lo - 1]
 
 
 @_jit
@@ -233,9 +354,9 @@ def _shift(P, flag, keep, pos, neg, axis, dst, flag_out):
     for x in range(nx):
         for y in range(ny):
             if axis == 0:
-                xm, ym, xp, yp = (x - 1) % nx, y, (x + 1) % nx, y
+                xm, ym, xp, yp = _wrap(x - 1, nx), y, _wrap(x + 1, nx), y
             else:
-                xm, ym, xp, yp = x, (y - 1) % ny, x, (y + 1) % ny
+                xm, ym, xp, yp = x, _wrap(y - 1, ny), x, _wrap(y + 1, ny)
             a, b, c = flag[x, y], flag[xm, ym], flag[xp, yp]
             flag_out[x, y] = a or b or c
             if not (a or b or c):
@@ -364,6 +485,57 @@ def _write_back(src, flag, dst):
 
 
 @_jit
+def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
+    """``F`` frames of one stream, in place on ``P (X, Y, TH)`` and ``centre (3,)``; ``trans``,
+    ``rot (F,)`` (see :func:`pose_cell_frames`)."""
+    nx, ny, nt = P.shape
+    F = trans.shape[0]
+    if F == 0:
+        return
+    dt = P.dtype
+    out = np.empty((nx, ny, nt), dt)
+    prev = np.empty((nx, ny, nt), dt)
+    s1 = np.empty((nx, ny, nt), dt)
+    s2 = np.empty((nx, ny, nt), dt)
+    f_in = np.empty((nx, ny), np.bool_)
+    f_prev = np.empty((nx, ny), np.bool_)
+    f_out = np.empty((nx, ny), np.bool_)
+    f1 = np.empty((nx, ny), np.bool_)
+    f3 = np.empty((nx, ny), np.bool_)
+    width = max(ke.shape[0], ki.shape[0])
+    buf = np.empty(2 * nt + width, dt)
+    pad = np.empty((max(ny + width - 1, 1), nt), dt)
+    plane = np.empty(nx, np.bool_)
+    w3 = np.empty((3, nt), dt)
+    _row_flags(P, f_in)
+    src = P
+    for f in range(F):
+        if f > 0:  # keep the activity before this frame, for a re-seed
+            _write_back(out, f_out, prev)
+            f_prev[:, :] = f_out
+            f_in[:, :] = f_out
+        total = _attract(src, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane)
+        if total <= 0.0:
+            if f > 0:
+                _centre(prev, f_prev, r, centre)
+            elif stale:
+                _centre(P, f_in, r, centre)
+            f_out[:, :] = False
+            ix = int(np.rint(centre[0])) % nx
+            iy = int(np.rint(centre[1])) % ny
+            it = int(np.rint(centre[2])) % nt
+            out[ix, iy, :] = 0.0
+            out[ix, iy, it] = 1.0
+            f_out[ix, iy] = True
+            total = 1.0
+        _normalise_rotate(out, f_out, total, rot[f], buf)
+        _translate(out, f_out, trans[f], cw, s1, f1, w3)
+        src = out
+    _write_back(out, f_out, P)
+    _centre(P, f_out, r, centre)
+
+
+@_jit
 def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
     """``F`` full-grid pose-cell frames for ``B`` streams, in place.
 
@@ -377,50 +549,16 @@ def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
 
     A stream whose activity dies (total <= 0 after global inhibition) restarts with one unit at the
     rounded centre of its activity before that frame, as the torch path does."""
-    B, nx, ny, nt = activity.shape
-    F = trans.shape[1]
-    dt = activity.dtype
-    out = np.empty((nx, ny, nt), dt)
-    prev = np.empty((nx, ny, nt), dt)
-    s1 = np.empty((nx, ny, nt), dt)
-    s2 = np.empty((nx, ny, nt), dt)
-    f_in = np.empty((nx, ny), np.bool_)
-    f_prev = np.empty((nx, ny), np.bool_)
-    f_out = np.empty((nx, ny), np.bool_)
-    f1 = np.empty((nx, ny), np.bool_)
-    f3 = np.empty((nx, ny), np.bool_)
-    buf = np.empty(nt + max(ke.shape[0], ki.shape[0]), dt)
-    w3 = np.empty((3, nt), dt)
-    for b in range(B):
-        if F == 0:
-            continue
-        P = activity[b]
-        _row_flags(P, f_in)
-        src = P
-        for f in range(F):
-            if f > 0:  # keep the activity before this frame, for a re-seed
-                _write_back(out, f_out, prev)
-                f_prev[:, :] = f_out
-                f_in[:, :] = f_out
-            total = _attract(src, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf)
-            if total <= 0.0:
-                if f > 0:
-                    _centre(prev, f_prev, r, centre[b])
-                elif stale:
-                    _centre(P, f_in, r, centre[b])
-                f_out[:, :] = False
-                ix = int(np.rint(centre[b, 0])) % nx
-                iy = int(np.rint(centre[b, 1])) % ny
-                it = int(np.rint(centre[b, 2])) % nt
-                out[ix, iy, :] = 0.0
-                out[ix, iy, it] = 1.0
-                f_out[ix, iy] = True
-                total = 1.0
-            _normalise_rotate(out, f_out, total, rot[b, f], buf)
-            _translate(out, f_out, trans[b, f], cw, s1, f1, w3)
-            src = out
-        _write_back(out, f_out, P)
-        _centre(P, f_out, r, centre[b])
+    for b in range(activity.shape[0]):
+        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale)
+
+
+@_jit_parallel
+def pose_cell_frames_parallel(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
+    """:func:`pose_cell_frames` with the streams spread over numba's threads. Each stream is computed
+    whole by one thread, so the result does not depend on the thread count or scheduling."""
+    for b in prange(activity.shape[0]):
+        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale)
 
 
 @_jit
@@ -439,11 +577,14 @@ def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals):
     f_out = np.empty((nx, ny), np.bool_)
     f1 = np.empty((nx, ny), np.bool_)
     f3 = np.empty((nx, ny), np.bool_)
-    buf = np.empty(nt + max(ke.shape[0], ki.shape[0]), dt)
+    width = max(ke.shape[0], ki.shape[0])
+    buf = np.empty(2 * nt + width, dt)
+    pad = np.empty((max(ny + width - 1, 1), nt), dt)
+    plane = np.empty(nx, np.bool_)
     w3 = np.empty((3, nt), dt)
     for b in range(B):
         _row_flags(block[b], f_in)
-        total = _attract(block[b], f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf)
+        total = _attract(block[b], f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane)
         totals[b] = total
         if total <= 0.0:
             continue
@@ -513,6 +654,41 @@ def view_template_injection(
         for i in range(num_vt[b]):
             vt_decay[b, i] = max(vt_decay[b, i] - dt.type(restore), dt.type(decay0))
         current_vt[b] = vt
+
+
+# ------------------------------------------------------------------------------------------------------
+# local view
+@_jit
+def block_means_u8(images, y0, x0, by, bx, out):
+    """Template view of uint8 images: ``out[n, i, j]`` = mean of the ``by x bx`` pixel block (and, for
+    ``images (N, H, W, 3)``, the three channels) at row ``y0 + i * by``, column ``x0 + j * bx``, over
+    255. ``images (N, H, W)`` or ``(N, H, W, 3)`` (any strides); ``out (N, ty, tx)`` float. Block sums
+    are exact integers; one division per cell."""
+    N, ty, tx = out.shape
+    nc = 1 if images.ndim == 3 else images.shape[3]
+    denom = out.dtype.type(255.0 * by * bx * nc)
+    acc = np.zeros(tx, np.int64)
+    for n in range(N):
+        for i in range(ty):
+            acc[:] = 0
+            for yy in range(y0 + i * by, y0 + (i + 1) * by):
+                if images.ndim == 3:
+                    row = images[n, yy]
+                    for j in range(tx):
+                        s = 0
+                        for xx in range(x0 + j * bx, x0 + (j + 1) * bx):
+                            s += row[xx]
+                        acc[j] += s
+                else:
+                    img = images[n, yy]
+                    for j in range(tx):
+                        s = 0
+                        for xx in range(x0 + j * bx, x0 + (j + 1) * bx):
+                            for ch in range(nc):
+                                s += img[xx, ch]
+                        acc[j] += s
+            for j in range(tx):
+                out[n, i, j] = out.dtype.type(acc[j]) / denom
 
 
 # ------------------------------------------------------------------------------------------------------

@@ -50,6 +50,7 @@ import warnings
 import torch
 import torch.nn.functional as F
 
+from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 
 __all__ = ["LocalViewCells", "image_to_grey"]
@@ -99,6 +100,7 @@ class LocalViewCells:
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         capacity: int = 64,
+        backend: str = "auto",
     ) -> None:
         if int(batch_size) < 1:
             raise ValueError(f"LocalViewCells: batch_size={batch_size}, expected >= 1")
@@ -106,6 +108,7 @@ class LocalViewCells:
         self.B = int(batch_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
+        self.backend = cpu_kernels.resolve_backend(backend, self.device, "LocalViewCells")
         ty, tx = config.template_y_size, config.template_x_size
         cap = max(1, int(capacity))
         self.templates = torch.zeros(self.B, cap, ty, tx, device=self.device, dtype=dtype)
@@ -162,7 +165,10 @@ class LocalViewCells:
         x0, x1, y0, y1 = self.crop_bounds(H, W)
         ty, tx = c.template_y_size, c.template_x_size
         bx, by = (x1 - x0) // tx, (y1 - y0) // ty
-        if images.dtype == torch.uint8:
+        if images.dtype == torch.uint8 and self.backend == "numba":
+            view = torch.empty(images.shape[0], ty, tx, dtype=self.dtype)
+            cpu_kernels.block_means_u8(images.numpy(), y0, x0, by, bx, view.numpy())
+        elif images.dtype == torch.uint8:
             # exact integer block sums (over the block's pixels and, for RGB, channels), one division
             crop = images[:, y0 : y0 + by * ty, x0 : x0 + bx * tx]
             nc = 3 if rgb else 1

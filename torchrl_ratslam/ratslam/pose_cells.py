@@ -365,7 +365,9 @@ class PoseCellNetwork:
         ke, ki, cw = self._kernel_consts()
         P = self.activity.contiguous().clone()
         centre = self.centre.clone()
-        cpu_kernels.pose_cell_frames(
+        parallel = cpu_kernels.threads_for(self.B) > 1
+        kernel = cpu_kernels.pose_cell_frames_parallel if parallel else cpu_kernels.pose_cell_frames
+        kernel(
             P.numpy(),
             centre.numpy(),
             ke,

@@ -105,7 +105,7 @@ class RatSLAM:
         self.dtype = dtype
         self.pose_cell_method = pose_cell_method
         self.backend = backend
-        self.local_view = LocalViewCells(config, self.B, self.device, dtype)
+        self.local_view = LocalViewCells(config, self.B, self.device, dtype, backend=backend)
         self.pose_cells = PoseCellNetwork(
             config, self.B, self.device, dtype, method=pose_cell_method, backend=backend
         )

@@ -482,4 +482,3 @@ class RatSLAMTransform(Transform):
     def __repr__(self) -> str:
         n = None if self.graph is None else self.graph.num_nodes.tolist()
         return f"RatSLAMTransform(max_nodes={self.max_nodes}, nodes={n}, view_frames={self.view_frames!r})"
-
