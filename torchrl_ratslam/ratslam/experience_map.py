@@ -334,6 +334,9 @@ class ExperienceMap:
     ) -> None:
         """The create / link / jump rule for all streams at once (tensor masks, no loop over streams)."""
         cfg, B, dev = self.config, self.batch_size, self.device
+        if self.backend == "numba":
+            self._apply_rule_numba(pc, vt, vt_rad, allow, act)
+            return
         N = max(int(self.num_exps.max()), 1)  # only the used slots matter
         thr = float(cfg.exp_delta_pc_threshold)
         ar_b = torch.arange(B, device=dev)
@@ -446,6 +449,30 @@ class ExperienceMap:
         )
         self._last_new = create
         self._last_loop = loop
+
+    def _apply_rule_numba(
+        self, pc: torch.Tensor, vt: torch.Tensor, vt_rad: torch.Tensor, allow: torch.Tensor, act: torch.Tensor
+    ) -> None:
+        """:meth:`_apply_rule` through :func:`~torchrl_ratslam.ratslam.cpu_kernels.experience_rule`.
+        Storage is grown first so one more experience and link fit; the per-stream scalars are fresh
+        copies (callers may hold the old tensors)."""
+        self._grow(int(self.num_exps.max()) + 1, int(self.num_links.max()) + 1)
+        for name in ("num_exps", "num_links", "current", "accum_x", "accum_y", "accum_facing", "accum_time"):
+            setattr(self, name, getattr(self, name).clone())
+        self._last_new = torch.zeros(self.batch_size, dtype=torch.bool)
+        self._last_loop = torch.zeros(self.batch_size, dtype=torch.bool)
+        c = self.config
+        arrays = [
+            pc.contiguous(), vt.contiguous(), vt_rad.contiguous(), allow.contiguous(), act.contiguous(),
+            self.exp_pc, self.exp_vt, self.exp_pose, self.num_exps,
+            self.link_src, self.link_dst, self.link_d, self.link_heading, self.link_facing, self.link_dt,
+            self.num_links, self.current, self.prev_vt, self.last_current,
+            self.accum_x, self.accum_y, self.accum_facing, self.accum_time, self._last_new, self._last_loop,
+        ]  # fmt: skip
+        dims = np.array([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th], dtype=np.float64)
+        cpu_kernels.experience_rule(
+            *(a.numpy() for a in arrays), dims, float(c.exp_delta_pc_threshold), self._initial_th()
+        )
 
     # ------------------------------------------------------------------------------------------------
     def relax(self, loops: int | None = None, mask: torch.Tensor | None = None) -> None:
