@@ -150,3 +150,28 @@ def test_block_means_kernel_equals_tensor_path(shape):
     view = fast.preprocess(const) if cfg.vt_normalisation == 0 else None
     if view is not None:
         assert torch.allclose(view, torch.full_like(view, 0.2))
+
+
+def test_l1_bounds_kernel_equals_cdist():
+    """Column lower bounds of the local-view match against torch.cdist (p=1), both layouts, with a
+    pre-filtered template reported as inf."""
+    from torchrl_ratslam.ratslam.cpu_kernels import l1_bounds
+
+    g = torch.Generator().manual_seed(6)
+    B, T, n_off, w = 2, 5, 7, 12
+    ok = torch.ones(B, T, dtype=torch.bool)
+    ok[1, 3] = False
+    q1 = torch.rand(B, 1, w, generator=g, dtype=torch.float64)  # one query, per-offset windows
+    p1 = torch.rand(B, T, n_off, w, generator=g, dtype=torch.float64)
+    out = torch.empty(B, T, n_off, dtype=torch.float64)
+    l1_bounds(q1.numpy(), p1.numpy(), ok.numpy(), out.numpy())
+    ref = torch.cdist(q1, p1.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
+    assert torch.isinf(out[1, 3]).all()
+    ref[1, 3] = math.inf
+    assert torch.allclose(out, ref, rtol=1e-12)
+    qn = torch.rand(B, n_off, w, generator=g, dtype=torch.float64)  # per-offset queries, one profile
+    pn = torch.rand(B, T, 1, w, generator=g, dtype=torch.float64)
+    l1_bounds(qn.numpy(), pn.numpy(), ok.numpy(), out.numpy())
+    ref = torch.cdist(qn, pn[:, :, 0], p=1).transpose(1, 2) / w
+    ref[1, 3] = math.inf
+    assert torch.allclose(out, ref, rtol=1e-12)

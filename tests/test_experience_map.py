@@ -15,17 +15,9 @@ import torch
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap, wrap_angle
 
+pytestmark = pytest.mark.usefixtures("backend")  # numba kernels and tensor path alike
+
 PI = math.pi
-
-
-@pytest.fixture(autouse=True, params=["numba", "torch"])
-def backend(request, monkeypatch):
-    """Every test runs on both implementations: the compiled CPU kernels and the tensor operations
-    (the CUDA path). ``auto`` resolves to numba on the CPU unless the environment says ``torch``."""
-    if request.param == "numba":
-        pytest.importorskip("numba")
-    monkeypatch.setenv("TORCHRL_RATSLAM_BACKEND", "auto" if request.param == "numba" else "torch")
-    return request.param
 
 
 def cfg(**kw) -> RatSLAMConfig:

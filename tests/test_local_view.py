@@ -9,6 +9,8 @@ import torch
 
 from torchrl_ratslam.ratslam import LocalViewCells, RatSLAMConfig, VisualOdometry
 
+pytestmark = pytest.mark.usefixtures("backend")  # numba kernels and tensor path alike
+
 
 def _smooth_image(g: torch.Generator, h: int = 32, w: int = 128) -> torch.Tensor:
     """Random image with structure at several scales (uint8)."""

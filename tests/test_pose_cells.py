@@ -12,17 +12,9 @@ from hypothesis import strategies as st
 from torchrl_ratslam.ratslam import PoseCellNetwork, RatSLAMConfig
 from torchrl_ratslam.ratslam.pose_cells import circulant, gaussian_kernel_1d
 
+pytestmark = pytest.mark.usefixtures("backend")  # numba kernels and tensor path alike
+
 CFG = RatSLAMConfig()  # OpenRatSLAM defaults: 21 x 21 x 36
-
-
-@pytest.fixture(autouse=True, params=["numba", "torch"])
-def backend(request, monkeypatch):
-    """Every test runs on both implementations: the compiled CPU kernels and the tensor operations
-    (the CUDA path). ``auto`` resolves to numba on the CPU unless the environment says ``torch``."""
-    if request.param == "numba":
-        pytest.importorskip("numba")
-    monkeypatch.setenv("TORCHRL_RATSLAM_BACKEND", "auto" if request.param == "numba" else "torch")
-    return request.param
 
 
 def _wrapped_delta(a: torch.Tensor, b: torch.Tensor, n: float) -> torch.Tensor:

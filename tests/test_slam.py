@@ -12,6 +12,8 @@ import torch
 from torchrl_ratslam.ratslam import RatSLAM, RatSLAMConfig
 from torchrl_ratslam.ratslam.io import FORMAT_VERSION
 
+pytestmark = pytest.mark.usefixtures("backend")  # numba kernels and tensor path alike
+
 CFG = RatSLAMConfig(
     template_x_size=32,
     template_y_size=8,

@@ -59,6 +59,7 @@ __all__ = [
     "pose_cell_centres",
     "view_template_injection",
     "block_means_u8",
+    "l1_bounds",
     "experience_rule",
     "relax_links",
 ]
@@ -690,6 +691,33 @@ def block_means_u8(images, y0, x0, by, bx, out):
                         acc[j] += s
             for j in range(tx):
                 out[n, i, j] = out.dtype.type(acc[j]) / denom
+
+
+@_jit
+def l1_bounds(q, prof, ok, out):
+    """Column lower bounds of the local-view match: ``out[b, t, o] = sum_c |q[b, o', c] - prof[b, t, o'',
+    c]| / w`` (``o' = o`` when ``q`` has one row per offset, else 0; ``o''`` likewise for ``prof``), and
+    ``inf`` where ``ok[b, t]`` is False (template pre-filtered out).
+
+    ``q (B, Q, w)``, ``prof (B, T, R, w)`` (any strides), ``ok (B, T)`` bool, ``out (B, T, n_off)``."""
+    B, T, n_off = out.shape
+    w = q.shape[2]
+    per_q = q.shape[1] > 1
+    per_p = prof.shape[2] > 1
+    inv = out.dtype.type(1.0 / w)
+    for b in range(B):
+        for t in range(T):
+            if not ok[b, t]:
+                for o in range(n_off):
+                    out[b, t, o] = math.inf
+                continue
+            for o in range(n_off):
+                qa = q[b, o if per_q else 0]
+                pa = prof[b, t, o if per_p else 0]
+                acc = out.dtype.type(0.0)
+                for c in range(w):
+                    acc += abs(qa[c] - pa[c])
+                out[b, t, o] = acc * inv
 
 
 # ------------------------------------------------------------------------------------------------------

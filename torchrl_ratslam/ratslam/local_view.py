@@ -215,16 +215,25 @@ class LocalViewCells:
         prof = self.profiles[:, :T]
         cur_prof = view.mean(dim=1)  # (B, tx)
         k = _block_size(tx) if c.vt_panoramic else 1
+        numba = self.backend == "numba"
         if c.vt_panoramic:
             # current[(c + o) mod tx] for c < tx is column c of the window at o of the view repeated twice
             ext = torch.cat([cur_prof, cur_prof], dim=1)  # (B, 2 tx)
             q = ext.unfold(1, tx, 1)[:, 0 : tx : c.vt_step_match]  # (B, n_off, tx), a strided view
-            lb = _block_l1(ext, prof, k, c.vt_step_match) if k > 1 else _column_l1(q, prof)
+            if k > 1:
+                lb = _block_l1(ext, prof, k, c.vt_step_match)
+            elif numba:
+                lb = self._column_l1_numba(q, prof[:, :, None], ok, n_off)
+            else:
+                lb = _column_l1(q, prof)
         else:
             S = self.shift
             w = tx - 2 * S
             q = cur_prof[:, None, S : tx - S]  # (B, 1, w)
-            lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
+            if numba:
+                lb = self._column_l1_numba(q, prof, ok, n_off)
+            else:
+                lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
         lb_ok = lb.masked_fill_(~ok[:, :, None], math.inf)  # (B, T, n_off), inf where pre-filtered out
         if k > 1:
             # Coarse bound: the pair of least bound of each stream gives an exact error e1, an upper bound
@@ -271,6 +280,13 @@ class LocalViewCells:
         # unmatched streams report the least column bound (coarse-only streams matched their e1 pair)
         lb_best = lb_ok.flatten(1).amin(dim=1)
         return best_id, torch.where(matched, best, lb_best), rad
+
+    def _column_l1_numba(self, q: torch.Tensor, prof: torch.Tensor, ok: torch.Tensor, n_off: int):
+        """The column bound (``inf`` where ``ok`` is False) by :func:`cpu_kernels.l1_bounds`; ``q (B, Q, w)``,
+        ``prof (B, T, R, w)``."""
+        out = torch.empty(self.B, prof.shape[1], n_off, dtype=self.dtype)
+        cpu_kernels.l1_bounds(q.numpy(), prof.numpy(), ok.contiguous().numpy(), out.numpy())
+        return out
 
     def _least_bound_error(self, view: torch.Tensor, lb: torch.Tensor) -> torch.Tensor:
         """Exact error ``(B,)`` of a pair of least bound ``lb (B, T, n_off)`` of each stream."""
