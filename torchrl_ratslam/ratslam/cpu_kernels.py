@@ -278,6 +278,7 @@ def _attract(P, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane):
     h = width // 2
     n = ny * nt
     acc = pad.reshape(pad.size)[:n]
+    g32 = P.dtype.type(g)
     total = 0.0
     for x in range(nx):
         rows = False
@@ -301,16 +302,14 @@ def _attract(P, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane):
                 continue
             row = out[x, y]
             base = y * nt
-            nz = False
-            for t in range(nt):
-                v = row[t] - acc[base + t] - g
-                if v > 0.0:
-                    row[t] = v
-                    total += v
-                    nz = True
-                else:
-                    row[t] = 0.0
-            f_out[x, y] = nz
+            zero = row.dtype.type(0.0)
+            rsum = zero
+            for t in range(nt):  # branch-free, so it vectorises
+                v = max(row[t] - acc[base + t] - g32, zero)
+                row[t] = v
+                rsum += v
+            total += rsum
+            f_out[x, y] = rsum > zero
     return total
 
 
@@ -500,7 +499,6 @@ def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
     s1 = np.empty((nx, ny, nt), dt)
     s2 = np.empty((nx, ny, nt), dt)
     f_in = np.empty((nx, ny), np.bool_)
-    f_prev = np.empty((nx, ny), np.bool_)
     f_out = np.empty((nx, ny), np.bool_)
     f1 = np.empty((nx, ny), np.bool_)
     f3 = np.empty((nx, ny), np.bool_)
@@ -510,18 +508,15 @@ def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
     plane = np.empty(nx, np.bool_)
     w3 = np.empty((3, nt), dt)
     _row_flags(P, f_in)
-    src = P
+    src = P  # the activity before this frame (with rows f_in); frames alternate between out and prev
     for f in range(F):
-        if f > 0:  # keep the activity before this frame, for a re-seed
-            _write_back(out, f_out, prev)
-            f_prev[:, :] = f_out
+        if f > 0:
+            src, out = out, prev if f == 1 else src
             f_in[:, :] = f_out
         total = _attract(src, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane)
         if total <= 0.0:
-            if f > 0:
-                _centre(prev, f_prev, r, centre)
-            elif stale:
-                _centre(P, f_in, r, centre)
+            if f > 0 or stale:  # re-seed at the centre of the activity before this frame
+                _centre(src, f_in, r, centre)
             f_out[:, :] = False
             ix = int(np.rint(centre[0])) % nx
             iy = int(np.rint(centre[1])) % ny
@@ -532,7 +527,6 @@ def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
             total = 1.0
         _normalise_rotate(out, f_out, total, rot[f], buf)
         _translate(out, f_out, trans[f], cw, s1, f1, w3)
-        src = out
     _write_back(out, f_out, P)
     _centre(P, f_out, r, centre)
 
@@ -665,32 +659,32 @@ def block_means_u8(images, y0, x0, by, bx, out):
     """Template view of uint8 images: ``out[n, i, j]`` = mean of the ``by x bx`` pixel block (and, for
     ``images (N, H, W, 3)``, the three channels) at row ``y0 + i * by``, column ``x0 + j * bx``, over
     255. ``images (N, H, W)`` or ``(N, H, W, 3)`` (any strides); ``out (N, ty, tx)`` float. Block sums
-    are exact integers; one division per cell."""
+    are exact integers (the ``by`` rows are first added column-wise, a contiguous vectorised loop);
+    one division per cell."""
     N, ty, tx = out.shape
     nc = 1 if images.ndim == 3 else images.shape[3]
     denom = out.dtype.type(255.0 * by * bx * nc)
-    acc = np.zeros(tx, np.int64)
+    width = tx * bx
+    cols = np.zeros(width * nc, np.int32)
     for n in range(N):
         for i in range(ty):
-            acc[:] = 0
+            cols[:] = 0
             for yy in range(y0 + i * by, y0 + (i + 1) * by):
                 if images.ndim == 3:
-                    row = images[n, yy]
-                    for j in range(tx):
-                        s = 0
-                        for xx in range(x0 + j * bx, x0 + (j + 1) * bx):
-                            s += row[xx]
-                        acc[j] += s
+                    row = images[n, yy, x0 : x0 + width]
+                    for c in range(width):
+                        cols[c] += row[c]
                 else:
-                    img = images[n, yy]
-                    for j in range(tx):
-                        s = 0
-                        for xx in range(x0 + j * bx, x0 + (j + 1) * bx):
-                            for ch in range(nc):
-                                s += img[xx, ch]
-                        acc[j] += s
+                    img = images[n, yy, x0 : x0 + width]
+                    for c in range(width):
+                        for ch in range(nc):
+                            cols[c * nc + ch] += img[c, ch]
+            step = bx * nc
             for j in range(tx):
-                out[n, i, j] = out.dtype.type(acc[j]) / denom
+                acc = 0
+                for c in range(j * step, (j + 1) * step):
+                    acc += cols[c]
+                out[n, i, j] = out.dtype.type(acc) / denom
 
 
 @_jit
