@@ -1,4 +1,4 @@
-"""The RatSLAM core: pure torch, batched over B independent streams, no RL imports.
+"""The RatSLAM core: torch, with compiled numba kernels on the CPU; batched over B streams; no RL imports.
 
 Example:
     >>> import torch

@@ -486,6 +486,24 @@ def _write_back(src, flag, dst):
 
 
 @_jit
+def _scratch(P, width):
+    """Work arrays for blocks shaped like ``P (nx, ny, nt)`` and kernels up to ``width`` taps: three
+    blocks, four row-flag arrays, a row buffer, a plane pad, a plane-flag array and weight rows."""
+    nx, ny, nt = P.shape
+    dt = P.dtype
+    blocks = (np.empty((nx, ny, nt), dt), np.empty((nx, ny, nt), dt), np.empty((nx, ny, nt), dt))
+    flags = (
+        np.empty((nx, ny), np.bool_),
+        np.empty((nx, ny), np.bool_),
+        np.empty((nx, ny), np.bool_),
+        np.empty((nx, ny), np.bool_),
+    )
+    buf = np.empty(2 * nt + width, dt)
+    pad = np.empty((max(ny + width - 1, 1), nt), dt)
+    return (*blocks, *flags, buf, pad, np.empty(nx, np.bool_), np.empty((3, nt), dt))
+
+
+@_jit
 def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
     """``F`` frames of one stream, in place on ``P (X, Y, TH)`` and ``centre (3,)``; ``trans``,
     ``rot (F,)`` (see :func:`pose_cell_frames`)."""
@@ -493,20 +511,8 @@ def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
     F = trans.shape[0]
     if F == 0:
         return
-    dt = P.dtype
-    out = np.empty((nx, ny, nt), dt)
-    prev = np.empty((nx, ny, nt), dt)
-    s1 = np.empty((nx, ny, nt), dt)
-    s2 = np.empty((nx, ny, nt), dt)
-    f_in = np.empty((nx, ny), np.bool_)
-    f_out = np.empty((nx, ny), np.bool_)
-    f1 = np.empty((nx, ny), np.bool_)
-    f3 = np.empty((nx, ny), np.bool_)
-    width = max(ke.shape[0], ki.shape[0])
-    buf = np.empty(2 * nt + width, dt)
-    pad = np.empty((max(ny + width - 1, 1), nt), dt)
-    plane = np.empty(nx, np.bool_)
-    w3 = np.empty((3, nt), dt)
+    out, s1, s2, f_in, f_out, f1, f3, buf, pad, plane, w3 = _scratch(P, max(ke.shape[0], ki.shape[0]))
+    prev = np.empty_like(out)
     _row_flags(P, f_in)
     src = P  # the activity before this frame (with rows f_in); frames alternate between out and prev
     for f in range(F):
@@ -565,19 +571,7 @@ def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals):
     float64 heading weights of each theta slot. ``totals (B,)`` receives the activity total after global
     inhibition; a stream with total <= 0 is left unchanged (the caller falls back to the full grid)."""
     B, nx, ny, nt = block.shape
-    dt = block.dtype
-    out = np.empty((nx, ny, nt), dt)
-    s1 = np.empty((nx, ny, nt), dt)
-    s2 = np.empty((nx, ny, nt), dt)
-    f_in = np.empty((nx, ny), np.bool_)
-    f_out = np.empty((nx, ny), np.bool_)
-    f1 = np.empty((nx, ny), np.bool_)
-    f3 = np.empty((nx, ny), np.bool_)
-    width = max(ke.shape[0], ki.shape[0])
-    buf = np.empty(2 * nt + width, dt)
-    pad = np.empty((max(ny + width - 1, 1), nt), dt)
-    plane = np.empty(nx, np.bool_)
-    w3 = np.empty((3, nt), dt)
+    out, s1, s2, f_in, f_out, f1, f3, buf, pad, plane, w3 = _scratch(block[0], max(ke.shape[0], ki.shape[0]))
     for b in range(B):
         _row_flags(block[b], f_in)
         total = _attract(block[b], f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane)
