@@ -175,3 +175,37 @@ def test_l1_bounds_kernel_equals_cdist():
     ref = torch.cdist(qn, pn[:, :, 0], p=1).transpose(1, 2) / w
     ref[1, 3] = math.inf
     assert torch.allclose(out, ref, rtol=1e-12)
+
+
+def test_parallel_pose_cell_frames_are_bitwise_serial(monkeypatch):
+    """Streams spread over two threads give exactly the serial numbers, also when two Python threads
+    step networks at the same time (the second one then runs the serial kernel)."""
+    import threading
+
+    cfg = RatSLAMConfig.from_preset("maze")
+    g = torch.Generator().manual_seed(7)
+    vt = torch.rand(6, 8, generator=g) * 0.3
+    vr = (torch.rand(6, 8, generator=g) - 0.5) * 0.2
+    dt = torch.ones(6, 8)
+    results = {}
+
+    def run(name: str, threads: int) -> None:
+        torch.set_num_threads(threads)  # process-wide; both workers ask for 2
+        pc = PoseCellNetwork(cfg, batch_size=6, backend="numba")
+        for _ in range(5):
+            pc.step_many(vt, vr, dt)
+        results[name] = (pc.activity.clone(), pc.centre.clone())
+
+    old = torch.get_num_threads()
+    try:
+        run("serial", 1)
+        workers = [threading.Thread(target=run, args=(f"t{i}", 2)) for i in range(2)]
+        for w in workers:
+            w.start()
+        for w in workers:
+            w.join()
+    finally:
+        torch.set_num_threads(old)
+    for name in ("t0", "t1"):
+        assert torch.equal(results[name][0], results["serial"][0])
+        assert torch.equal(results[name][1], results["serial"][1])

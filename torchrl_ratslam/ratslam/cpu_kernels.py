@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 
 import numpy as np
 
@@ -55,6 +56,7 @@ __all__ = [
     "pose_cell_frames",
     "pose_cell_frames_parallel",
     "threads_for",
+    "run_pose_cell_frames",
     "pose_cell_block",
     "pose_cell_centres",
     "view_template_injection",
@@ -103,6 +105,22 @@ def _jit(fn):
 
 def _jit_parallel(fn):
     return njit(cache=True, nogil=True, parallel=True)(fn) if _HAVE_NUMBA else fn
+
+
+_PARALLEL = threading.Lock()  # numba's default threading layer takes one parallel call at a time
+
+
+def run_pose_cell_frames(threads: int, *args) -> None:
+    """:func:`pose_cell_frames_parallel` when ``threads > 1`` and no other Python thread is inside a
+    parallel kernel (numba's ``workqueue`` layer must not be entered concurrently), otherwise the serial
+    :func:`pose_cell_frames`. Both give identical results."""
+    if threads > 1 and _PARALLEL.acquire(blocking=False):
+        try:
+            pose_cell_frames_parallel(*args)
+        finally:
+            _PARALLEL.release()
+    else:
+        pose_cell_frames(*args)
 
 
 def threads_for(batch: int) -> int:

@@ -365,9 +365,8 @@ class PoseCellNetwork:
         ke, ki, cw = self._kernel_consts()
         P = self.activity.contiguous().clone()
         centre = self.centre.clone()
-        parallel = cpu_kernels.threads_for(self.B) > 1
-        kernel = cpu_kernels.pose_cell_frames_parallel if parallel else cpu_kernels.pose_cell_frames
-        kernel(
+        cpu_kernels.run_pose_cell_frames(
+            cpu_kernels.threads_for(self.B),
             P.numpy(),
             centre.numpy(),
             ke,
