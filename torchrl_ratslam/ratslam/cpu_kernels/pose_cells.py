@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from torchrl_ratslam.ratslam.cpu_kernels._jit import jit, jit_parallel, prange, wrap_index
+from torchrl_ratslam.ratslam.cpu_kernels._jit import jit, jit_inline, jit_parallel, prange, wrap_index
 
 
 @jit
@@ -45,6 +45,15 @@ def _conv_t(src, flag, w, dst, buf):
                     row[t] += wk * buf[t + k]
 
 
+@jit_inline
+def _plane_hit(flag, x):
+    """Some row of x-plane ``x`` is flagged in ``flag (nx, ny)``."""
+    for y in range(flag.shape[1]):
+        if flag[x, y]:
+            return True
+    return False
+
+
 @jit
 def _conv_y(src, flag_in, w, dst, flag_out, pad):
     """Circular correlation along y, one x-plane at a time: the plane's rows are copied into ``pad``
@@ -57,12 +66,7 @@ def _conv_y(src, flag_in, w, dst, flag_out, pad):
     n = ny * nt
     pf = pad.reshape(pad.size)
     for x in range(nx):
-        hit = False
-        for y in range(ny):
-            if flag_in[x, y]:
-                hit = True
-                break
-        if not hit:
+        if not _plane_hit(flag_in, x):
             for y in range(ny):
                 flag_out[x, y] = False
             continue
@@ -93,6 +97,13 @@ def _conv_y(src, flag_in, w, dst, flag_out, pad):
 
 
 @jit
+def _plane_flags(flag, plane):
+    """``plane[x]``: some row of x-plane ``x`` is flagged in ``flag (nx, ny)``."""
+    for x in range(flag.shape[0]):
+        plane[x] = _plane_hit(flag, x)
+
+
+@jit
 def _conv_x(src, flag_in, w, dst, flag_out, plane):
     """Circular correlation along x, one whole (ny, nt) plane per tap. ``src`` must hold valid (dense)
     planes wherever a row of the plane is flagged (the output of :func:`_conv_y`). Output planes with at
@@ -102,13 +113,7 @@ def _conv_x(src, flag_in, w, dst, flag_out, plane):
     width = w.shape[0]
     h = width // 2
     n = ny * nt
-    for x in range(nx):
-        hit = False
-        for y in range(ny):
-            if flag_in[x, y]:
-                hit = True
-                break
-        plane[x] = hit
+    _plane_flags(flag_in, plane)
     for x in range(nx):
         o = dst[x].reshape(n)
         first = True
@@ -147,13 +152,7 @@ def _attract(P, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane):
     _conv_x(s2, f1, ke, out, f_out, plane)  # out = E, rows flagged in f_out
     _conv_t(out, f_out, ki, s1, buf)
     _conv_y(s1, f_out, ki, s2, f3, pad)  # s2 = K_i along (th, y) of E, dense planes
-    for x in range(nx):
-        hit = False
-        for y in range(ny):
-            if f3[x, y]:
-                hit = True
-                break
-        plane[x] = hit
+    _plane_flags(f3, plane)
     width = ki.shape[0]
     h = width // 2
     n = ny * nt
