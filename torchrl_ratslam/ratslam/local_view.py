@@ -216,6 +216,7 @@ class LocalViewCells:
         cur_prof = view.mean(dim=1)  # (B, tx)
         k = _block_size(tx) if c.vt_panoramic else 1
         numba = self.backend == "numba"
+        masked = False
         if c.vt_panoramic:
             # current[(c + o) mod tx] for c < tx is column c of the window at o of the view repeated twice
             ext = torch.cat([cur_prof, cur_prof], dim=1)  # (B, 2 tx)
@@ -223,7 +224,7 @@ class LocalViewCells:
             if k > 1:
                 lb = _block_l1(ext, prof, k, c.vt_step_match)
             elif numba:
-                lb = self._column_l1_numba(q, prof[:, :, None], ok, n_off)
+                lb, masked = self._column_l1_numba(q, prof[:, :, None], ok, n_off), True
             else:
                 lb = _column_l1(q, prof)
         else:
@@ -231,10 +232,11 @@ class LocalViewCells:
             w = tx - 2 * S
             q = cur_prof[:, None, S : tx - S]  # (B, 1, w)
             if numba:
-                lb = self._column_l1_numba(q, prof, ok, n_off)
+                lb, masked = self._column_l1_numba(q, prof, ok, n_off), True
             else:
                 lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
-        lb_ok = lb.masked_fill_(~ok[:, :, None], math.inf)  # (B, T, n_off), inf where pre-filtered out
+        # (B, T, n_off), inf where pre-filtered out (the numba kernel writes the inf itself)
+        lb_ok = lb if masked else lb.masked_fill_(~ok[:, :, None], math.inf)
         if k > 1:
             # Coarse bound: the pair of least bound of each stream gives an exact error e1, an upper bound
             # of that stream's best error; a pair whose lower bound exceeds it (plus slack) can neither

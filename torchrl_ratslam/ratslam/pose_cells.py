@@ -218,11 +218,9 @@ class PoseCellNetwork:
         """
         cfg = self.config
         B = self.B
-        ar = torch.arange(B, device=self.device)
         active = torch.ones(B, dtype=torch.bool, device=self.device) if active is None else active
         vt_id = vt_id.to(self.device).long()
         is_new = active & (vt_id >= self.num_vt)
-        known = active & ~is_new
         self._grow_vt(int((self.num_vt + is_new.long()).max()))
         if self.backend == "numba":
             cpu_kernels.view_template_injection(
@@ -241,6 +239,8 @@ class PoseCellNetwork:
                 int(cfg.pc_vt_recent_exclusion),
             )
             return
+        ar = torch.arange(B, device=self.device)
+        known = active & ~is_new
         # new template: remember where the packet is
         safe = vt_id.clamp(min=0, max=self.vt_cell.shape[1] - 1)
         cell_now = self.vt_cell[ar, safe]

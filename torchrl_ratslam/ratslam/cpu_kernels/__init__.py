@@ -45,6 +45,8 @@ from __future__ import annotations
 import os
 import threading
 
+import torch
+
 from torchrl_ratslam.ratslam.cpu_kernels._jit import HAVE_NUMBA as _HAVE_NUMBA
 from torchrl_ratslam.ratslam.cpu_kernels._jit import numba
 from torchrl_ratslam.ratslam.cpu_kernels.experience_map import experience_rule, relax_links
@@ -125,8 +127,6 @@ def run_pose_cell_frames(threads: int, *args) -> None:
 def threads_for(batch: int) -> int:
     """Threads for a call over ``batch`` streams: torch's intra-op thread count (``torch.set_num_threads``),
     at most one per stream and at most numba's pool; sets numba's count and returns it."""
-    import torch
-
     n = max(1, min(torch.get_num_threads(), batch, numba.config.NUMBA_NUM_THREADS))
     if n > 1:
         numba.set_num_threads(n)
