@@ -26,7 +26,7 @@ def _drive_pair(preset: str, B: int, dtype, frames: int, seed: int = 0, many: in
         vr = (torch.rand(B, many, generator=g) - 0.5) * 4 * cfg.pc_c_size_th
         dt = torch.ones(B, many)
         if i % 5 == 2:
-            vid = torch.randint(0, 6, (B,), generator=g)
+            vid = torch.minimum(torch.randint(0, 6, (B,), generator=g), nets[0].num_vt)  # known or next new
             rad = torch.rand(B, generator=g, dtype=torch.float64) * math.pi
             for n in nets:
                 n.on_view_template(vid, rad)

@@ -260,6 +260,91 @@ def test_view_template_energy_decay_and_recent_exclusion():
     assert float(pc.activity.sum()) - s0 == pytest.approx(e1, abs=1e-12)
 
 
+def test_view_injection_unsigned_recent_window_and_decay_growth():
+    """OpenRatSLAM's ``vt < size() - 10`` is unsigned: below 10 templates all inject, at exactly 10 none
+    does, and a repeat grows the decay only where the template may inject."""
+    cfg = RatSLAMConfig()  # inject 0.15, decay 1.0, restore 0.05
+
+    def net_with(n: int) -> PoseCellNetwork:
+        pc = PoseCellNetwork(cfg, batch_size=1, dtype=torch.float64)
+        for t in range(n):
+            pc.on_view_template(torch.tensor([t]), torch.zeros(1))
+        return pc
+
+    e1 = 0.15 * (30 - math.exp(1.2 * 1.0)) / 30  # a template seen again (not a repeat): decay 1.0
+    pc = net_with(9)
+    pc.on_view_template(torch.tensor([8]), torch.zeros(1))  # 9 templates: 9 - 10 wraps, all inject
+    e2 = 0.15 * (30 - math.exp(1.2 * 2.0)) / 30  # repeat of the current template: decay 2.0
+    assert float(pc.injected[0]) == pytest.approx(e2, abs=1e-12)
+    pc = net_with(10)
+    s0 = float(pc.activity.sum())
+    pc.on_view_template(torch.tensor([0]), torch.zeros(1))  # exactly 10: 10 - 10 == 0, nothing injects
+    assert float(pc.activity.sum()) == s0 and float(pc.injected[0]) == 0.0
+    pc = net_with(11)
+    pc.on_view_template(torch.tensor([0]), torch.zeros(1))  # 11: only template 0 is old enough
+    assert float(pc.injected[0]) == pytest.approx(e1, abs=1e-12)
+    # a repeat inside the recent window does not grow the decay (OpenRatSLAM grows it inside the test)
+    pc = net_with(11)
+    pc.on_view_template(torch.tensor([10]), torch.zeros(1))  # current template again, recent
+    assert float(pc.vt_decay[0, 10]) == pytest.approx(1.0)  # 1.0 floor, never 2.0 - 0.05
+    assert float(pc.injected[0]) == 0.0
+
+
+def test_view_injection_records_the_angle_it_injected_at():
+    cfg = RatSLAMConfig()
+    pc = PoseCellNetwork(cfg, batch_size=2, dtype=torch.float64)
+    pc.on_view_template(torch.tensor([0, 0]), torch.zeros(2))
+    pc.on_view_template(torch.tensor([0, 0]), torch.tensor([0.5, -1.0]))
+    assert pc.vt_delta_rad.tolist() == [0.5, -1.0]
+    for t in range(1, 11):  # stream 0 keeps adding templates; stream 1 idles
+        only_0 = torch.tensor([True, False])
+        pc.on_view_template(torch.tensor([t, 0]), torch.tensor([0.0, 0.25]), active=only_0)
+    # stream 0: template 10 is recent, no injection; stream 1: repeating template 0 raises its decay to
+    # 1.95 + 1 = 2.95, exp(1.2 * 2.95) > 30, so the energy is negative and nothing is injected either
+    pc.on_view_template(torch.tensor([10, 0]), torch.tensor([2.0, 0.25]))
+    assert pc.vt_delta_rad.tolist() == [0.5, -1.0] and pc.injected.tolist() == [0.0, 0.0]
+
+
+@pytest.mark.parametrize("bad", [-1, 2])
+def test_view_template_id_must_be_known_or_next(bad):
+    pc = PoseCellNetwork(RatSLAMConfig(), batch_size=2, dtype=torch.float64)
+    pc.on_view_template(torch.tensor([0, 0]), torch.zeros(2))
+    before = (pc.activity.clone(), pc.num_vt.clone(), pc.vt_decay.clone())
+    with pytest.raises(ValueError, match=r"vt_id\[1\] = .*expected a known template id or the next new one"):
+        pc.on_view_template(torch.tensor([1, bad]), torch.zeros(2))
+    assert torch.equal(pc.activity, before[0]) and torch.equal(pc.num_vt, before[1])
+    assert torch.equal(pc.vt_decay, before[2])
+    pc.on_view_template(torch.tensor([1, bad]), torch.zeros(2), active=torch.tensor([True, False]))  # ignored
+
+
+def test_step_leaves_the_callers_float64_tensors_alone():
+    pc = PoseCellNetwork(RatSLAMConfig(), batch_size=1, dtype=torch.float64)
+    vtrans, vrot, dt = torch.tensor([0.5], dtype=torch.float64), torch.tensor([0.2], dtype=torch.float64), (
+        torch.tensor([0.1], dtype=torch.float64)
+    )
+    pc.step(vtrans, vrot, dt)
+    assert vtrans.tolist() == [0.5] and vrot.tolist() == [0.2] and dt.tolist() == [0.1]
+
+
+@pytest.mark.parametrize("order", ["rotate_translate", "translate_rotate"])
+def test_path_integration_order(order):
+    """Turn by a quarter and drive one cell in the same frame: rotate-then-translate drives along the
+    new heading, translate-then-rotate (OpenRatSLAM) along the old one. Hand-worked: layer 18 (heading
+    pi) -> layer 27 (heading 3 pi / 2); the spread packet's layers move along slightly different headings,
+    so the centre moves by about (not exactly) one cell."""
+    cfg = RatSLAMConfig(pc_path_integration_order=order, pc_global_inhib=0.0)
+    pc = PoseCellNetwork(cfg, batch_size=1, dtype=torch.float64)
+    c0 = pc.centre[0].clone()  # (10, 10, 18)
+    c = pc.step(torch.tensor([1.0]), torch.tensor([math.pi / 2]), torch.tensor([1.0]))[0]
+    assert float(c[2]) == pytest.approx(27.0, abs=0.05)
+    if order == "rotate_translate":  # moved along -y
+        assert float(c[0]) == pytest.approx(float(c0[0]), abs=0.05)
+        assert float(c[1]) == pytest.approx(float(c0[1]) - 1, abs=0.05)
+    else:  # moved along -x
+        assert float(c[0]) == pytest.approx(float(c0[0]) - 1, abs=0.05)
+        assert float(c[1]) == pytest.approx(float(c0[1]), abs=0.05)
+
+
 def test_batched_equals_separate():
     cfg = RatSLAMConfig.from_preset("irat")
     speeds = torch.tensor([[0.01, 0.2], [0.03, -0.4], [0.0, 0.0]])

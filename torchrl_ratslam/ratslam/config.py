@@ -34,6 +34,11 @@ def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = No
     return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open})
 
 
+def _choice(default: str, doc: str, choices: tuple[str, ...]):
+    """A string field restricted to ``choices`` (validated like the numeric fields)."""
+    return field(default=default, metadata={"doc": doc, "choices": choices})
+
+
 @dataclass(frozen=True)
 class RatSLAMConfig:
     """All RatSLAM parameters (OpenRatSLAM names; thesis Table 1).
@@ -66,6 +71,14 @@ class RatSLAMConfig:
     vt_patch_normalise: int = _f(0, "patch normalisation half width p (0: off)", lo=0)
     vt_min_patch_normalisation_std: float = _f(0.0, "std under which a patch maps to 0.5", lo=0.0)
     vt_panoramic: bool = _f(False, "compare with circular column shifts (360 degree images)")
+    vt_panoramic_column_order: str = _choice(
+        "ccw",
+        "panoramic only: which way the column index of a 360-degree image turns, seen from above. 'ccw' "
+        "(OpenRatSLAM's comparison, current[c] with template[(c + o) mod X]) or 'cw' (camera order, left "
+        "to right, as this project's renderer draws: current[(c + o) mod X] with template[c]); vt_rad is "
+        "then the heading change since the template was stored",
+        ("ccw", "cw"),
+    )
     # --- pose cell network ------------------------------------------------------------------------
     pc_dim_xy: int = _f(21, "pose cells along x and y", lo=1)
     pc_dim_th: int = _f(36, "pose cells along theta", lo=1)
@@ -81,8 +94,21 @@ class RatSLAMConfig:
     pc_vt_recent_exclusion: int = _f(
         10, "the most recent N templates do not inject (OpenRatSLAM hard-codes 10)", lo=0
     )
+    pc_path_integration_order: str = _choice(
+        "rotate_translate",
+        "order of the two path-integration moves within a frame: 'rotate_translate' (the order the "
+        "experience map integrates odometry in) or 'translate_rotate' (OpenRatSLAM's pose cells)",
+        ("rotate_translate", "translate_rotate"),
+    )
     exp_delta_pc_threshold: float = _f(2.0, "pose-cell distance that makes a new experience", lo=0.0)
     # --- experience map ---------------------------------------------------------------------------
+    exp_pc_theta_correction: str = _choice(
+        "view",
+        "angle that corrects the packet's theta before the pose-cell distance to an experience: 'view' "
+        "(this frame's template angle; also right for the 10 most recent templates, which do not inject) "
+        "or 'injection' (the angle of the last view injection, OpenRatSLAM's vt_delta_pc_th)",
+        ("view", "injection"),
+    )
     exp_correction: float = _f(0.5, "relaxation correction rate alpha (Eq. 2.13)", lo=0.0, hi=1.0)
     exp_loops: int = _f(10, "relaxation passes per frame", lo=0)
     exp_initial_em_deg: float = _f(90.0, "heading of the first experience (degrees)")
@@ -104,6 +130,13 @@ class RatSLAMConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if "choices" in f.metadata:
+                if v not in f.metadata["choices"]:
+                    raise ValueError(
+                        f"RatSLAMConfig.{f.name} = {v!r}: expected one of {list(f.metadata['choices'])} "
+                        f"({f.metadata['doc']})"
+                    )
+                continue
             if f.type in ("bool", bool):
                 if not isinstance(v, bool):
                     raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected a bool")
@@ -242,6 +275,8 @@ _ROS_ONLY_KEYS = {"topic_root", "media_path", "image_file", "enable"}
 
 def _coerce(name: str, typ: Any, value: Any) -> Any:
     typ = typ if isinstance(typ, str) else getattr(typ, "__name__", str(typ))
+    if typ == "str":
+        return value.strip() if isinstance(value, str) else value  # checked against its choices later
     if isinstance(value, str):
         s = value.strip()
         try:
@@ -392,6 +427,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # packet between views: a 16 x 16 x 24 torus at 1 m/cell is enough and ~5x cheaper than 24 x 24 x 36.
     "maze": dict(
         vt_panoramic=True,
+        vt_panoramic_column_order="cw",  # our renderer's columns run clockwise (docs/local_view.md)
         template_x_size=64,
         template_y_size=16,
         vt_step_match=1,

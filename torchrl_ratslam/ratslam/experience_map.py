@@ -191,7 +191,9 @@ class ExperienceMap:
     # ------------------------------------------------------------------------------------------------
     # input checks
     def _vec(self, name: str, x: Any, *, integer: bool = False, allow_scalar: bool = False) -> torch.Tensor:
-        t = torch.as_tensor(x, device=self.device)
+        # Python / numpy numbers keep double precision (torch.as_tensor(0.1) would round to float32)
+        t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
+        t = t.to(self.device)
         B = self.batch_size
         if allow_scalar and t.dim() == 0:
             t = t.expand(B)
@@ -273,6 +275,7 @@ class ExperienceMap:
         vt_rad: Any,
         allow_create: Any = None,
         active: Any = None,
+        pc_vt_rad: Any = None,
     ) -> dict[str, torch.Tensor]:
         """One experience-map step per stream (create / link / jump, then relaxation).
 
@@ -285,6 +288,10 @@ class ExperienceMap:
             active: ``(B,)`` bool, default all true; false leaves that stream completely untouched this
                 frame (no decision, no relaxation, ``prev_vt`` kept; e.g. no template was seen). Its
                 outputs report the unchanged current experience.
+            pc_vt_rad: ``(B,)`` the angle (rad) that corrects the packet's theta in the pose-cell distance
+                (default ``vt_rad``). :class:`~torchrl_ratslam.ratslam.RatSLAM` passes this frame's
+                ``vt_rad`` (``exp_pc_theta_correction="view"``) or the angle of the last view injection,
+                as OpenRatSLAM does (``"injection"``).
 
         Returns:
             dict of ``exp_id (B,)`` int64 current experience (-1: none), ``new_exp (B,)`` bool,
@@ -304,18 +311,26 @@ class ExperienceMap:
         if bool((vt < 0).any()):
             raise ValueError("ExperienceMap: vt_id has negative entries: expected template ids >= 0")
         vt_rad = self._vec("vt_rad", vt_rad)
+        pc_rad = vt_rad if pc_vt_rad is None else self._vec("pc_vt_rad", pc_vt_rad)
         allow = self._mask("allow_create", allow_create)
         act = self._mask("active", active)
         # from here on nothing can fail: inputs are valid
-        return self._update(pc, vt, vt_rad, allow, act)
+        return self._update(pc, vt, vt_rad, allow, act, pc_rad)
 
     def _update(
-        self, pc: torch.Tensor, vt: torch.Tensor, vt_rad: torch.Tensor, allow: torch.Tensor, act: torch.Tensor
+        self,
+        pc: torch.Tensor,
+        vt: torch.Tensor,
+        vt_rad: torch.Tensor,
+        allow: torch.Tensor,
+        act: torch.Tensor,
+        pc_rad: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """:meth:`update` on validated inputs: ``pc (B, 3)`` and ``vt_rad (B,)`` of this map's dtype,
-        ``vt (B,)`` int64 >= 0, ``allow`` / ``act`` (B,) bool, all on this map's device."""
+        """:meth:`update` on validated inputs: ``pc (B, 3)``, ``vt_rad (B,)`` and ``pc_rad (B,)`` (default
+        ``vt_rad``) of this map's dtype, ``vt (B,)`` int64 >= 0, ``allow`` / ``act`` (B,) bool, all on this
+        map's device."""
         B, dev = self.batch_size, self.device
-        self._apply_rule(pc, vt, vt_rad, allow, act)
+        self._apply_rule(pc, vt, vt_rad, allow, act, vt_rad if pc_rad is None else pc_rad)
         self._relax(allow & act)
         self.prev_vt = torch.where(act, vt, self.prev_vt)
         cur = self.current
@@ -330,12 +345,19 @@ class ExperienceMap:
         }
 
     def _apply_rule(
-        self, pc: torch.Tensor, vt: torch.Tensor, vt_rad: torch.Tensor, allow: torch.Tensor, act: torch.Tensor
+        self,
+        pc: torch.Tensor,
+        vt: torch.Tensor,
+        vt_rad: torch.Tensor,
+        allow: torch.Tensor,
+        act: torch.Tensor,
+        pc_rad: torch.Tensor,
     ) -> None:
-        """The create / link / jump rule for all streams at once (tensor masks, no loop over streams)."""
+        """The create / link / jump rule for all streams at once (tensor masks, no loop over streams).
+        ``vt_rad`` places new experiences and links, ``pc_rad`` corrects the packet's theta."""
         cfg, B, dev = self.config, self.batch_size, self.device
         if self.backend == "numba":
-            self._apply_rule_numba(pc, vt, vt_rad, allow, act)
+            self._apply_rule_numba(pc, vt, vt_rad, allow, act, pc_rad)
             return
         N = max(int(self.num_exps.max()), 1)  # only the used slots matter
         thr = float(cfg.exp_delta_pc_threshold)
@@ -349,7 +371,7 @@ class ExperienceMap:
         valid = ar_n[None, :] < n_exps[:, None]  # (B, N)
         same = valid & (self.exp_vt[:, :N] == vt[:, None])  # experiences of this template
         has_tpl = same.any(1)
-        delta = self._delta_pc(pc, vt_rad, self.exp_pc[:, :N])  # (B, N)
+        delta = self._delta_pc(pc, pc_rad, self.exp_pc[:, :N])  # (B, N)
         inf = torch.full_like(delta, float("inf"))
         best_any_d, best_any = torch.where(same, delta, inf).min(1)
         other = same & (ar_n[None, :] != cur[:, None])
@@ -451,7 +473,13 @@ class ExperienceMap:
         self._last_loop = loop
 
     def _apply_rule_numba(
-        self, pc: torch.Tensor, vt: torch.Tensor, vt_rad: torch.Tensor, allow: torch.Tensor, act: torch.Tensor
+        self,
+        pc: torch.Tensor,
+        vt: torch.Tensor,
+        vt_rad: torch.Tensor,
+        allow: torch.Tensor,
+        act: torch.Tensor,
+        pc_rad: torch.Tensor,
     ) -> None:
         """:meth:`_apply_rule` through :func:`~torchrl_ratslam.ratslam.cpu_kernels.experience_rule`.
         Storage is grown first so one more experience and link fit; the per-stream scalars are fresh
@@ -463,7 +491,8 @@ class ExperienceMap:
         self._last_loop = torch.zeros(self.batch_size, dtype=torch.bool)
         c = self.config
         arrays = [
-            pc.contiguous(), vt.contiguous(), vt_rad.contiguous(), allow.contiguous(), act.contiguous(),
+            pc.contiguous(), vt.contiguous(), vt_rad.contiguous(), pc_rad.contiguous(), allow.contiguous(),
+            act.contiguous(),
             self.exp_pc, self.exp_vt, self.exp_pose, self.num_exps,
             self.link_src, self.link_dst, self.link_d, self.link_heading, self.link_facing, self.link_dt,
             self.num_links, self.current, self.prev_vt, self.last_current,

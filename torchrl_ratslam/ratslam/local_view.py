@@ -3,11 +3,14 @@
 Batched over B streams; templates live in padded, growable storage ``templates (B, T, ty, tx)`` with
 per-stream counts. Matching is one set of tensor operations over all templates of all streams:
 
-1. Template of the current frame (DESIGN.md section 4): crop, grey (mean of RGB), block-mean resize to
+1. Template of the current frame: crop, grey (mean of RGB), block-mean resize to
    ``template_x_size x template_y_size`` (OpenRatSLAM block sizes: ``crop_width // template_x_size``;
    the remainder columns/rows at the far edge are dropped), scale to [0, 1] (uint8 images: the exact
-   integer sum of each block divided by ``255 * pixels``), then optional
-   ``vt_normalisation`` and ``vt_patch_normalise``.
+   integer sum of each block divided by ``255 * pixels``), then optional ``vt_normalisation`` and
+   ``vt_patch_normalise`` (OpenRatSLAM's: per cell over a ``(2p+1)^2`` window whose indices are clamped
+   to the template, so edge cells repeat, mean and population std both divided by ``(2p+1)^2``,
+   ``clip(((v - mu) / sigma + 3) / 6, 0, 1)``; 0.5 where ``sigma < vt_min_patch_normalisation_std`` or
+   the window is flat, i.e. all its cells are equal, which OpenRatSLAM leaves to rounding noise).
 2. Candidates: templates whose mean differs from the current one by at most
    ``vt_match_threshold + 0.005`` (OpenRatSLAM's pre-filter).
 3. A cheap exact lower bound: the mean absolute difference of the column means over the same overlap
@@ -23,10 +26,15 @@ per-stream counts. Matching is one set of tensor operations over all templates o
    step 3. Results equal steps 1-3 alone.
 
 Non-panoramic offsets ``o = 0..2S`` (step ``vt_step_match``, ``S = vt_shift_match``) compare current
-columns ``[S, X-S)`` with template columns ``[o, o+X-2S)``. Panoramic offsets ``o = 0..X-1`` compare
-``current[(c + o) mod X]`` with ``template[c]``; the best offset gives
-``vt_relative_rad = wrap(o / X * 2 pi)`` in (-pi, pi]: with camera-style panoramas (columns sweep
-clockwise) it is the robot's heading now minus its heading when the template was stored.
+columns ``[S, X-S)`` with template columns ``[o, o+X-2S)``. Panoramic offsets ``o = 0..X-1`` (step
+``vt_step_match``) compare, with ``vt_panoramic_column_order = "ccw"`` (the default), ``current[c]`` with
+``template[(c + o) mod X]`` as OpenRatSLAM does, and with ``"cw"`` ``current[(c + o) mod X]`` with
+``template[c]`` (OpenRatSLAM's comparison of the column-mirrored images). The best offset gives
+``vt_relative_rad = wrap(o / X * 2 pi)`` in (-pi, pi], computed in float64 in OpenRatSLAM's order of
+operations: the robot's heading now minus its heading when the template was stored when the column
+index of the panorama turns the stated way (``"cw"``: camera order, left to right, as
+:class:`~torchrl_ratslam.envs.renderer.PanoramaRenderer` draws). ``docs/local_view.md`` lists the
+deviations from OpenRatSLAM and the agreement measured on OpenRatSLAM's own traces.
 
 Example:
     >>> import torch
@@ -48,10 +56,10 @@ import math
 import warnings
 
 import torch
-import torch.nn.functional as F
 
 from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.cpu_kernels import local_view as lv_kernels
 
 __all__ = ["LocalViewCells", "image_to_grey"]
 
@@ -118,6 +126,16 @@ class LocalViewCells:
         self.shift = config.vt_shift_match
         if config.vt_panoramic:
             self.offsets = torch.arange(0, tx, config.vt_step_match, device=self.device)
+            # The compared current columns at offset number i are ext[start_i + c] for c < tx, ext the
+            # current columns twice: start o ("cw": current[(c + o) mod X] against template[c]) or X - o
+            # ("ccw": current[c] against template[(c + o) mod X], i.e. current[(c - o) mod X] against
+            # template[c]). A slice keeps "cw" windows a strided view.
+            if config.vt_panoramic_column_order == "cw":
+                self._starts = self.offsets
+                self._start_sel: slice | torch.Tensor = slice(0, tx, config.vt_step_match)
+            else:
+                self._starts = tx - self.offsets
+                self._start_sel = self._starts
         else:
             if 2 * self.shift >= tx:  # only reachable with template_x_size == 1 (OpenRatSLAM's code default)
                 self.shift = (tx - 1) // 2
@@ -184,7 +202,9 @@ class LocalViewCells:
             scaled = torch.clamp(view * (c.vt_normalisation / mean.clamp(min=1e-12)), 0.0, 1.0)
             view = torch.where(mean > 0, scaled, view)
         if c.vt_patch_normalise > 0:
-            view = _patch_normalise(view, c.vt_patch_normalise, c.vt_min_patch_normalisation_std)
+            view = _patch_normalise(
+                view, c.vt_patch_normalise, c.vt_min_patch_normalisation_std, self.backend == "numba"
+            )
         return view
 
     # ------------------------------------------------------------------------------------- match
@@ -218,11 +238,11 @@ class LocalViewCells:
         numba = self.backend == "numba"
         masked = False
         if c.vt_panoramic:
-            # current[(c + o) mod tx] for c < tx is column c of the window at o of the view repeated twice
+            # the compared current columns at each offset: windows of the column profile repeated twice
             ext = torch.cat([cur_prof, cur_prof], dim=1)  # (B, 2 tx)
-            q = ext.unfold(1, tx, 1)[:, 0 : tx : c.vt_step_match]  # (B, n_off, tx), a strided view
+            q = ext.unfold(1, tx, 1)[:, self._start_sel]  # (B, n_off, tx)
             if k > 1:
-                lb = _block_l1(ext, prof, k, c.vt_step_match)
+                lb = _block_l1(ext, prof, k, self._start_sel)
             elif numba:
                 lb, masked = self._column_l1_numba(q, prof[:, :, None], ok, n_off), True
             else:
@@ -271,9 +291,10 @@ class LocalViewCells:
             sel = first.clamp(max=K - 1)
             best_id = torch.where(matched, t_idx[sel], none)
             if c.vt_panoramic:
-                rad = offs[o_idx[sel]].to(self.dtype) / tx * (2 * math.pi)
-                rad = torch.where(rad > math.pi, rad - 2 * math.pi, rad)
-                rad = torch.where(matched, rad, zero)
+                # float64 in OpenRatSLAM's order of operations (bit-equal), then the storage dtype
+                rad = offs[o_idx[sel]].to(torch.float64) / tx * 2.0 * math.pi
+                rad = torch.where(rad > math.pi, rad - 2.0 * math.pi, rad)
+                rad = torch.where(matched, rad.to(self.dtype), zero)
             else:
                 rad = zero
         else:
@@ -303,12 +324,12 @@ class LocalViewCells:
         template ``t_idx (K,)`` at offset number ``o_idx (K,)`` (see the module docstring)."""
         tx = self.config.template_x_size
         tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
-        o = self.offsets[o_idx]
         if self.config.vt_panoramic:
-            # current[(c + o) mod tx] for c < tx: columns [o, o + tx) of the view repeated twice
+            # the compared current columns: columns [start, start + tx) of the view repeated twice
             ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx)
-            shifted = ext.unfold(2, tx, 1)[b_idx, :, o]  # (K, ty, tx)
+            shifted = ext.unfold(2, tx, 1)[b_idx, :, self._starts[o_idx]]  # (K, ty, tx)
             return (shifted - tmpl).abs().mean(dim=(1, 2))
+        o = self.offsets[o_idx]
         S = self.shift
         w = tx - 2 * S
         part = tmpl.unfold(2, w, 1)[torch.arange(o.numel(), device=self.device), :, o]  # (K, ty, w)
@@ -444,26 +465,43 @@ def _column_l1(q: torch.Tensor, prof: torch.Tensor) -> torch.Tensor:
     return torch.cdist(q, prof, p=1).transpose(1, 2) / q.shape[-1]
 
 
-def _block_l1(ext: torch.Tensor, prof: torch.Tensor, k: int, step: int) -> torch.Tensor:
+def _block_l1(ext: torch.Tensor, prof: torch.Tensor, k: int, starts: slice | torch.Tensor) -> torch.Tensor:
     """Coarse bound ``(B, T, n_off)``: ``sum_j |sum_{c in block j} (q[o, c] - prof[t, c])| / tx`` over the
-    ``tx / k`` blocks of ``k`` consecutive columns, where ``q[o, c] = ext[o + c]`` (``ext (B, 2 tx)``: the
-    current column profile twice, offsets ``0, step, ...``) and ``prof (B, T, tx)``. By the triangle
-    inequality it never exceeds the column bound, which never exceeds the exact error."""
+    ``tx / k`` blocks of ``k`` consecutive columns, where ``q[o, c] = ext[start_o + c]`` (``ext (B, 2 tx)``:
+    the current column profile twice; ``starts`` selects the window starts ``0..tx``, one per offset) and
+    ``prof (B, T, tx)``. By the triangle inequality it never exceeds the column bound, which never exceeds
+    the exact error."""
     B, T, tx = prof.shape
     sums = ext.unfold(1, k, 1).sum(dim=2)  # (B, 2 tx - k + 1): sums[s] = ext[s] + ... + ext[s + k - 1]
-    qb = sums.unfold(1, tx - k + 1, 1)[:, 0:tx:step, ::k]  # (B, n_off, tx / k): sums[o + j k]
+    qb = sums.unfold(1, tx - k + 1, 1)[:, starts, ::k]  # (B, n_off, tx / k): sums[start + j k]
     pb = prof.reshape(B, T, tx // k, k).sum(dim=3)
     return torch.cdist(qb, pb, p=1).transpose(1, 2) / tx
 
 
-def _patch_normalise(view: torch.Tensor, p: int, min_std: float) -> torch.Tensor:
-    """Per pixel over the clamped ``(2p+1)^2`` window: ``clip(((v - mu) / sigma + 3) / 6, 0, 1)``,
-    0.5 where ``sigma <= max(min_std, 1e-6)``."""
-    x = view[:, None]
+def _patch_normalise(view: torch.Tensor, p: int, min_std: float, numba: bool = False) -> torch.Tensor:
+    """OpenRatSLAM's patch normalisation of ``view (B, ty, tx)``, per cell over the ``(2p+1)^2`` window
+    whose indices are clamped to the template (edge cells repeat): ``mu`` and the population ``sigma``
+    (two-pass, both sums divided by ``(2p+1)^2``), ``clip(((v - mu) / sigma + 3) / 6, 0, 1)``; 0.5 where
+    ``sigma < min_std`` or all cells of the window are equal (a flat window, decided exactly).
+
+    Computed in float64 (the numba kernel :func:`cpu_kernels.local_view.patch_normalise` or tensor
+    operations) and returned in ``view``'s dtype, so float32 templates are the rounded float64 result on
+    both backends."""
+    x = view.to(torch.float64)
+    if numba:
+        out = torch.empty_like(x)
+        lv_kernels.patch_normalise(x.numpy(), int(p), float(min_std), out.numpy())
+        return out.to(view.dtype)
+    ty, tx = x.shape[1:]
     k = 2 * p + 1
-    mu = F.avg_pool2d(x, k, stride=1, padding=p, count_include_pad=False)
-    mu2 = F.avg_pool2d(x * x, k, stride=1, padding=p, count_include_pad=False)
-    sigma = torch.sqrt(torch.clamp(mu2 - mu * mu, min=0.0))
-    flat = sigma <= max(min_std, 1e-6)
-    out = torch.clamp(((x - mu) / torch.where(flat, torch.ones_like(sigma), sigma) + 3.0) / 6.0, 0.0, 1.0)
-    return torch.where(flat, torch.full_like(out, 0.5), out)[:, 0]
+    iy = torch.arange(-p, ty + p, device=x.device).clamp_(0, ty - 1)
+    ix = torch.arange(-p, tx + p, device=x.device).clamp_(0, tx - 1)
+    win = x[:, iy][:, :, ix].unfold(1, k, 1).unfold(2, k, 1)  # (B, ty, tx, k, k), edge cells repeated
+    n = float(k * k)
+    mu = win.sum(dim=(3, 4)) / n
+    d = win - mu[..., None, None]
+    sigma = torch.sqrt((d * d).sum(dim=(3, 4)) / n)
+    neutral = (win.amax(dim=(3, 4)) == win.amin(dim=(3, 4))) | (sigma < min_std)
+    z = (x - mu) / torch.where(neutral, torch.ones_like(sigma), sigma)
+    out = torch.clamp((z + 3.0) / 6.0, 0.0, 1.0)
+    return torch.where(neutral, torch.full_like(out, 0.5), out).to(view.dtype)

@@ -121,6 +121,7 @@ class PoseCellNetwork:
         self._circ_cache: dict[tuple[str, int], torch.Tensor] = {}
         self._tab: dict | None = None
         self._centre_stale = False  # only inside step_many: the centre is read out after its last frame
+        self._translate_first = config.pc_path_integration_order == "translate_rotate"
         self.activity = torch.zeros(self.B, X, X, TH, device=self.device, dtype=dtype)
         self.centre = torch.zeros(self.B, 3, device=self.device, dtype=dtype)
         cap = max(1, int(capacity))
@@ -128,6 +129,9 @@ class PoseCellNetwork:
         self.vt_decay = torch.zeros(self.B, cap, device=self.device, dtype=dtype)
         self.num_vt = torch.zeros(self.B, dtype=torch.long, device=self.device)
         self.current_vt = torch.full((self.B,), -1, dtype=torch.long, device=self.device)
+        # relative angle (rad) of the last view injection and the energy injected this frame
+        self.vt_delta_rad = torch.zeros(self.B, dtype=torch.float64, device=self.device)
+        self.injected = torch.zeros(self.B, device=self.device, dtype=dtype)
         self.reset()
 
     # ------------------------------------------------------------------------------------------ state
@@ -150,6 +154,8 @@ class PoseCellNetwork:
         self.reset(mask)
         self.num_vt = torch.where(mask, torch.zeros_like(self.num_vt), self.num_vt)
         self.current_vt = torch.where(mask, torch.full_like(self.current_vt, -1), self.current_vt)
+        self.vt_delta_rad = torch.where(mask, torch.zeros_like(self.vt_delta_rad), self.vt_delta_rad)
+        self.injected = torch.where(mask, torch.zeros_like(self.injected), self.injected)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """All state as tensors (view-template tables trimmed to the largest count)."""
@@ -161,6 +167,7 @@ class PoseCellNetwork:
             "vt_decay": self.vt_decay[:, :t].clone(),
             "num_vt": self.num_vt.clone(),
             "current_vt": self.current_vt.clone(),
+            "vt_delta_rad": self.vt_delta_rad.clone(),
         }
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -179,7 +186,16 @@ class PoseCellNetwork:
         _check_tensor(state, "vt_cell", (self.B, t, 3), self.dtype, "PoseCellNetwork")
         if int(state["num_vt"].max()) > t:
             raise ValueError(f"PoseCellNetwork: num_vt exceeds the stored vt tables ({t})")
+        has_delta = "vt_delta_rad" in state  # absent from map files written before it existed
+        if has_delta:
+            _check_tensor(state, "vt_delta_rad", (self.B,), torch.float64, "PoseCellNetwork")
         cap = max(t, 1)
+        self.vt_delta_rad = (
+            state["vt_delta_rad"].to(self.device).clone()
+            if has_delta
+            else torch.zeros(self.B, dtype=torch.float64, device=self.device)
+        )
+        self.injected = torch.zeros(self.B, device=self.device, dtype=self.dtype)
         self.activity = state["activity"].to(self.device).clone()
         self.centre = state["centre"].to(self.device).clone()
         self.vt_cell = torch.zeros(self.B, cap, 3, device=self.device, dtype=self.dtype)
@@ -204,25 +220,42 @@ class PoseCellNetwork:
     def on_view_template(
         self, vt_id: torch.Tensor, vt_rad: torch.Tensor, active: torch.Tensor | None = None
     ) -> None:
-        """Register this frame's template ``vt_id (B,)`` seen at relative angle ``vt_rad (B,)``.
+        """Register this frame's template ``vt_id (B,)`` seen at relative angle ``vt_rad (B,)`` (rad).
 
-        A template id equal to the stream's template count is new: it stores the current centre and
-        decay ``vt_active_decay``. A known template injects
-        ``pc_vt_inject_energy * (30 - exp(1.2 * decay)) / 30`` (if positive) at its cell, theta shifted
-        by ``vt_rad``, unless it is among the ``pc_vt_recent_exclusion`` most recent templates. While a
-        stream has no more templates than that, every known template injects: OpenRatSLAM's unsigned
-        ``size() - 10`` wraps around there, so it injects too, and small maps need the loop closures.
-        The same template twice in a row adds ``vt_active_decay`` to its decay first; then every
-        template's decay drops by ``pc_vt_restore`` (floor ``vt_active_decay``).
-        Streams with ``active`` False are left untouched.
+        OpenRatSLAM's ``on_view_template``, per stream:
+
+        * a template id equal to the stream's template count is new: it stores the current centre and
+          decay ``vt_active_decay``;
+        * a known template ``vt`` injects only if it is not among the ``pc_vt_recent_exclusion`` (10)
+          most recent templates, tested as OpenRatSLAM's unsigned ``vt < size() - 10``: with fewer than
+          10 templates the subtraction wraps and every template injects, with exactly 10 none does.
+          Inside that test the same template twice in a row first adds ``vt_active_decay`` to its decay,
+          then ``pc_vt_inject_energy * (30 - exp(1.2 * decay)) / 30`` (if positive) is added at the
+          template's stored cell (coordinates truncated to integers), theta shifted by ``vt_rad``;
+          :attr:`vt_delta_rad` remembers that ``vt_rad`` (the experience map corrects the packet's
+          theta by it) and :attr:`injected` the energy;
+        * then every template's decay drops by ``pc_vt_restore`` (floor ``vt_active_decay``).
+
+        Streams with ``active`` False are left untouched. An active stream's id must be a known
+        template or the next new one (``0 <= vt_id <= num_vt``), else ``ValueError`` and nothing changes.
         """
         cfg = self.config
         B = self.B
         active = torch.ones(B, dtype=torch.bool, device=self.device) if active is None else active
+        active = active.to(self.device)
         vt_id = vt_id.to(self.device).long()
-        is_new = active & (vt_id >= self.num_vt)
+        bad = active & ((vt_id < 0) | (vt_id > self.num_vt))
+        if bool(bad.any()):
+            b = int(bad.nonzero()[0, 0])
+            raise ValueError(
+                f"PoseCellNetwork.on_view_template: vt_id[{b}] = {int(vt_id[b])}: expected a known template "
+                f"id or the next new one, in [0, {int(self.num_vt[b])}]"
+            )
+        is_new = active & (vt_id == self.num_vt)
         self._grow_vt(int((self.num_vt + is_new.long()).max()))
         if self.backend == "numba":
+            self.vt_delta_rad = self.vt_delta_rad.clone()  # callers may hold the old tensors
+            self.injected = self.injected.clone()
             cpu_kernels.view_template_injection(
                 self.activity.numpy(),
                 self.centre.numpy(),
@@ -230,9 +263,11 @@ class PoseCellNetwork:
                 self.vt_decay.numpy(),
                 self.num_vt.numpy(),
                 self.current_vt.numpy(),
+                self.vt_delta_rad.numpy(),
+                self.injected.numpy(),
                 vt_id.contiguous().numpy(),
                 vt_rad.to(self.device, torch.float64).contiguous().numpy(),
-                active.to(self.device).contiguous().numpy(),
+                active.contiguous().numpy(),
                 float(cfg.vt_active_decay),
                 float(cfg.pc_vt_restore),
                 float(cfg.pc_vt_inject_energy),
@@ -249,23 +284,25 @@ class PoseCellNetwork:
             is_new, torch.full_like(self.vt_decay[ar, safe], cfg.vt_active_decay), self.vt_decay[ar, safe]
         )
         self.num_vt = self.num_vt + is_new.long()
-        # known template: decay bookkeeping then injection
+        # known template outside the recent window: decay bookkeeping then injection
         excl = cfg.pc_vt_recent_exclusion
-        old_enough = (self.num_vt <= excl) | (vt_id < self.num_vt - excl)
-        repeat = known & (vt_id == self.current_vt)
+        old_enough = known & ((self.num_vt < excl) | (vt_id < self.num_vt - excl))
+        repeat = old_enough & (vt_id == self.current_vt)
         dec = self.vt_decay[ar, safe] + torch.where(repeat, cfg.vt_active_decay, 0.0).to(self.dtype)
-        self.vt_decay[ar, safe] = torch.where(known, dec, self.vt_decay[ar, safe])
+        self.vt_decay[ar, safe] = torch.where(old_enough, dec, self.vt_decay[ar, safe])
         energy = cfg.pc_vt_inject_energy * (30.0 - torch.exp(1.2 * dec)) / 30.0
-        inject = known & old_enough & (energy > 0)
+        inject = old_enough & (energy > 0)
         cell = self.vt_cell[ar, safe]
         TH = self.shape[2]
-        th = cell[:, 2] + vt_rad.to(self.dtype) / (2 * math.pi) * TH
-        th = torch.remainder(th, TH)
+        rad = vt_rad.to(self.device, self.dtype)
+        th = torch.remainder(cell[:, 2] + rad / (2 * math.pi) * TH, TH)
         ix = cell[:, 0].long() % self.shape[0]
         iy = cell[:, 1].long() % self.shape[1]
         ith = th.long() % TH
         add = torch.where(inject, energy, torch.zeros_like(energy))
         self.activity.index_put_((ar, ix, iy, ith), add, accumulate=True)
+        self.vt_delta_rad = torch.where(inject, vt_rad.to(self.device, torch.float64), self.vt_delta_rad)
+        self.injected = torch.where(active, add, self.injected)
         # restore all decays of active streams
         n = self.vt_decay.shape[1]
         valid = torch.arange(n, device=self.device)[None, :] < self.num_vt[:, None]
@@ -346,8 +383,9 @@ class PoseCellNetwork:
         """Translation and rotation in cells (float64, same shape as the inputs)."""
         cfg = self.config
         dt64 = dt.to(self.device, torch.float64)
-        trans = vtrans.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_cell_x_size)
-        rot = vrot.to(self.device, torch.float64).mul_(dt64).div_(cfg.pc_c_size_th)
+        # out of place: ``.to`` returns the caller's own tensor when it already is float64 on this device
+        trans = vtrans.to(self.device, torch.float64) * dt64 / cfg.pc_cell_x_size
+        rot = vrot.to(self.device, torch.float64) * dt64 / cfg.pc_c_size_th
         return trans, rot
 
     def _kernel_consts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -377,6 +415,7 @@ class PoseCellNetwork:
             cw,
             int(self.config.pc_cells_to_avg),
             bool(self._centre_stale),
+            self._translate_first,
         )
         self.activity = P
         if read_centre:
@@ -403,6 +442,7 @@ class PoseCellNetwork:
             rot.contiguous().numpy(),
             cw.contiguous().numpy(),
             totals,
+            self._translate_first,
         )
         return None if float(totals.min()) <= 0 else block
 
@@ -471,9 +511,9 @@ class PoseCellNetwork:
         win, trig = [], []
         for n in self.shape:
             pos = (torch.arange(n, device=dev)[:, None] + off[None, :]) % n  # (n, 2r+1)
-            ang = pos.to(dt) * (2 * math.pi / n)
+            ang = (pos.to(torch.float64) + 1) * 2.0 * math.pi / n  # OpenRatSLAM: cell k at (k + 1) 2 pi / n
             win.append(pos)
-            trig.append(torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1))
+            trig.append(torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).to(dt))
         self._tab = {
             "batch": torch.arange(self.B, device=dev),
             "arange": [torch.arange(n, device=dev) for n in self.shape],
@@ -483,7 +523,6 @@ class PoseCellNetwork:
             "win": torch.cat(win),  # (X+Y+TH, 2r+1) window positions around each centre coordinate
             "trig": torch.cat(trig),  # (X+Y+TH, 2r+1, 2) sin, cos of those positions' angles
             "base": torch.tensor([0, X, X + Y], device=dev),
-            "scale": torch.tensor([n / (2 * math.pi) for n in self.shape], device=dev, dtype=dt),
             "dims": torch.tensor(self.shape, device=dev, dtype=dt),
             "pos": torch.cat([torch.arange(n, device=dev) for n in self.shape]),
             "axis": torch.cat([torch.full((n,), a, device=dev) for a, n in enumerate(self.shape)]),
@@ -534,6 +573,9 @@ class PoseCellNetwork:
                 return None
             P = self._reseed(P, total <= 0)
             total = P.sum(dim=(1, 2, 3))
+        if self._translate_first:  # OpenRatSLAM: normalise, translate, rotate
+            P = self._translate(P.div_(total[:, None, None, None]), trans, th_index)
+            return self._rotate(P, rot) if bool(rot.any()) else P
         if bool(rot.any()):
             P = self._rotate(P, rot, scale=1.0 / total)  # normalisation folded into the rotation
         else:
@@ -625,7 +667,10 @@ class PoseCellNetwork:
         ]
         marg = torch.stack([win.sum(dim=(2, 3)), win.sum(dim=(1, 3)), win.sum(dim=(1, 2))], dim=1)
         sc = (marg[..., None] * t["trig"][g]).sum(dim=2)  # (B, 3, 2): weighted sin, cos sums
-        return torch.remainder(torch.atan2(sc[..., 0], sc[..., 1]) * t["scale"], t["dims"])
+        # OpenRatSLAM's read-out: cell k sits at angle (k + 1) 2 pi / n, so subtract one cell after atan2
+        c = torch.atan2(sc[..., 0], sc[..., 1]) * t["dims"] / (2.0 * math.pi) - 1.0
+        c = torch.where(c < 0, c + t["dims"], c)
+        return torch.where(c >= t["dims"], c - t["dims"], c)
 
     def packet_count(self, stream: int = 0, threshold: float = 1e-4) -> int:
         """Number of separate activity packets (connected components on the torus above ``threshold``)."""

@@ -160,7 +160,7 @@ class RatSLAM:
                 if default is None
                 else torch.full((self.B,), default, dtype=self.dtype, device=self.device)
             )
-        t = torch.as_tensor(value, device=self.device)
+        t = _as_tensor(name, value, self.device)
         if t.dtype == torch.bool or t.dtype.is_complex:
             raise ValueError(f"{name}: dtype {t.dtype}, expected a real number or tensor")
         t = t.to(self.dtype)
@@ -262,13 +262,12 @@ class RatSLAM:
         em._integrate(vtrans_t.to(em.dtype), vrot_t.to(em.dtype), dt_t.to(em.dtype))
         em_vt = torch.where(seen, tid, em.prev_vt)
         em_active = act & (seen | (em.prev_vt >= 0))
-        em_out = em._update(
-            centre.to(em.dtype),
-            em_vt.clamp(min=0),
-            torch.where(seen, rad, torch.zeros_like(rad)).to(em.dtype),
-            ~frz,
-            em_active,
-        )
+        em_rad = torch.where(seen, rad, torch.zeros_like(rad)).to(em.dtype)
+        if self.config.exp_pc_theta_correction == "injection":  # OpenRatSLAM's vt_delta_pc_th
+            pc_rad = self.pose_cells.vt_delta_rad.to(em.dtype)
+        else:
+            pc_rad = em_rad
+        em_out = em._update(centre.to(em.dtype), em_vt.clamp(min=0), em_rad, ~frz, em_active, pc_rad)
         self.frame = self.frame + act.long()
         return self._output(
             template_id=tid,
@@ -324,7 +323,7 @@ class RatSLAM:
 
     def _frames_tensor(self, name: str, value: Any, frames: int | None = None) -> torch.Tensor:
         """A ``(*batch, F)`` tensor (or, with ``frames`` given, also a scalar) as validated ``(B, F)``."""
-        t = torch.as_tensor(value, device=self.device)
+        t = _as_tensor(name, value, self.device)
         if t.dtype == torch.bool or t.dtype.is_complex:
             raise ValueError(f"{name}: dtype {t.dtype}, expected a real number or tensor")
         t = t.to(self.dtype)
@@ -485,3 +484,14 @@ class RatSLAM:
             f"templates={self.local_view.num_templates.tolist()}, "
             f"experiences={self.experience_map.num_exps.tolist()}, device={self.device}, dtype={self.dtype})"
         )
+
+
+def _as_tensor(name: str, value: Any, device: torch.device) -> torch.Tensor:
+    """A tensor of ``value``; Python and numpy numbers keep their double precision (``torch.as_tensor(0.1)``
+    would round 0.1 to float32 before a float64 map sees it)."""
+    if isinstance(value, torch.Tensor):
+        return value.to(device)
+    try:
+        return torch.from_numpy(np.array(value)).to(device)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: {value!r} is not a number or a numeric array ({e})") from None

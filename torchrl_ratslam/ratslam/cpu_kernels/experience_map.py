@@ -17,7 +17,7 @@ def _wrap_angle(x):
 
 @jit
 def experience_rule(
-    pc, vt, vt_rad, allow, act,
+    pc, vt, vt_rad, pc_rad, allow, act,
     exp_pc, exp_vt, exp_pose, num_exps,
     link_src, link_dst, link_d, link_heading, link_facing, link_dt, num_links,
     current, prev_vt, last_current, accum_x, accum_y, accum_facing, accum_time,
@@ -26,7 +26,8 @@ def experience_rule(
     """The create / link / jump rule of :class:`~torchrl_ratslam.ratslam.ExperienceMap` for every stream,
     in place (the storage must hold one more experience and link than the largest counts).
 
-    ``pc (B, 3)`` centres, ``vt (B,)`` template ids, ``vt_rad (B,)``, ``allow``/``act (B,)`` bool; the
+    ``pc (B, 3)`` centres, ``vt (B,)`` template ids, ``vt_rad (B,)`` the view's relative angle (map
+    geometry), ``pc_rad (B,)`` the angle that corrects the packet's theta, ``allow``/``act (B,)`` bool; the
     map state arrays as in the class; ``new_exp``/``closed_loop (B,)`` bool outputs; ``dims (3,)`` the
     pose-cell grid; ``thr`` = ``exp_delta_pc_threshold``; ``initial_th`` the first experience's th."""
     B = pc.shape[0]
@@ -43,7 +44,7 @@ def experience_rule(
         # toroidal distances to the experiences of this template; the closest, and the closest other one
         c0 = pc[b, 0] % dims[0]
         c1 = pc[b, 1] % dims[1]
-        c2 = (pc[b, 2] - vt_rad[b] / two_pi * dims[2]) % dims[2]
+        c2 = (pc[b, 2] - pc_rad[b] / two_pi * dims[2]) % dims[2]
         best_any, best_any_d = 0, math.inf
         best_o, best_o_d = 0, math.inf
         has_tpl = False

@@ -1,4 +1,5 @@
-"""Local-view kernels: template pre-processing of uint8 images and the lower bounds of matching."""
+"""Local-view kernels: template pre-processing (uint8 block means, patch normalisation) and the lower
+bounds of matching."""
 
 from __future__ import annotations
 
@@ -67,3 +68,42 @@ def l1_bounds(q, prof, ok, out):
                 for c in range(w):
                     acc += abs(qa[c] - pa[c])
                 out[b, t, o] = acc * inv
+
+
+@jit
+def patch_normalise(view, p, min_std, out):
+    """OpenRatSLAM's patch normalisation (the semantics of ``local_view._patch_normalise``): per cell of
+    ``view (B, ty, tx)`` float64, over the ``(2p+1)^2`` window whose row and column indices are clamped to
+    the template (edge cells repeat), ``mu = sum / (2p+1)^2``, ``sigma = sqrt(sum (v - mu)^2 / (2p+1)^2)``
+    and ``out = clip(((v - mu) / sigma + 3) / 6, 0, 1)``; 0.5 where ``sigma < min_std`` or every cell of
+    the window is equal. ``out`` has ``view``'s shape and must not alias it."""
+    B, ty, tx = view.shape
+    n = float((2 * p + 1) * (2 * p + 1))
+    for b in range(B):
+        for y in range(ty):
+            for x in range(tx):
+                s = 0.0
+                lo = view[b, y, x]
+                hi = lo
+                for yy in range(y - p, y + p + 1):
+                    cy = min(max(yy, 0), ty - 1)
+                    for xx in range(x - p, x + p + 1):
+                        v = view[b, cy, min(max(xx, 0), tx - 1)]
+                        s += v
+                        lo = min(lo, v)
+                        hi = max(hi, v)
+                if lo == hi:
+                    out[b, y, x] = 0.5
+                    continue
+                mu = s / n
+                ss = 0.0
+                for yy in range(y - p, y + p + 1):
+                    cy = min(max(yy, 0), ty - 1)
+                    for xx in range(x - p, x + p + 1):
+                        d = view[b, cy, min(max(xx, 0), tx - 1)] - mu
+                        ss += d * d
+                sigma = math.sqrt(ss / n)
+                if sigma < min_std:
+                    out[b, y, x] = 0.5
+                else:
+                    out[b, y, x] = min(1.0, max(0.0, ((view[b, y, x] - mu) / sigma + 3.0) / 6.0))

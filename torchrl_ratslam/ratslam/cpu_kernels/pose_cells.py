@@ -325,11 +325,12 @@ def _centre(P, flag, r, out):
         s_sum = 0.0
         c_sum = 0.0
         for i in range(w):
-            ang = ((c + i - r) % n) * (2.0 * math.pi / n)
+            ang = (((c + i - r) % n) + 1) * 2.0 * math.pi / n  # cell k at angle (k + 1) 2 pi / n
             s_sum += m[i] * math.sin(ang)
             c_sum += m[i] * math.cos(ang)
-        val = math.atan2(s_sum, c_sum) * (n / (2.0 * math.pi))
-        val = val % n
+        val = math.atan2(s_sum, c_sum) * n / (2.0 * math.pi) - 1.0
+        if val < 0.0:
+            val += n
         if val >= n:
             val -= n
         out[a] = val
@@ -383,7 +384,22 @@ def _scratch(P, width):
 
 
 @jit
-def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
+def _path_integrate(P, flag, total, trans, rot, cw, tmp, f_tmp, w3, buf, translate_first):
+    """Normalise by ``total`` and path-integrate one frame: rotation then translation (the normalisation
+    folded into the rotation weights), or with ``translate_first`` OpenRatSLAM's order (normalise,
+    translate, rotate)."""
+    if translate_first:
+        _normalise_rotate(P, flag, total, 0.0, buf)
+        _translate(P, flag, trans, cw, tmp, f_tmp, w3)
+        if rot != 0.0:
+            _normalise_rotate(P, flag, 1.0, rot, buf)
+    else:
+        _normalise_rotate(P, flag, total, rot, buf)
+        _translate(P, flag, trans, cw, tmp, f_tmp, w3)
+
+
+@jit
+def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale, translate_first):
     """``F`` frames of one stream, in place on ``P (X, Y, TH)`` and ``centre (3,)``; ``trans``,
     ``rot (F,)`` (see :func:`pose_cell_frames`)."""
     nx, ny, nt = P.shape
@@ -410,14 +426,13 @@ def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale):
             out[ix, iy, it] = 1.0
             f_out[ix, iy] = True
             total = 1.0
-        _normalise_rotate(out, f_out, total, rot[f], buf)
-        _translate(out, f_out, trans[f], cw, s1, f1, w3)
+        _path_integrate(out, f_out, total, trans[f], rot[f], cw, s1, f1, w3, buf, translate_first)
     _write_back(out, f_out, P)
     _centre(P, f_out, r, centre)
 
 
 @jit
-def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
+def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale, translate_first):
     """``F`` full-grid pose-cell frames for ``B`` streams, in place.
 
     Args:
@@ -427,23 +442,25 @@ def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
         g: global inhibition. trans, rot: ``(B, F)`` float64 translation / rotation in cells per frame.
         cw: ``(2, 3, 2, TH)`` float64 heading weights (see :func:`_translate`). r: read-out radius.
         stale: the stored centre is out of date (recompute it before it is needed for a re-seed).
+        translate_first: OpenRatSLAM's path-integration order (translate, then rotate) instead of
+            rotate-then-translate.
 
     A stream whose activity dies (total <= 0 after global inhibition) restarts with one unit at the
     rounded centre of its activity before that frame, as the torch path does."""
     for b in range(activity.shape[0]):
-        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale)
+        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale, translate_first)
 
 
 @jit_parallel
-def pose_cell_frames_parallel(activity, centre, ke, ki, g, trans, rot, cw, r, stale):
+def pose_cell_frames_parallel(activity, centre, ke, ki, g, trans, rot, cw, r, stale, translate_first):
     """:func:`pose_cell_frames` with the streams spread over numba's threads. Each stream is computed
     whole by one thread, so the result does not depend on the thread count or scheduling."""
     for b in prange(activity.shape[0]):
-        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale)
+        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale, translate_first)
 
 
 @jit
-def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals):
+def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals, translate_first):
     """One attractor + path-integration step on a sub-torus block per stream, in place.
 
     ``block (B, sx, sy, st)`` (C-contiguous), ``trans``/``rot (B,)`` float64 cells, ``cw (B, 2, 3, 2, st)``
@@ -457,8 +474,7 @@ def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals):
         totals[b] = total
         if total <= 0.0:
             continue
-        _normalise_rotate(out, f_out, total, rot[b], buf)
-        _translate(out, f_out, trans[b], cw[b], s1, f1, w3)
+        _path_integrate(out, f_out, total, trans[b], rot[b], cw[b], s1, f1, w3, buf, translate_first)
         _write_back(out, f_out, block[b])
 
 
@@ -480,6 +496,8 @@ def view_template_injection(
     vt_decay,
     num_vt,
     current_vt,
+    vt_delta_rad,
+    injected,
     vt_id,
     vt_rad,
     active,
@@ -491,13 +509,15 @@ def view_template_injection(
     """:meth:`PoseCellNetwork.on_view_template` for every active stream, in place (the tables must already
     hold a slot for each new template). ``vt_id (B,)`` int64, ``vt_rad (B,)`` float64 rad, ``active (B,)``
     bool; ``decay0`` = ``vt_active_decay``, ``restore`` = ``pc_vt_restore``, ``energy0`` =
-    ``pc_vt_inject_energy``, ``excl`` = ``pc_vt_recent_exclusion``."""
+    ``pc_vt_inject_energy``, ``excl`` = ``pc_vt_recent_exclusion``. ``vt_delta_rad (B,)`` receives the
+    relative angle of an injection, ``injected (B,)`` the energy injected (0 when none)."""
     B, nx, ny, nt = activity.shape
     dt = activity.dtype
     cap = vt_decay.shape[1]
     for b in range(B):
         if not active[b]:
             continue
+        injected[b] = 0.0
         vt = vt_id[b]
         slot = min(max(vt, 0), cap - 1)
         if vt >= num_vt[b]:  # new template: remember where the packet is
@@ -507,19 +527,21 @@ def view_template_injection(
             num_vt[b] += 1
         else:
             n = num_vt[b]
-            old_enough = n <= excl or vt < n - excl
-            dec = vt_decay[b, slot]
-            if vt == current_vt[b]:
-                dec = dt.type(dec + dt.type(decay0))
-            vt_decay[b, slot] = dec
-            energy = dt.type(energy0 * (30.0 - math.exp(1.2 * dec)) / 30.0)
-            if old_enough and energy > 0:
-                th = vt_cell[b, slot, 2] + dt.type(vt_rad[b]) / dt.type(2 * math.pi) * dt.type(nt)
-                th = th % nt
-                ix = int(vt_cell[b, slot, 0]) % nx
-                iy = int(vt_cell[b, slot, 1]) % ny
-                ith = int(th) % nt
-                activity[b, ix, iy, ith] += energy
+            if n < excl or vt < n - excl:  # OpenRatSLAM's unsigned ``vt < size - 10``
+                dec = vt_decay[b, slot]
+                if vt == current_vt[b]:
+                    dec = dt.type(dec + dt.type(decay0))
+                vt_decay[b, slot] = dec
+                energy = dt.type(energy0 * (30.0 - math.exp(1.2 * dec)) / 30.0)
+                if energy > 0:
+                    th = vt_cell[b, slot, 2] + dt.type(vt_rad[b]) / dt.type(2 * math.pi) * dt.type(nt)
+                    th = th % nt
+                    ix = int(vt_cell[b, slot, 0]) % nx
+                    iy = int(vt_cell[b, slot, 1]) % ny
+                    ith = int(th) % nt
+                    activity[b, ix, iy, ith] += energy
+                    vt_delta_rad[b] = vt_rad[b]
+                    injected[b] = energy
         for i in range(num_vt[b]):
             vt_decay[b, i] = max(vt_decay[b, i] - dt.type(restore), dt.type(decay0))
         current_vt[b] = vt
