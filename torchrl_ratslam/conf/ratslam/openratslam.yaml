@@ -13,6 +13,7 @@ vt_normalisation: 0.0
 vt_patch_normalise: 0
 vt_min_patch_normalisation_std: 0.0
 vt_panoramic: false
+vt_panoramic_column_order: ccw
 pc_dim_xy: 21
 pc_dim_th: 36
 pc_w_e_dim: 7
@@ -25,7 +26,9 @@ pc_cell_x_size: 1.0
 pc_vt_restore: 0.05
 pc_cells_to_avg: 3
 pc_vt_recent_exclusion: 10
+pc_path_integration_order: rotate_translate
 exp_delta_pc_threshold: 2.0
+exp_pc_theta_correction: view
 exp_correction: 0.5
 exp_loops: 10
 exp_initial_em_deg: 90.0
