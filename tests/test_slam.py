@@ -283,6 +283,38 @@ def test_float64_and_rgb_and_float_images():
     assert int(out2["template_id"]) == 0 and float(out2["vt_error"]) < 1e-6
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_map_is_in_metres_and_radians_in_both_dtypes(dtype):
+    """A first lap of distinct places never closes a loop, so the links form a chain whose lengths sum
+    to the distance driven between the first and the last experience: 0.1 m per frame. The reported
+    ``vtrans``/``vrot`` are the odometry given (float64 maps once reported pose-cell units)."""
+    n = 12
+    frames = _loop_frames(n, seed=3, laps=1.0)
+    slam = RatSLAM(CFG, dtype=dtype)
+    outs = _run(slam, frames, n_places=n)
+    em = slam.experience_map
+    links = em.links(0)
+    assert links[:, 1].tolist() == list(range(1, int(em.num_exps[0])))  # a chain, no loop closure
+    created = [i for i, o in enumerate(outs) if bool(o["new_exp"])]
+    driven = 0.1 * (created[-1] - created[0])  # metres between the first and the last creation
+    assert float(em.link_d[0, : len(links)].sum()) == pytest.approx(driven, rel=1e-5)
+    vt, vr = _odometry(0, n)
+    assert float(outs[-1]["vtrans"]) == pytest.approx(vt, rel=1e-6)
+    assert float(outs[-1]["vrot"]) == pytest.approx(vr, rel=1e-6)
+    # the map turned by the odometry's rotation: 2 pi / n per frame between consecutive experiences
+    th = em.poses(0)[:, 2].double()
+    steps = torch.remainder(th[1:] - th[:-1], 2 * math.pi)
+    turn = 2 * math.pi / n * (created[1] - created[0])
+    assert torch.allclose(steps, torch.full_like(steps, turn), atol=1e-4)
+
+
+def test_python_float_odometry_keeps_double_precision():
+    slam = RatSLAM(CFG, dtype=torch.float64)
+    out = slam.step(_loop_frames(12, seed=1)[0], vtrans=0.1, vrot=0.3, dt=0.1)
+    assert float(out["vtrans"]) == 0.1 and float(out["vrot"]) == 0.3  # not 0.10000000149 (float32 0.1)
+    assert float(slam.experience_map.accum_time[0]) in (0.0, 0.1)
+
+
 def test_inactive_streams_are_untouched_and_clear_restarts():
     frames = _loop_frames(12, seed=14, laps=1)
     slam = RatSLAM(CFG, batch_size=(2,))
