@@ -110,6 +110,8 @@ def test_openratslam_file_errors(tmp_path):
         (dict(vt_panoramic=2), "vt_panoramic"),
         (dict(image_crop_x_min=10, image_crop_x_max=5), "image_crop_x_max"),
         (dict(template_x_size=20, vt_shift_match=10), "vt_shift_match"),
+        (dict(pc_path_integration_order="translate"), "pc_path_integration_order"),
+        (dict(exp_pc_theta_correction=1), "exp_pc_theta_correction"),
     ],
 )
 def test_validation_names_the_key(kwargs, key):
@@ -125,3 +127,25 @@ def test_from_dict_strict_and_replace():
     with pytest.raises(ValueError, match="unknown preset"):
         RatSLAMConfig.from_preset("mars")
     assert RatSLAMConfig.from_dict(c.to_dict()) == c
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_hydra_yaml_presets_equal_the_python_presets(name):
+    """``conf/ratslam/NAME.yaml`` lists every key and equals ``RatSLAMConfig.from_preset(NAME)``."""
+    from pathlib import Path
+
+    import yaml
+
+    import torchrl_ratslam
+
+    path = Path(torchrl_ratslam.__file__).parent / "conf" / "ratslam" / f"{name}.yaml"
+    values = yaml.safe_load(path.read_text())
+    assert set(values) == set(RatSLAMConfig().to_dict())
+    assert RatSLAMConfig.from_dict(values) == RatSLAMConfig.from_preset(name)
+
+
+def test_choice_keys_read_from_openratslam_files(tmp_path):
+    f = tmp_path / "c.txt"
+    f.write_text("[ratslam]\npc_path_integration_order = translate_rotate\nexp_pc_theta_correction=injection")
+    c = RatSLAMConfig.from_openratslam_file(f)
+    assert (c.pc_path_integration_order, c.exp_pc_theta_correction) == ("translate_rotate", "injection")
