@@ -111,7 +111,9 @@ def test_openratslam_file_errors(tmp_path):
         (dict(image_crop_x_min=10, image_crop_x_max=5), "image_crop_x_max"),
         (dict(template_x_size=20, vt_shift_match=10), "vt_shift_match"),
         (dict(pc_path_integration_order="translate"), "pc_path_integration_order"),
-        (dict(exp_pc_theta_correction=1), "exp_pc_theta_correction"),
+        (dict(exp_view_angle=1), "exp_view_angle"),
+        (dict(exp_relaxation="gs"), "exp_relaxation"),
+        (dict(exp_first_experience=""), "exp_first_experience"),
     ],
 )
 def test_validation_names_the_key(kwargs, key):
@@ -146,6 +148,6 @@ def test_hydra_yaml_presets_equal_the_python_presets(name):
 
 def test_choice_keys_read_from_openratslam_files(tmp_path):
     f = tmp_path / "c.txt"
-    f.write_text("[ratslam]\npc_path_integration_order = translate_rotate\nexp_pc_theta_correction=injection")
+    f.write_text("[ratslam]\npc_path_integration_order = translate_rotate\nexp_view_angle=injection")
     c = RatSLAMConfig.from_openratslam_file(f)
-    assert (c.pc_path_integration_order, c.exp_pc_theta_correction) == ("translate_rotate", "injection")
+    assert (c.pc_path_integration_order, c.exp_view_angle) == ("translate_rotate", "injection")

@@ -2,10 +2,10 @@
 
 OpenRatSLAM's C++ classes were driven frame by frame on recorded inputs; these tests drive our pose cells
 and experience map on the same inputs, in OpenRatSLAM's per-frame order (view template -> pose-cell
-odometry -> experience-map odometry -> create / link / jump), with ``pc_path_integration_order=
-"translate_rotate"`` and ``exp_pc_theta_correction="injection"`` (OpenRatSLAM's choices; the project's
-defaults differ for reasons given in docs/fidelity.md). Axis mapping: our (x, y, th) = OpenRatSLAM's
-(pc_y, pc_x, pc_th). Both backends, float32 and float64.
+odometry -> experience-map odometry -> create / link / jump -> relaxation), with
+``OPENRATSLAM_SEMANTICS`` (OpenRatSLAM's choices; the project's defaults differ for reasons given in
+docs/fidelity.md). Axis mapping: our (x, y, th) = OpenRatSLAM's (pc_y, pc_x, pc_th). Both backends,
+float32 and float64.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import pytest
 import torch
 from openratslam_traces import TRACE_DIR, read_bin, read_ini, read_out
 
-from torchrl_ratslam.ratslam import ExperienceMap, PoseCellNetwork
+from torchrl_ratslam.ratslam import OPENRATSLAM_SEMANTICS, ExperienceMap, PoseCellNetwork
 
 DIMS = np.array([21.0, 21.0, 36.0])
 ODO_TRACES = ["circle", "figure_eight", "reverse", "rot_exact_cell", "rot_neg_2p3_cells"]
@@ -24,12 +24,19 @@ VIEW_TRACES = ["n9", "n10", "n11", "decay", "corridor", "corridor_offset", "loop
 # a template stores the truncated cell (as OpenRatSLAM does): these traces create templates there, so the
 # float32 run injects one cell away from OpenRatSLAM's (float64) one; the others agree in float32 too.
 F32_VIEW_TRACES = ["decay", "corridor_offset", "loop_bias4pct", "loop_rad0.5"]
-# float64 on both backends; float32 on the compiled kernels (the tensor path's float32 equals them to
-# 1e-6, tests/test_cpu_kernels.py)
-BACKEND_DTYPES = [("numba", torch.float64), ("torch", torch.float64), ("numba", torch.float32)]
-ODO_CASES = [(t, b, d) for t in ODO_TRACES for b, d in BACKEND_DTYPES]
-VIEW_CASES = [(t, b, d) for t in VIEW_TRACES for b, d in BACKEND_DTYPES[:2]]
-VIEW_CASES += [(t, "numba", torch.float32) for t in F32_VIEW_TRACES]
+# Every trace in float64 and float32 on the compiled kernels; the tensor path (float64) on the shorter
+# traces, to keep the suite fast (its per-frame Python overhead is ~10x the kernels'; it equals the
+# kernels to 1e-12 in float64 and 1e-6 in float32 step by step, tests/test_cpu_kernels.py).
+TORCH_TRACES = {"reverse", "rot_exact_cell", "rot_neg_2p3_cells", "n9", "n10", "n11", "decay", "corridor"}
+
+
+def _cases(traces: list[str], f32: list[str]) -> list[tuple[str, str, torch.dtype]]:
+    cases = [(t, "numba", torch.float64) for t in traces] + [(t, "numba", torch.float32) for t in f32]
+    return cases + [(t, "torch", torch.float64) for t in traces if t in TORCH_TRACES]
+
+
+ODO_CASES = _cases(ODO_TRACES, ODO_TRACES)
+VIEW_CASES = _cases(VIEW_TRACES, F32_VIEW_TRACES)
 
 
 def _ids(cases) -> list[str]:
@@ -42,9 +49,7 @@ TOL = {torch.float64: 1e-9, torch.float32: 2e-4}  # cells (float32: measured <= 
 
 
 def _config(ini: str):
-    return read_ini(TRACE_DIR / ini).replace(
-        pc_path_integration_order="translate_rotate", exp_pc_theta_correction="injection"
-    )
+    return read_ini(TRACE_DIR / ini).replace(**OPENRATSLAM_SEMANTICS)
 
 
 def _ref_centres(out) -> np.ndarray:
@@ -77,8 +82,7 @@ def _drive(name: str, ini: str, backend: str, dtype, with_map: bool):
         rec["centre"].append(pc.step(*odo)[0].double().numpy().copy())
         if em is not None:
             em.integrate_odometry(*odo)
-            # OpenRatSLAM's experience map ignores the view angle: our map faces new experiences by it
-            out = em.update(pc.centre, vt, torch.zeros(1, dtype=dtype), pc_vt_rad=pc.vt_delta_rad.to(dtype))
+            out = em.update(pc.centre, vt, rad.to(dtype), pc_vt_rad=pc.vt_delta_rad.to(dtype))
             # OpenRatSLAM's action codes: 0 none, 1 create node, 2 link/jump to an existing experience
             code = 1 if bool(out["new_exp"][0]) else (2 if bool(out["closed_loop"][0]) else 0)
             rec["exp_id"].append(int(out["exp_id"][0]))
@@ -132,15 +136,22 @@ def test_scripted_views_pose_cells_and_experience_map(trace, backend, dtype):
     for key in ("exp_id", "action", "num_exps", "num_links"):
         bad = np.nonzero(rec[key] != out[key])[0]
         assert bad.size == 0, f"{key} differs first at frame {bad[:1]}"
-    # links: same ends in the same order; lengths from the same odometry. The first link differs: its
-    # source, OpenRatSLAM's first experience, keeps the accumulators (ours resets them), so OpenRatSLAM's
-    # first link also holds the first frame's travel.
-    ref_links = out["LINK"]
-    links = em.links(0).numpy()
-    np.testing.assert_array_equal(links, ref_links[:, 1:3].astype(np.int64))
-    d = em.link_d[0, : len(links)].double().numpy()
-    np.testing.assert_allclose(d[1:], ref_links[1:, 3], atol=1e-9 if dtype == torch.float64 else 2e-5)
-    assert ref_links[0, 3] >= d[0] - (1e-9 if dtype == torch.float64 else 1e-6)
+    # the map itself: every link (ends, length, heading, facing) and every experience pose
+    ref_links, ref_exps = out["LINK"], out["EXP"]
+    n = len(ref_links)
+    np.testing.assert_array_equal(em.links(0).numpy(), ref_links[:, 1:3].astype(np.int64))
+    geometry = torch.stack([em.link_d[0, :n], em.link_heading[0, :n], em.link_facing[0, :n]], 1)
+    atol = 1e-9 if dtype == torch.float64 else 1e-4
+    np.testing.assert_allclose(_diff(geometry.double().numpy(), ref_links[:, 3:6], [1, 2]), 0, atol=atol)
+    poses = em.poses(0).double().numpy()
+    np.testing.assert_allclose(_diff(poses, ref_exps[:, 1:4], [2]), 0, atol=atol)
+
+
+def _diff(a: np.ndarray, b: np.ndarray, angles: list[int]) -> np.ndarray:
+    """``a - b`` with the ``angles`` columns wrapped to ``[-pi, pi)``."""
+    d = a - b
+    d[:, angles] = (d[:, angles] + np.pi) % (2 * np.pi) - np.pi
+    return d
 
 
 def test_trace_totals_match_openratslam():

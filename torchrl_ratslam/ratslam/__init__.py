@@ -9,7 +9,7 @@ Example:
     torch.Size([4])
 """
 
-from torchrl_ratslam.ratslam.config import PRESETS, RatSLAMConfig
+from torchrl_ratslam.ratslam.config import OPENRATSLAM_SEMANTICS, PRESETS, RatSLAMConfig
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
 from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
@@ -17,6 +17,7 @@ from torchrl_ratslam.ratslam.slam import RatSLAM
 from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
 
 __all__ = [
+    "OPENRATSLAM_SEMANTICS",
     "PRESETS",
     "ExperienceMap",
     "LocalViewCells",

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-__all__ = ["RatSLAMConfig", "PRESETS"]
+__all__ = ["RatSLAMConfig", "PRESETS", "OPENRATSLAM_SEMANTICS"]
 
 
 def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
@@ -102,12 +102,27 @@ class RatSLAMConfig:
     )
     exp_delta_pc_threshold: float = _f(2.0, "pose-cell distance that makes a new experience", lo=0.0)
     # --- experience map ---------------------------------------------------------------------------
-    exp_pc_theta_correction: str = _choice(
-        "view",
-        "angle that corrects the packet's theta before the pose-cell distance to an experience: 'view' "
-        "(this frame's template angle; also right for the 10 most recent templates, which do not inject) "
-        "or 'injection' (the angle of the last view injection, OpenRatSLAM's vt_delta_pc_th)",
-        ("view", "injection"),
+    exp_view_angle: str = _choice(
+        "frame",
+        "which view angle the experience map uses: 'frame' (this frame's template angle corrects the "
+        "packet's theta, faces new experiences and links, and sets the facing after a jump; right also "
+        "for the 10 most recent templates, which do not inject) or 'injection' (OpenRatSLAM: the angle "
+        "of the last view injection corrects the theta and enters loop-closure links and jumps)",
+        ("frame", "injection"),
+    )
+    exp_relaxation: str = _choice(
+        "jacobi",
+        "relaxation scheme: 'jacobi' (all links at once, degree-normalised, every frame) or "
+        "'gauss_seidel' (OpenRatSLAM: links one at a time in place, by source experience then creation "
+        "order, on frames that create an experience or close a loop)",
+        ("jacobi", "gauss_seidel"),
+    )
+    exp_first_experience: str = _choice(
+        "origin",
+        "where the first experience goes: 'origin' ((0, 0, exp_initial_em_deg), accumulators reset) or "
+        "'odometry' (OpenRatSLAM: at the first frame's odometry, accumulators kept, so the first link "
+        "also counts the first frame's travel)",
+        ("origin", "odometry"),
     )
     exp_correction: float = _f(0.5, "relaxation correction rate alpha (Eq. 2.13)", lo=0.0, hi=1.0)
     exp_loops: int = _f(10, "relaxation passes per frame", lo=0)
@@ -448,4 +463,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         camera_fov_deg=360.0,
         camera_hz=1.0,
     ),
+}
+
+#: The settings that make torchrl-ratslam compute what OpenRatSLAM's C++ classes compute (docs/fidelity.md):
+#: ``RatSLAMConfig.from_openratslam_file(path, **OPENRATSLAM_SEMANTICS)``.
+OPENRATSLAM_SEMANTICS: dict[str, str] = {
+    "pc_path_integration_order": "translate_rotate",
+    "exp_view_angle": "injection",
+    "exp_relaxation": "gauss_seidel",
+    "exp_first_experience": "odometry",
 }

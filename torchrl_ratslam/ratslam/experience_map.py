@@ -290,8 +290,9 @@ class ExperienceMap:
                 outputs report the unchanged current experience.
             pc_vt_rad: ``(B,)`` the angle (rad) that corrects the packet's theta in the pose-cell distance
                 (default ``vt_rad``). :class:`~torchrl_ratslam.ratslam.RatSLAM` passes this frame's
-                ``vt_rad`` (``exp_pc_theta_correction="view"``) or the angle of the last view injection,
-                as OpenRatSLAM does (``"injection"``).
+                ``vt_rad`` (``exp_view_angle="frame"``) or the angle of the last view injection,
+                as OpenRatSLAM does (``"injection"``; it then also enters loop-closure links and the
+                facing after a jump, and ``vt_rad`` is not used).
 
         Returns:
             dict of ``exp_id (B,)`` int64 current experience (-1: none), ``new_exp (B,)`` bool,
@@ -331,7 +332,10 @@ class ExperienceMap:
         map's device."""
         B, dev = self.batch_size, self.device
         self._apply_rule(pc, vt, vt_rad, allow, act, vt_rad if pc_rad is None else pc_rad)
-        self._relax(allow & act)
+        relax = allow & act
+        if self.config.exp_relaxation == "gauss_seidel":  # OpenRatSLAM relaxes after a map event only
+            relax = relax & (self._last_new | self._last_loop)
+        self._relax(relax)
         self.prev_vt = torch.where(act, vt, self.prev_vt)
         cur = self.current
         has = cur >= 0
@@ -420,21 +424,21 @@ class ExperienceMap:
         base_idx = torch.where(has_cur, cur, self.last_current)
         base = self.exp_pose[ar_b, base_idx.clamp(min=0)]
         base_xy = torch.where((base_idx >= 0)[:, None], base[:, :2], torch.zeros_like(base[:, :2]))
-        # an experience's th is the facing its view was stored at: the robot faces th + vt_rad there
-        new_pose = torch.stack(
-            [
-                base_xy[:, 0] + self.accum_x,
-                base_xy[:, 1] + self.accum_y,
-                wrap_angle(self.accum_facing - vt_rad),
-            ],
-            1,
-        )
-        init = torch.tensor([0.0, 0.0, self._initial_th()], dtype=self.dtype, device=dev).expand(B, 3)
-        new_pose = torch.where(first[:, None], init, new_pose)
         th_cur = pose_cur[:, 2]
+        injection = cfg.exp_view_angle == "injection"
+        if injection:  # OpenRatSLAM: new experiences face the accumulated facing; loop links add pc_rad
+            new_th = wrap_angle(self.accum_facing)
+            l_facing = wrap_angle(self.accum_facing + torch.where(link_new, 0.0, pc_rad) - th_cur)
+        else:  # an experience's th is the facing its view was stored at: the robot faces th + vt_rad there
+            new_th = wrap_angle(self.accum_facing - vt_rad)
+            l_facing = wrap_angle(self.accum_facing - vt_rad - th_cur)
+        new_pose = torch.stack([base_xy[:, 0] + self.accum_x, base_xy[:, 1] + self.accum_y, new_th], 1)
+        keep_accum = first & (cfg.exp_first_experience == "odometry")  # OpenRatSLAM: placed by odometry
+        if cfg.exp_first_experience == "origin":
+            init = torch.tensor([0.0, 0.0, self._initial_th()], dtype=self.dtype, device=dev).expand(B, 3)
+            new_pose = torch.where(first[:, None], init, new_pose)
         l_d = torch.hypot(self.accum_x, self.accum_y)
         l_heading = wrap_angle(torch.atan2(self.accum_y, self.accum_x) - th_cur)
-        l_facing = wrap_angle(self.accum_facing - vt_rad - th_cur)
         l_dst = torch.where(link_new, n_exps, best_o)
 
         # --- write (grow first) ----------------------------------------------------------------------
@@ -463,12 +467,12 @@ class ExperienceMap:
         self.current = new_cur
         th_new = self.exp_pose[ar_b, new_cur.clamp(min=0), 2]
         zero = torch.zeros_like(self.accum_x)
-        self.accum_x = torch.where(event, zero, self.accum_x)
-        self.accum_y = torch.where(event, zero, self.accum_y)
-        self.accum_time = torch.where(event, zero, self.accum_time)
-        self.accum_facing = torch.where(
-            event & (new_cur >= 0), wrap_angle(th_new + vt_rad), self.accum_facing
-        )
+        reset = event & ~keep_accum
+        self.accum_x = torch.where(reset, zero, self.accum_x)
+        self.accum_y = torch.where(reset, zero, self.accum_y)
+        self.accum_time = torch.where(reset, zero, self.accum_time)
+        facing = wrap_angle(th_new + (torch.where(create, 0.0, pc_rad) if injection else vt_rad))
+        self.accum_facing = torch.where(reset & (new_cur >= 0), facing, self.accum_facing)
         self._last_new = create
         self._last_loop = loop
 
@@ -500,7 +504,12 @@ class ExperienceMap:
         ]  # fmt: skip
         dims = np.array([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th], dtype=np.float64)
         cpu_kernels.experience_rule(
-            *(a.numpy() for a in arrays), dims, float(c.exp_delta_pc_threshold), self._initial_th()
+            *(a.numpy() for a in arrays),
+            dims,
+            float(c.exp_delta_pc_threshold),
+            self._initial_th(),
+            c.exp_view_angle == "injection",
+            c.exp_first_experience == "odometry",
         )
 
     # ------------------------------------------------------------------------------------------------
@@ -521,16 +530,22 @@ class ExperienceMap:
         self._relax(mask, loops)
 
     def _relax(self, active: torch.Tensor, loops: int | None = None) -> None:
-        """Degree-normalised Jacobi relaxation (Eq. 2.13) over all links of all active streams."""
+        """Relaxation (Eq. 2.13) over all links of all active streams: degree-normalised Jacobi, or
+        OpenRatSLAM's in-place Gauss-Seidel sweeps (``exp_relaxation``)."""
         loops = self.config.exp_loops if loops is None else loops
         B, dev = self.batch_size, self.device
         n_links = torch.where(active, self.num_links, torch.zeros_like(self.num_links))
         Lm = int(n_links.max())
         if loops == 0 or Lm == 0:
             return
+        sequential = self.config.exp_relaxation == "gauss_seidel"
+        if sequential and self.backend != "numba":
+            self._relax_sequential(n_links, Lm, loops)
+            return
         if self.backend == "numba":
             pose = self.exp_pose.contiguous().clone()
-            cpu_kernels.relax_links(
+            kernel = cpu_kernels.relax_links_sequential if sequential else cpu_kernels.relax_links
+            kernel(
                 pose.numpy(),
                 self.link_src.contiguous().numpy(),
                 self.link_dst.contiguous().numpy(),
@@ -595,6 +610,37 @@ class ExperienceMap:
         poses = P[:, :M].T.reshape(B, Nm, 3)
         keep = active[:, None, None]
         self.exp_pose[:, :Nm] = torch.where(keep, poses, self.exp_pose[:, :Nm])
+
+    def _relax_sequential(self, n_links: torch.Tensor, Lm: int, loops: int) -> None:
+        """OpenRatSLAM's Gauss-Seidel passes on the tensor path (see
+        :func:`~torchrl_ratslam.ratslam.cpu_kernels.relax_links_sequential`): one link of every stream
+        at a time, links ordered by source experience then creation; streams are vectorised."""
+        B, dev = self.batch_size, self.device
+        ar = torch.arange(B, device=dev)
+        pos = torch.arange(Lm, device=dev)[None, :]
+        valid = pos < n_links[:, None]  # (B, Lm)
+        key = torch.where(valid, self.link_src[:, :Lm] * Lm + pos, torch.iinfo(torch.int64).max)
+        order = key.argsort(dim=1)
+        src, dst = self.link_src.gather(1, order), self.link_dst.gather(1, order)
+        links = (self.link_d, self.link_heading, self.link_facing)
+        d, heading, facing = (t[:, :Lm].gather(1, order) for t in links)
+        valid = valid.gather(1, order)
+        alpha = self.config.exp_correction
+        P = self.exp_pose.clone()
+        for _ in range(loops):
+            for k in range(Lm):
+                i, j, ok = src[:, k], dst[:, k], valid[:, k, None]
+                pi, pj = P[ar, i], P[ar, j]  # (B, 3)
+                ang = pi[:, 2] + heading[:, k]
+                ex = pj[:, 0] - (pi[:, 0] + d[:, k] * torch.cos(ang))
+                ey = pj[:, 1] - (pi[:, 1] + d[:, k] * torch.sin(ang))
+                df = wrap_angle(pj[:, 2] - (pi[:, 2] + facing[:, k]))
+                err = torch.stack([ex, ey, df], 1) * alpha
+                new_i, new_j = pi + err, pj - err
+                new_i[:, 2], new_j[:, 2] = wrap_angle(new_i[:, 2]), wrap_angle(new_j[:, 2])
+                P[ar, i] = torch.where(ok, new_i, pi)
+                P[ar, j] = torch.where(ok, new_j, P[ar, j])
+        self.exp_pose = P
 
     # ------------------------------------------------------------------------------------------------
     def clear(self, mask: torch.Tensor) -> None:

@@ -263,7 +263,7 @@ class RatSLAM:
         em_vt = torch.where(seen, tid, em.prev_vt)
         em_active = act & (seen | (em.prev_vt >= 0))
         em_rad = torch.where(seen, rad, torch.zeros_like(rad)).to(em.dtype)
-        if self.config.exp_pc_theta_correction == "injection":  # OpenRatSLAM's vt_delta_pc_th
+        if self.config.exp_view_angle == "injection":  # OpenRatSLAM's vt_delta_pc_th
             pc_rad = self.pose_cells.vt_delta_rad.to(em.dtype)
         else:
             pc_rad = em_rad

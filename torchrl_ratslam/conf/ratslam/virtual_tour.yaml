@@ -28,7 +28,9 @@ pc_cells_to_avg: 3
 pc_vt_recent_exclusion: 10
 pc_path_integration_order: rotate_translate
 exp_delta_pc_threshold: 4.0
-exp_pc_theta_correction: view
+exp_view_angle: frame
+exp_relaxation: jacobi
+exp_first_experience: origin
 exp_correction: 0.5
 exp_loops: 250
 exp_initial_em_deg: 140.0

@@ -15,7 +15,8 @@ call, on the numpy views of the (contiguous, CPU) tensors, without copies:
 * :func:`view_template_injection`: the view-cell decay bookkeeping and energy injection.
 * :func:`experience_rule` and :func:`relax_links`: the create / link / jump rule and ``loops``
   degree-normalised Jacobi relaxation passes over every link of every active stream
-  (:class:`~torchrl_ratslam.ratslam.ExperienceMap`).
+  (:class:`~torchrl_ratslam.ratslam.ExperienceMap`); :func:`relax_links_sequential`: OpenRatSLAM's
+  in-place Gauss-Seidel passes (``exp_relaxation="gauss_seidel"``).
 * :func:`block_means_u8` and :func:`l1_bounds`: template views of uint8 images and the column lower
   bounds of local-view matching (:class:`~torchrl_ratslam.ratslam.LocalViewCells`).
 
@@ -49,7 +50,11 @@ import torch
 
 from torchrl_ratslam.ratslam.cpu_kernels._jit import HAVE_NUMBA as _HAVE_NUMBA
 from torchrl_ratslam.ratslam.cpu_kernels._jit import numba
-from torchrl_ratslam.ratslam.cpu_kernels.experience_map import experience_rule, relax_links
+from torchrl_ratslam.ratslam.cpu_kernels.experience_map import (
+    experience_rule,
+    relax_links,
+    relax_links_sequential,
+)
 from torchrl_ratslam.ratslam.cpu_kernels.local_view import block_means_u8, l1_bounds
 from torchrl_ratslam.ratslam.cpu_kernels.pose_cells import (
     pose_cell_block,
@@ -73,6 +78,7 @@ __all__ = [
     "l1_bounds",
     "experience_rule",
     "relax_links",
+    "relax_links_sequential",
 ]
 
 _BACKENDS = ("auto", "numba", "torch")

@@ -21,7 +21,7 @@ def experience_rule(
     exp_pc, exp_vt, exp_pose, num_exps,
     link_src, link_dst, link_d, link_heading, link_facing, link_dt, num_links,
     current, prev_vt, last_current, accum_x, accum_y, accum_facing, accum_time,
-    new_exp, closed_loop, dims, thr, initial_th,
+    new_exp, closed_loop, dims, thr, initial_th, injection, first_by_odometry,
 ):  # fmt: skip
     """The create / link / jump rule of :class:`~torchrl_ratslam.ratslam.ExperienceMap` for every stream,
     in place (the storage must hold one more experience and link than the largest counts).
@@ -29,7 +29,10 @@ def experience_rule(
     ``pc (B, 3)`` centres, ``vt (B,)`` template ids, ``vt_rad (B,)`` the view's relative angle (map
     geometry), ``pc_rad (B,)`` the angle that corrects the packet's theta, ``allow``/``act (B,)`` bool; the
     map state arrays as in the class; ``new_exp``/``closed_loop (B,)`` bool outputs; ``dims (3,)`` the
-    pose-cell grid; ``thr`` = ``exp_delta_pc_threshold``; ``initial_th`` the first experience's th."""
+    pose-cell grid; ``thr`` = ``exp_delta_pc_threshold``; ``initial_th`` the first experience's th;
+    ``injection``: ``exp_view_angle == "injection"`` (``pc_rad`` also enters loop links and jumps, new
+    experiences face the accumulated facing); ``first_by_odometry``: ``exp_first_experience ==
+    "odometry"`` (the first experience sits at the accumulated odometry, which is kept)."""
     B = pc.shape[0]
     two_pi = 2.0 * math.pi
     for b in range(B):
@@ -92,14 +95,16 @@ def experience_rule(
         event = create or new_cur != cur
         # geometry of a new experience / link, from the accumulated odometry
         ax, ay, af = accum_x[b], accum_y[b], accum_facing[b]
+        keep_accum = first and first_by_odometry
         if create:
-            if first:
+            if first and not first_by_odometry:
                 px, py, pth = 0.0, 0.0, initial_th
             else:
                 base = cur if has_cur else last_current[b]
                 bx = exp_pose[b, base, 0] if base >= 0 else 0.0
                 by = exp_pose[b, base, 1] if base >= 0 else 0.0
-                px, py, pth = bx + ax, by + ay, _wrap_angle(af - vt_rad[b])
+                pth = _wrap_angle(af) if injection else _wrap_angle(af - vt_rad[b])
+                px, py = bx + ax, by + ay
             exp_pc[b, n, 0] = pc[b, 0] % dims[0]
             exp_pc[b, n, 1] = pc[b, 1] % dims[1]
             exp_pc[b, n, 2] = pc[b, 2] % dims[2]
@@ -115,16 +120,23 @@ def experience_rule(
             link_dst[b, slot] = n if link_new else best_o
             link_d[b, slot] = math.hypot(ax, ay)
             link_heading[b, slot] = _wrap_angle(math.atan2(ay, ax) - th_cur)
-            link_facing[b, slot] = _wrap_angle(af - vt_rad[b] - th_cur)
+            if injection:  # OpenRatSLAM: creation links take no angle, loop-closure links the injection's
+                link_facing[b, slot] = _wrap_angle(af + (0.0 if link_new else pc_rad[b]) - th_cur)
+            else:
+                link_facing[b, slot] = _wrap_angle(af - vt_rad[b] - th_cur)
             link_dt[b, slot] = accum_time[b]
             num_links[b] = slot + 1
         current[b] = new_cur
-        if event:
+        if event and not keep_accum:
             accum_x[b] = 0.0
             accum_y[b] = 0.0
             accum_time[b] = 0.0
             if new_cur >= 0:
-                accum_facing[b] = _wrap_angle(exp_pose[b, new_cur, 2] + vt_rad[b])
+                if injection:
+                    rel = 0.0 if create else pc_rad[b]
+                else:
+                    rel = vt_rad[b]
+                accum_facing[b] = _wrap_angle(exp_pose[b, new_cur, 2] + rel)
         new_exp[b] = create
         closed_loop[b] = loop
 
@@ -177,3 +189,47 @@ def relax_links(pose, src, dst, d, heading, facing, n_links, active, alpha, loop
         for k in range(N):
             th = P[k, 2]
             P[k, 2] = th - two_pi * math.ceil((th - math.pi) / two_pi)  # (-pi, pi], as wrap_angle
+
+
+@jit
+def relax_links_sequential(pose, src, dst, d, heading, facing, n_links, active, alpha, loops):
+    """``loops`` in-place Gauss-Seidel passes per active stream (OpenRatSLAM's ``iterate``), on
+    ``pose (B, N, 3)``: links are applied one at a time, ordered by source experience and then by
+    creation; each moves its source by ``+alpha`` and its destination by ``-alpha`` times its position
+    error ``p_j - p_i - d (cos, sin)(th_i + heading)`` (computed once, before either end moves) and its
+    facing error ``wrap(th_j - th_i - facing)``; headings stay in ``(-pi, pi]``. Arguments as
+    :func:`relax_links`."""
+    B, L_cap = src.shape[0], src.shape[1]
+    order = np.empty(L_cap, np.int64)
+    for b in range(B):
+        L = n_links[b]
+        if not active[b] or L == 0 or loops == 0:
+            continue
+        # links by source id, creation order within a source (a stable counting sort)
+        top = 0
+        for l_ in range(L):
+            top = max(top, src[b, l_])
+        count = np.zeros(top + 2, np.int64)
+        for l_ in range(L):
+            count[src[b, l_] + 1] += 1
+        for k in range(1, top + 2):
+            count[k] += count[k - 1]
+        for l_ in range(L):
+            order[count[src[b, l_]]] = l_
+            count[src[b, l_]] += 1
+        P = pose[b]
+        for _ in range(loops):
+            for k in range(L):
+                l_ = order[k]
+                i = src[b, l_]
+                j = dst[b, l_]
+                ang = P[i, 2] + heading[b, l_]
+                ex = P[j, 0] - (P[i, 0] + d[b, l_] * math.cos(ang))
+                ey = P[j, 1] - (P[i, 1] + d[b, l_] * math.sin(ang))
+                df = _wrap_angle(P[j, 2] - (P[i, 2] + facing[b, l_]))
+                P[i, 0] += ex * alpha
+                P[i, 1] += ey * alpha
+                P[j, 0] -= ex * alpha
+                P[j, 1] -= ey * alpha
+                P[i, 2] = _wrap_angle(P[i, 2] + df * alpha)
+                P[j, 2] = _wrap_angle(P[j, 2] - df * alpha)
