@@ -330,3 +330,94 @@ def test_unpadded_checkpoint_of_earlier_layout_loads():
     fresh.load_state_dict(old)
     assert torch.equal(fresh.q_table(), agent.q_table())
     assert torch.equal(fresh.optimizer_sr.exp_avg, agent.optimizer_sr.exp_avg)
+
+
+def test_action_networks_start_identical_and_grow_identically():
+    """CoBeL-RL's clone(): the A online and A target networks start from one draw (also the input rows
+    that growth adds); identical_init=False keeps the earlier separate draws (network 0 is the same)."""
+    agent = DynaDSR(5, seed=3, batch_size=(2,))
+    sr = agent.networks.sr_flat.detach()
+    assert torch.equal(sr, sr[:, :1].expand_as(sr)) and torch.equal(agent.target_networks.sr_flat, sr)
+    assert not torch.equal(sr[0], sr[1])  # agents still differ (seeds 3 and 4)
+    old = DynaDSR(5, seed=3, batch_size=(2,), identical_init=False)
+    old_sr = old.networks.sr_flat.detach()
+    assert torch.equal(old_sr[:, 0], sr[:, 0]) and not torch.equal(old_sr[:, 1], old_sr[:, 0])
+    agent.learn(torch.tensor([[0, 1]] * 2), torch.tensor([[0, 2]] * 2), torch.zeros(2, 2),
+                torch.tensor([[1, 2]] * 2), None)  # fmt: skip
+    agent.q_values(torch.tensor([7, 7]))  # grows to 10 states
+    w1 = agent.networks.views()["sr_w1"]  # (B, A, n, H)
+    assert agent.n_states == 10 and torch.equal(w1[:, :, 5:], w1[:, :1, 5:].expand_as(w1[:, :, 5:]))
+    assert not torch.equal(w1[0, 0, :2], w1[0, 1, :2])  # trained rows moved apart
+    assert torch.equal(agent.target_networks.views()["sr_w1"][:, :, 5:], w1[:, :, 5:])
+
+
+def test_target_networks_have_no_reward_model_and_old_checkpoints_load():
+    agent = DynaDSR(5, seed=0)
+    assert agent.target_networks.rw_flat is None
+    assert not any(k.startswith("target_networks.rw") for k in agent.state_dict())
+    table = TransitionTable(5)
+    _fill_chain(table, 5, all_right=False, goal_reward=1.0)
+    _replay(agent, table, 5)
+    old = dict(agent.state_dict())
+    old["target_networks.rw_flat"] = agent.networks.rw_flat.detach().clone()  # written by earlier versions
+    fresh = DynaDSR(5, seed=1)
+    fresh.load_state_dict(old)  # strict
+    assert torch.equal(fresh.q_table(), agent.q_table())
+    assert torch.equal(fresh.target_networks.sr_flat, agent.target_networks.sr_flat)
+    assert fresh.target_networks.rw_flat is None
+
+
+@pytest.mark.parametrize("numba", [False, True])
+def test_terminal_target_option_and_adam_eps(numba):
+    """With ignore_terminal=False the target at a terminal (s, a, r, s') is phi(s) ("phi") or
+    phi(s) + gamma phi(s') ("cobel", CoBeL-RL 3.0.1); both paths give the same update."""
+    loss = DynaDSR(4, seed=0, ignore_terminal=False, terminal_target="cobel").loss_module
+    node, nxt, term = (
+        torch.tensor([[0, 1, 2]]),
+        torch.tensor([[1, 3, 2]]),
+        torch.tensor([[False, True, True]]),
+    )
+    y = loss.targets(node, nxt, term)
+    assert torch.allclose(y[0, 1], torch.tensor([0.0, 1.0, 0.0, 0.9]))
+    assert torch.allclose(y[0, 2], torch.tensor([0.0, 0.0, 1.9, 0.0]))  # self-loop: (1 + gamma) phi(s)
+    loss.terminal_target = "phi"
+    y_phi = loss.targets(node, nxt, term)
+    assert torch.equal(y_phi[0, 0], y[0, 0]) and torch.allclose(
+        y_phi[0, 1], torch.tensor([0.0, 1.0, 0.0, 0.0])
+    )
+    kw = dict(seed=0, ignore_terminal=False, terminal_target="cobel", adam_eps=1e-8, dtype=torch.float64)
+    ref, fast = DynaDSR(4, numba=False, **kw), DynaDSR(4, numba=numba, **kw)
+    assert ref.optimizer_sr.eps == fast.optimizer_reward.eps == 1e-8
+    for agent in (ref, fast):
+        agent.learn(node, torch.tensor([[0, 1, 1]]), torch.tensor([[0.0, 1.0, 0.0]]), nxt, term)
+    assert torch.allclose(ref.networks.sr_flat, fast.networks.sr_flat, rtol=0, atol=1e-12)
+    assert DynaDSR(4).optimizer_sr.eps == 1e-7  # Keras's default
+    with pytest.raises(ValueError, match="terminal_target"):
+        DynaDSR(4, terminal_target="zero")
+    with pytest.raises(ValueError, match="adam_eps"):
+        DynaDSR(4, adam_eps=0.0)
+
+
+@pytest.mark.parametrize("numba", [False, True])
+def test_learn_rejects_bad_actions_and_shapes_on_both_paths(numba):
+    """An action outside [0, 4) raises ValueError on the numba path too (it used to drop the sample
+    silently), and 1-D input raises a ValueError naming the argument instead of a bare IndexError."""
+    agent = DynaDSR(4, seed=0, numba=numba)
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    s, s2, r, t = (
+        torch.tensor([[0, 1]]),
+        torch.tensor([[1, 2]]),
+        torch.zeros(1, 2),
+        torch.zeros(1, 2, dtype=torch.bool),
+    )
+    for bad in (torch.tensor([[0, 4]]), torch.tensor([[-1, 0]])):
+        with pytest.raises(ValueError, match=r"action: expected values in \[0, 4\)"):
+            agent.learn(s, bad, r, s2, t)
+    with pytest.raises(ValueError, match=r"node: expected shape \(B, K\) with B = 1"):
+        agent.learn(s[0], torch.tensor([0, 0]), r[0], s2[0], t[0])
+    with pytest.raises(ValueError, match="next_node: expected shape"):
+        agent.learn(s, torch.tensor([[0, 0]]), r, s2[:, :1], t)
+    for key, value in agent.state_dict().items():  # nothing was applied
+        assert torch.equal(value, before[key]), key
+    out = agent.learn(s, torch.tensor([[0, 3]]), r.unsqueeze(-1), s2, t.unsqueeze(-1))  # (B, K, 1) is fine
+    assert out["loss_sr"].shape == (1,)

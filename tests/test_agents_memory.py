@@ -177,3 +177,51 @@ def test_table_write_with_inactive_agents_leaves_them_untouched():
     assert g["node"].tolist() == [[0, 1], [1, 0], [2, 2]] and g["action"].tolist() == [[1, 1], [1, 0], [1, 1]]
     assert g["next_node"].tolist() == [[1, 1], [1, 0], [3, 3]]
     assert g["reward"].tolist() == [[pytest.approx(0.9), 0.0], [0.0, 0.0], [pytest.approx(0.9)] * 2]
+
+
+def test_replay_states_all_samples_every_state_from_the_first_replay():
+    """CoBeL-RL's memory: uniform over all max_nodes x 4 pairs from the first replay, not only the known
+    ones; the default keeps to the states known so far (highest index seen + 1)."""
+    known, every = (
+        TransitionTable(49, batch_size=(2,)),
+        TransitionTable(49, batch_size=(2,), replay_states="all"),
+    )
+    for t in (known, every):
+        t.write_tensordict(_step([0, 3], [0, 1], [1, 4], [0.0, 0.0]))
+    assert known.replay_pairs().tolist() == [8, 20] and every.replay_pairs().tolist() == [196, 196]
+    s = make_table_buffer(every, batch_size=20000, seed=2).sample()
+    freq = torch.bincount((s["node"] * 4 + s["action"]).reshape(-1), minlength=196).double() / 40000
+    assert freq.numel() == 196 and (freq - 1 / 196).abs().max() < 0.003
+    assert int(make_table_buffer(known, batch_size=20000).sample()["node"].max()) == 4
+    assert len(make_table_buffer(TransitionTable(49, replay_states="all")).storage) == 196  # empty table
+    every.write_tensordict(_step([60, 0], [0, 0], [61, 1], [0.0, 0.0]))  # growth past max_nodes: known
+    assert every.replay_pairs().tolist() == [62 * 4, 196]
+    with pytest.raises(ValueError, match="replay_states"):
+        TransitionTable(4, replay_states="visited")
+
+
+def test_unvisited_pairs_terminal_option():
+    t = TransitionTable(3, unvisited_terminal=True)
+    assert bool(t.terminal.all())
+    t.write(
+        torch.tensor([0]), torch.tensor([0]), torch.tensor([0.0]), torch.tensor([1]), torch.tensor([False])
+    )
+    assert not bool(t.terminal[0, 0, 0]) and bool(t.terminal[0, 0, 1:].all())
+    t.grow(6)
+    assert bool(t.terminal[0, 3:].all())
+    t.reset()
+    assert bool(t.terminal.all())
+    assert not bool(TransitionTable(3).terminal.any())  # default: unvisited pairs are not terminal
+
+
+def test_factory_memory_options():
+    from torchrl_ratslam.agents import build_memory
+
+    rb = build_memory({"replay_states": "all", "unvisited_terminal": True}, n_states=25, batch_size=(2,))
+    table = rb.storage.table
+    assert table.replay_states == "all" and table.replay_pairs().tolist() == [100, 100]
+    assert bool(table.terminal.all())
+    default = build_memory({"name": "dyna_dsr"}, n_states=25).storage.table
+    assert default.replay_states == "known" and not bool(default.terminal.any())
+    with pytest.raises(ValueError, match="agent.replay_states"):
+        build_memory({"replay_states": "everything"}, n_states=4)

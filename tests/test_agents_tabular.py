@@ -131,3 +131,36 @@ def test_dyna_q_hand_updates_and_batched_equals_separate():
         single = DynaQ(5)
         single.learn(s[b : b + 1], a[b : b + 1], r[b : b + 1], s2[b : b + 1], term[b : b + 1])
         assert torch.allclose(single.q_table(), batched.q_table()[b])
+
+
+def test_alpha_defaults_have_one_source_of_truth():
+    """The factory's ``alpha: null`` (and the yaml files) defer to each class's own default."""
+    import inspect
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    import torchrl_ratslam
+    from torchrl_ratslam.agents.factory import AgentConfig, build_agent
+
+    defaults = {cls: inspect.signature(cls).parameters["alpha"].default for cls in (DynaQ, TabularSR)}
+    assert defaults == {DynaQ: 0.9, TabularSR: 0.1} and AgentConfig().alpha is None
+    conf = Path(torchrl_ratslam.__file__).parent / "conf" / "agent"
+    for name, cls in (("dyna_q", DynaQ), ("tabular_sr", TabularSR)):
+        assert DynaQ(4).alpha == 0.9 and build_agent({"name": name}, 4).alpha == defaults[cls]
+        assert build_agent(OmegaConf.load(conf / f"{name}.yaml"), 4).alpha == defaults[cls]
+        assert build_agent({"name": name, "alpha": 0.3}, 4).alpha == 0.3
+    with pytest.raises(ValueError, match="agent.alpha"):
+        build_agent({"name": "dyna_q", "alpha": 1.5}, 4)
+
+
+@pytest.mark.parametrize("cls", [TabularSR, DynaQ])
+def test_tabular_learn_validates_input(cls):
+    agent = cls(3)
+    t = torch.tensor
+    with pytest.raises(ValueError, match=r"node: expected shape \(B, K\)"):
+        agent.learn(t([0]), t([0]), t([1.0]), t([1]), t([False]))
+    with pytest.raises(ValueError, match=r"action: expected values in \[0, 4\)"):
+        agent.learn(t([[0]]), t([[7]]), t([[1.0]]), t([[1]]), t([[False]]))
+    with pytest.raises(ValueError, match="reward: expected shape"):
+        agent.learn(t([[0]]), t([[0]]), t([[1.0, 2.0]]), t([[1]]), t([[False]]))

@@ -156,3 +156,9 @@ def test_epsilon_greedy_choice_from_given_uniforms():
     )
     # rows 0-1 explore among {0, 2, 3}; rows 2-3 break the tie {2, 3}; row 4: empty mask = all allowed
     assert epsilon_greedy(q, mask, u, 0.3).tolist() == [0, 3, 2, 3, 3]
+
+
+def test_true_exploration_rejects_non_policies_with_value_error():
+    for bad in (None, "greedy", TrueExploration(Greedy())):
+        with pytest.raises(ValueError, match="policy"):
+            TrueExploration(bad)

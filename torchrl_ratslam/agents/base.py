@@ -107,6 +107,56 @@ class NodeAgent(TensorDictModuleBase):
             raise ValueError(f"{name}: node indices must be >= 0")
         self.ensure_capacity(int(hi))
 
+    def _check_transitions(self, node, action, reward, next_node, terminal):
+        """Validate the ``(B, K)`` tensors of :meth:`learn` (``B`` = agents, also 1 for an unbatched agent):
+        shapes, ``action`` in ``[0, num_actions)``, node indices ``>= 0`` (growing to fit the largest) in one
+        host read. ``reward`` / ``terminal`` may carry a trailing singleton dim; ``terminal=None`` means no
+        terminal transition. Returns ``(node, action, reward, next_node, terminal)``, ints as int64,
+        ``reward`` and ``terminal`` shaped ``(B, K)``. Raises ``ValueError`` naming the argument."""
+        b = self.n_agents
+        tensors = {"node": node, "action": action, "reward": reward, "next_node": next_node}
+        for name, x in tensors.items():
+            if not torch.is_tensor(x):
+                raise ValueError(f"{name}: expected a tensor, got {type(x).__name__}")
+        if node.ndim != 2 or node.shape[0] != b:
+            raise ValueError(
+                f"node: expected shape (B, K) with B = {b} agent(s) (learn() takes agent-major 2-D tensors, "
+                f"also for one unbatched agent), got {tuple(node.shape)}"
+            )
+        shape = tuple(node.shape)
+        if terminal is None:
+            terminal = torch.zeros(shape, dtype=torch.bool, device=node.device)
+        elif not torch.is_tensor(terminal):
+            raise ValueError(f"terminal: expected a tensor or None, got {type(terminal).__name__}")
+        for name, x in (
+            ("action", action),
+            ("next_node", next_node),
+            ("reward", reward),
+            ("terminal", terminal),
+        ):
+            ok = tuple(x.shape) == shape or (
+                name in ("reward", "terminal") and tuple(x.shape) == shape + (1,)
+            )
+            if not ok:
+                raise ValueError(f"{name}: expected shape {shape} like node, got {tuple(x.shape)}")
+        node, action, next_node = node.long(), action.long(), next_node.long()
+        if node.numel():
+            lo, hi = torch.stack([node, next_node, action]).view(3, -1).aminmax(dim=1)
+            lo_n, lo_n2, lo_a, hi_n, hi_n2, hi_a = torch.cat([lo, hi]).tolist()  # the one host read
+            lo_s, hi_s = min(lo_n, lo_n2), max(hi_n, hi_n2)
+            if lo_a < 0 or hi_a >= self.num_actions:
+                raise ValueError(
+                    f"action: expected values in [0, {self.num_actions}), got values from {lo_a} to {hi_a}"
+                )
+            if lo_s < 0:
+                raise ValueError(f"node/next_node: node indices must be >= 0, got {lo_s}")
+            self.ensure_capacity(int(hi_s))
+        if reward.ndim == 3:
+            reward = reward.reshape(shape)
+        if terminal.ndim == 3 or terminal.dtype != torch.bool:
+            terminal = terminal.reshape(shape).bool()
+        return node, action, reward, next_node, terminal
+
     # ------------------------------------------------------------------ public API
     @torch.no_grad()
     def q_values(self, node: torch.Tensor) -> torch.Tensor:

@@ -136,8 +136,10 @@ class DQNAgent(NodeAgent):
     def learn(self, node, action, reward, next_node, terminal, active=None):
         from tensordict import TensorDict
 
+        node, action, reward, next_node, terminal = self._check_transitions(
+            node, action, reward, next_node, terminal
+        )
         act = self._active(active)
-        self._check_nodes(torch.cat([node, next_node], 1))
         lead = node.shape if self.batch_size else node.shape[1:]
 
         def sq(x):

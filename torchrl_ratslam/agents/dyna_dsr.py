@@ -14,20 +14,28 @@ from .optim import BlockAdam
 from .sr_kernels import ReplayIndex, grouped_sr_grads, reward_grads, sr_targets
 from .sr_numba import numba_enabled, q_numba, replay_numba
 
+#: targets at terminal transitions (with ``ignore_terminal=False``): ``phi(s)`` / CoBeL-RL's
+#: ``phi(s) + gamma phi(s')``
+TERMINAL_TARGETS = ("phi", "cobel")
+
 
 class DynaDSRLoss(LossModule):
     """SR and reward-model losses of Dyna-DSR for B agents at once.
 
     For a sampled ``(s, a, r, s')``: target ``y = phi(s) + gamma psi_target[a*](s')`` with
     ``a* = argmax_a' R(psi_target[a'](s'))`` (no bootstrap at terminal transitions only when
-    ``ignore_terminal=False``); the SR loss of each action network is the MSE over the samples of that
-    action (Keras ``train_on_batch`` per network); the reward model's loss is the MSE of
-    ``R(phi(s'))`` against ``r``. Losses are summed over agents, so gradients stay per agent.
+    ``ignore_terminal=False``: then ``y = phi(s)`` there, or ``phi(s) + gamma phi(s')`` with
+    ``terminal_target="cobel"``, as CoBeL-RL 3.0.1 computes it); the SR loss of each action network is
+    the MSE over the samples of that action (Keras ``train_on_batch`` per network); the reward model's
+    loss is the MSE of ``R(phi(s'))`` against ``r``. Losses are summed over agents, so gradients stay per
+    agent.
 
     Args:
         networks: online :class:`BatchedSRNetworks` (trainable). target: target networks.
         gamma: discount. ignore_terminal: bootstrap at terminal transitions too (CoBeL-RL default True).
         follow_up_state: use ``phi(s')`` instead of ``phi(s)`` in the target (CoBeL-RL's option).
+        terminal_target: ``"phi"`` (default) or ``"cobel"``: the target at a terminal transition when
+            ``ignore_terminal=False`` (see above; with ``follow_up_state`` both give ``phi(s')``).
 
     Example:
         >>> nets = BatchedSRNetworks(4, seeds=[0]); tgt = BatchedSRNetworks(4, seeds=[0], trainable=False)
@@ -47,15 +55,21 @@ class DynaDSRLoss(LossModule):
         gamma: float = 0.9,
         ignore_terminal: bool = True,
         follow_up_state: bool = False,
+        terminal_target: str = "phi",
     ) -> None:
         super().__init__()
         if not 0.0 <= float(gamma) < 1.0:
             raise ValueError(f"gamma: expected in [0, 1), got {gamma}")
+        if terminal_target not in TERMINAL_TARGETS:
+            raise ValueError(
+                f"terminal_target: expected one of {list(TERMINAL_TARGETS)}, got {terminal_target!r}"
+            )
         self.networks = networks
         self.target = target
         self.gamma = float(gamma)
         self.ignore_terminal = bool(ignore_terminal)
         self.follow_up_state = bool(follow_up_state)
+        self.terminal_target = terminal_target
 
     def _index(self, node: torch.Tensor) -> ReplayIndex:
         if not hasattr(self, "_index_cache"):
@@ -74,6 +88,7 @@ class DynaDSRLoss(LossModule):
             gamma=self.gamma,
             ignore_terminal=self.ignore_terminal,
             follow_up_state=self.follow_up_state,
+            terminal_target=self.terminal_target,
             index=self._index(node),
         )
 
@@ -151,13 +166,21 @@ class DynaDSR(NodeAgent):
         n_states: initial node capacity (input/output size; grows by doubling, keeping what was learned).
         batch_size: ``()`` or ``(B,)`` independent agents in one tensor program.
         seed: int (agent b gets ``seed + b``) or one seed per agent; drives the Glorot initialisation.
-        gamma, lr, tau, hidden, reward_model, ignore_terminal, follow_up_state: see :class:`DynaDSRLoss`.
+        gamma, lr, tau, hidden, reward_model, ignore_terminal, follow_up_state, terminal_target: see
+            :class:`DynaDSRLoss`.
+        adam_eps: Adam's epsilon (default 1e-7, Keras's, which the thesis used; CoBeL-RL's torch backend
+            uses torch's 1e-8).
+        identical_init: the A action networks start from one Glorot draw (default; CoBeL-RL's ``clone()``
+            semantics). ``False``: drawn one after the other (the earlier default, same numbers as then).
         dtype: float32 or float64 (the thesis's networks ran in float64).
         numba: replay through the numba CPU kernel (:mod:`~torchrl_ratslam.agents.sr_numba`, same numbers
             as the torch path). ``None`` (default): on CPU when numba is importable and the environment
             variable ``TORCHRL_RATSLAM_BACKEND`` is not ``torch`` (float64: only up to 4 agents, where it is
             faster); ``False`` forces the torch path. The kernel splits the agents over
             ``torch.get_num_threads()`` threads (results do not depend on it).
+
+    The target networks have no reward model (the targets rank ``a*`` with the online one); checkpoints
+    written when they had one still load.
 
     Example:
         >>> agent = DynaDSR(6, seed=0)
@@ -166,6 +189,7 @@ class DynaDSR(NodeAgent):
         >>> agent.learn(torch.tensor([[0, 1]]), torch.tensor([[0, 0]]), torch.tensor([[0.0, 1.0]]),
         ...             torch.tensor([[1, 2]]), torch.tensor([[False, False]]))["loss_sr"].shape
         torch.Size([1])
+        >>> cobel = DynaDSR(6, ignore_terminal=False, terminal_target="cobel", adam_eps=1e-8)
     """
 
     def __init__(
@@ -180,6 +204,9 @@ class DynaDSR(NodeAgent):
         reward_model: str = "mlp",
         ignore_terminal: bool = True,
         follow_up_state: bool = False,
+        terminal_target: str = "phi",
+        adam_eps: float = 1e-7,
+        identical_init: bool = True,
         dtype=torch.float32,
         numba: bool | None = None,
         **kwargs,
@@ -189,29 +216,23 @@ class DynaDSR(NodeAgent):
             raise ValueError(f"tau: expected in (0, 1], got {tau}")
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype: expected torch.float32 or torch.float64, got {dtype}")
+        if not float(adam_eps) > 0.0:
+            raise ValueError(f"adam_eps: expected > 0, got {adam_eps}")
         self.seeds = agent_seeds(seed, self.batch_size)
         self.tau = float(tau)
         # float64 tanh in the kernel is libm's scalar tanh: above 4 agents the torch path is faster
         auto = numba_enabled() and (dtype == torch.float32 or self.n_agents <= 4)
         self.use_numba = auto if numba is None else bool(numba) and numba_enabled()
-        self.networks = BatchedSRNetworks(
-            n_states,
-            self.num_actions,
-            hidden,
+        common = dict(
             seeds=self.seeds,
             reward_model=reward_model,
+            identical_init=identical_init,
             dtype=dtype,
             device=self.device,
         )
+        self.networks = BatchedSRNetworks(n_states, self.num_actions, hidden, **common)
         self.target_networks = BatchedSRNetworks(
-            n_states,
-            self.num_actions,
-            hidden,
-            seeds=self.seeds,
-            reward_model=reward_model,
-            trainable=False,
-            dtype=dtype,
-            device=self.device,
+            n_states, self.num_actions, hidden, trainable=False, reward=False, **common
         )
         self.loss_module = DynaDSRLoss(
             self.networks,
@@ -219,12 +240,13 @@ class DynaDSR(NodeAgent):
             gamma=gamma,
             ignore_terminal=ignore_terminal,
             follow_up_state=follow_up_state,
+            terminal_target=terminal_target,
         )
         self.optimizer_sr = BlockAdam(
-            tuple(self.networks.sr_flat.shape), lr=lr, dtype=dtype, device=self.device
+            tuple(self.networks.sr_flat.shape), lr=lr, eps=adam_eps, dtype=dtype, device=self.device
         )
         self.optimizer_reward = BlockAdam(
-            tuple(self.networks.rw_flat.shape), lr=lr, dtype=dtype, device=self.device
+            tuple(self.networks.rw_flat.shape), lr=lr, eps=adam_eps, dtype=dtype, device=self.device
         )
 
     @property
@@ -245,9 +267,10 @@ class DynaDSR(NodeAgent):
         self.target_networks.grow(n_new)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        state_dict.pop(prefix + "target_networks.rw_flat", None)  # earlier checkpoints: never read
         blocks = ("networks.", "target_networks.", "optimizer_sr.exp_avg", "optimizer_sr.exp_avg_sq")
         sr_keys = [prefix + k + ("sr_flat" if k.endswith(".") else "") for k in blocks]
-        rw_keys = [prefix + k for k in ("networks.rw_flat", "target_networks.rw_flat")] + [
+        rw_keys = [prefix + "networks.rw_flat"] + [
             prefix + "optimizer_reward." + k for k in ("exp_avg", "exp_avg_sq")
         ]
         self.networks.pad_saved_blocks(state_dict, sr_keys, rw_keys)  # checkpoints without padding
@@ -263,16 +286,18 @@ class DynaDSR(NodeAgent):
 
     @torch.no_grad()
     def learn(self, node, action, reward, next_node, terminal, active=None):
-        """One replay update from (B, K) transitions (online step, then soft target update)."""
+        """One replay update from (B, K) transitions (online step, then soft target update).
+
+        ``node``, ``action``, ``reward``, ``next_node``, ``terminal``: ``(B, K)`` (``B = 1`` for one
+        unbatched agent); ``action`` in ``[0, num_actions)`` (else ``ValueError``, on both paths)."""
+        node, action, reward, next_node, terminal = self._check_transitions(
+            node, action, reward, next_node, terminal
+        )
         act = None if active is None else self._active(active)
         all_active = act is None or bool(act.all())
-        self._check_nodes(torch.cat([node, next_node], 1))
-        node, action, next_node = node.long(), action.long(), next_node.long()
         if self.use_numba and node.device.type == "cpu":
-            if terminal is None:
-                terminal = torch.zeros_like(node, dtype=torch.bool)
             loss_sr, loss_rw = replay_numba(
-                self, node, action, reward.reshape(node.shape), next_node, terminal.reshape(node.shape),
+                self, node, action, reward, next_node, terminal,
                 None if all_active else act, threads=min(torch.get_num_threads(), max(1, self.n_agents // 4)),
             )  # fmt: skip
             return {"loss_sr": loss_sr, "loss_reward": loss_rw}
@@ -288,11 +313,9 @@ class DynaDSR(NodeAgent):
             (groups if all_active else groups & act[:, None], None if all_active else act[:, None]),
         )
         if all_active:
-            torch._foreach_lerp_([tgt.sr_flat, tgt.rw_flat], [sr, rw], self.tau)
+            tgt.sr_flat.lerp_(sr, self.tau)
         else:
-            w = (self.tau * act.to(sr.dtype)).view(-1, 1, 1)
-            tgt.sr_flat.lerp_(sr, w)
-            tgt.rw_flat.lerp_(rw, w)
+            tgt.sr_flat.lerp_(sr, (self.tau * act.to(sr.dtype)).view(-1, 1, 1))
         return {"loss_sr": loss_sr, "loss_reward": loss_rw}
 
     # ------------------------------------------------------------------ read-outs

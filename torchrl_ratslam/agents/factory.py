@@ -10,7 +10,8 @@ import torch
 
 from .base import NodeAgent
 from .dqn import DQNAgent
-from .dyna_dsr import DynaDSR
+from .dyna_dsr import TERMINAL_TARGETS, DynaDSR
+from .memory import REPLAY_STATES
 from .policies import ActionPolicy, EpsilonGreedy, Greedy, InhibitionGreedy, Softmax, TrueExploration
 from .tabular import DynaQ, TabularSR
 
@@ -24,17 +25,24 @@ class AgentConfig:
     Example:
         >>> build_agent({"name": "dyna_q", "alpha": 0.5}, n_states=10).alpha
         0.5
+        >>> build_agent({"name": "dyna_q"}, n_states=10).alpha  # None: the agent class's own default
+        0.9
+        >>> build_agent({"name": "tabular_sr"}, n_states=10).alpha
+        0.1
     """
 
     name: str = "dyna_dsr"
     gamma: float = 0.9
-    alpha: float = 0.1  # tabular learning rate (tabular_sr, dyna_q)
+    alpha: float | None = None  # tabular learning rate; None: the class default (TabularSR 0.1, DynaQ 0.9)
     lr: float = 1e-3  # Adam (dyna_dsr, dqn)
     tau: float = 0.01  # soft target update (dyna_dsr, dqn)
     hidden: int = 64
     reward_model: str = "mlp"  # dyna_dsr: mlp | linear
     ignore_terminal: bool | None = None  # None: dyna_dsr True (CoBeL-RL), tabular agents False
     follow_up_state: bool = False
+    terminal_target: str = "phi"  # dyna_dsr, with ignore_terminal=False: phi | cobel
+    adam_eps: float = 1e-7  # dyna_dsr: Keras's default (CoBeL-RL's torch backend: 1e-8)
+    identical_init: bool = True  # dyna_dsr: all action networks start from one draw (CoBeL-RL)
     double_dqn: bool = False
     dtype: str = "float32"
     grow: bool = True
@@ -42,6 +50,8 @@ class AgentConfig:
     replays_per_step: int = 1
     memory: str = "table"  # table | fifo
     memory_capacity: int = 10000  # fifo only
+    replay_states: str = "known"  # table: known (states seen so far) | all (max_nodes states, CoBeL-RL)
+    unvisited_terminal: bool = False  # table: unvisited pairs count as terminal (CoBeL-RL)
     seed: int = 0
     max_nodes: int = 64
 
@@ -111,6 +121,18 @@ def agent_config(cfg: Any) -> AgentConfig:
         raise ValueError(f"agent.reward_model: expected 'mlp' or 'linear', got {c.reward_model!r}")
     if c.memory not in ("table", "fifo"):
         raise ValueError(f"agent.memory: expected 'table' or 'fifo', got {c.memory!r}")
+    if c.replay_states not in REPLAY_STATES:
+        raise ValueError(
+            f"agent.replay_states: expected one of {list(REPLAY_STATES)}, got {c.replay_states!r}"
+        )
+    if c.terminal_target not in TERMINAL_TARGETS:
+        raise ValueError(
+            f"agent.terminal_target: expected one of {list(TERMINAL_TARGETS)}, got {c.terminal_target!r}"
+        )
+    if not float(c.adam_eps) > 0.0:
+        raise ValueError(f"agent.adam_eps: expected > 0, got {c.adam_eps}")
+    if c.alpha is not None and not 0.0 < float(c.alpha) <= 1.0:
+        raise ValueError(f"agent.alpha: expected null or in (0, 1], got {c.alpha}")
     for key in ("replay_batch_size", "hidden", "max_nodes", "memory_capacity"):
         if int(getattr(c, key)) < 1:
             raise ValueError(f"agent.{key}: expected >= 1, got {getattr(c, key)}")
@@ -143,13 +165,14 @@ def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = No
     common = {"batch_size": batch_size, "device": device}
     dtype = _DTYPES[c.dtype]
     if c.name in ("tabular_sr", "dyna_q"):
+        alpha = {} if c.alpha is None else {"alpha": c.alpha}  # None: the class's default
         return (TabularSR if c.name == "tabular_sr" else DynaQ)(
             n_states,
-            alpha=c.alpha,
             gamma=c.gamma,
             dtype=dtype,
             grow=c.grow,
             ignore_terminal=bool(c.ignore_terminal),
+            **alpha,
             **common,
         )
     if c.name == "dyna_dsr":
@@ -163,6 +186,9 @@ def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = No
             reward_model=c.reward_model,
             ignore_terminal=True if c.ignore_terminal is None else bool(c.ignore_terminal),
             follow_up_state=c.follow_up_state,
+            terminal_target=c.terminal_target,
+            adam_eps=c.adam_eps,
+            identical_init=c.identical_init,
             dtype=dtype,
             grow=c.grow,
             **common,
@@ -201,11 +227,26 @@ def build_policy(cfg: Any, *, seed: int | None = None) -> ActionPolicy:
 
 
 def build_memory(cfg: Any, n_states: int, *, batch_size=(), seed: int = 0, device=None):
-    """Replay buffer of an ``agent`` node: the (state, action) table (default) or a FIFO buffer."""
+    """Replay buffer of an ``agent`` node: the (state, action) table (default) or a FIFO buffer.
+
+    ``n_states``: the table's initial capacity; with ``replay_states: all`` the number of states replays
+    sample over from the first replay (the env's state count).
+
+    Example:
+        >>> rb = build_memory({"replay_states": "all", "unvisited_terminal": True}, n_states=49)
+        >>> len(rb.storage), bool(rb.sample()["next", "terminated"].all())  # 49 x 4 pairs, none visited
+        (196, True)
+    """
     from .memory import TransitionTable, make_fifo_buffer, make_table_buffer
 
     c = agent_config(cfg)
     if c.memory == "fifo":
         return make_fifo_buffer(c.memory_capacity, c.replay_batch_size, seed=seed, device=device)
-    table = TransitionTable(max(n_states, 1), batch_size=batch_size, device=device)
+    table = TransitionTable(
+        max(n_states, 1),
+        batch_size=batch_size,
+        replay_states=c.replay_states,
+        unvisited_terminal=c.unvisited_terminal,
+        device=device,
+    )
     return make_table_buffer(table, c.replay_batch_size, seed=seed)

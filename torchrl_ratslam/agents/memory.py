@@ -3,7 +3,10 @@
 :class:`TransitionTable` keeps, for every agent ``b``, node ``s`` and action ``a``, the latest next node,
 terminal flag and a running reward (``R <- R + rate (r - R)``, rate 0.9). Unvisited pairs are self-loops
 with reward 0. Batches are drawn uniformly over all pairs of the states known so far
-(``num_states * num_actions`` pairs, per agent), not over a fixed capacity.
+(``num_states * num_actions`` pairs, per agent, ``num_states`` = highest node index seen + 1, or the env's
+``num_nodes`` when larger), not over a fixed capacity. ``replay_states="all"`` samples over all
+``max_nodes * num_actions`` pairs from the first replay instead, and ``unvisited_terminal=True`` flags
+unvisited pairs as terminal: both as CoBeL-RL 3.0.1's ``DynaQMemory``.
 
 :class:`TransitionTableStorage`, :class:`TransitionTableWriter` and :class:`KnownPairSampler` plug the
 table into :class:`torchrl.data.TensorDictReplayBuffer`; :func:`make_table_buffer` builds that buffer and
@@ -24,6 +27,9 @@ from torchrl.data.replay_buffers.storages import Storage
 from torchrl.data.replay_buffers.writers import Writer
 
 from .rng import BatchedRNG
+
+#: what replays sample over: the pairs of the states known so far, or of all ``max_nodes`` states
+REPLAY_STATES = ("known", "all")
 
 #: keys a transition tensordict carries (collector layout)
 NODE_KEY = "node"
@@ -71,6 +77,14 @@ class TransitionTable(nn.Module):
         batch_size: ``()`` for one agent or ``(B,)`` for B independent agents.
         reward_rate: running-average rate of the stored reward (CoBeL-RL: 0.9).
         grow: allow growing past ``max_nodes`` (else a larger node raises ``ValueError``).
+        replay_states: ``"known"`` (default): replays sample the pairs of the states known so far
+            (``num_states``: highest node index seen + 1, or the env's ``num_nodes`` when larger; on
+            RatSLAM's graph, numbered in discovery order, these are the visited nodes). ``"all"``: the
+            pairs of at least ``max_nodes`` states from the first replay (set ``max_nodes`` to the env's
+            state count; CoBeL-RL's memory samples all states x actions).
+        unvisited_terminal: unvisited pairs carry ``terminal=True`` (CoBeL-RL's memory stores
+            ``1 - end_trial`` with 0 as the initial value, so its unvisited pairs count as terminal); only
+            matters with ``ignore_terminal=False``. Default ``False``.
         device: where the table lives.
 
     Buffers (``B = 1`` when ``batch_size == ()``): ``next_node (B, n, A)`` int64, ``reward (B, n, A)``,
@@ -82,6 +96,8 @@ class TransitionTable(nn.Module):
         ...             next_node=torch.tensor([1]), terminal=torch.tensor([False]))
         >>> table.next_node[0, 0].tolist(), round(table.reward[0, 0, 0].item(), 2)
         ([1, 0, 0, 0], 0.9)
+        >>> table.replay_pairs().tolist(), TransitionTable(4, replay_states="all").replay_pairs().tolist()
+        ([8], [16])
     """
 
     def __init__(
@@ -92,11 +108,15 @@ class TransitionTable(nn.Module):
         batch_size=(),
         reward_rate: float = 0.9,
         grow: bool = True,
+        replay_states: str = "known",
+        unvisited_terminal: bool = False,
         device=None,
     ) -> None:
         super().__init__()
         if int(max_nodes) < 1:
             raise ValueError(f"max_nodes: expected >= 1, got {max_nodes}")
+        if replay_states not in REPLAY_STATES:
+            raise ValueError(f"replay_states: expected one of {list(REPLAY_STATES)}, got {replay_states!r}")
         if int(num_actions) < 1:
             raise ValueError(f"num_actions: expected >= 1, got {num_actions}")
         if not 0.0 < float(reward_rate) <= 1.0:
@@ -105,13 +125,19 @@ class TransitionTable(nn.Module):
         self.num_actions = int(num_actions)
         self.reward_rate = float(reward_rate)
         self.allow_grow = bool(grow)
+        self.replay_states = replay_states
+        self.unvisited_terminal = bool(unvisited_terminal)
         b = self.batch_size[0] if self.batch_size else 1
         n, a = int(max_nodes), self.num_actions
+        #: states sampled at least (``replay_states="all"``: ``max_nodes``; ``"known"``: 1)
+        self.min_replay_states = n if replay_states == "all" else 1
         self.register_buffer(
             "next_node", torch.arange(n, device=device).view(1, n, 1).expand(b, n, a).clone()
         )
         self.register_buffer("reward", torch.zeros(b, n, a, device=device))
-        self.register_buffer("terminal", torch.zeros(b, n, a, dtype=torch.bool, device=device))
+        self.register_buffer(
+            "terminal", torch.full((b, n, a), self.unvisited_terminal, dtype=torch.bool, device=device)
+        )
         self.register_buffer("visited", torch.zeros(b, n, a, dtype=torch.bool, device=device))
         self.register_buffer("num_states", torch.zeros(b, dtype=torch.int64, device=device))
 
@@ -146,7 +172,8 @@ class TransitionTable(nn.Module):
         loops = torch.arange(n_old, n_new, device=dev).view(1, -1, 1).expand(b, -1, a)
         self.next_node = torch.cat([self.next_node, loops], 1)
         self.reward = torch.cat([self.reward, self.reward.new_zeros(b, n_new - n_old, a)], 1)
-        self.terminal = torch.cat([self.terminal, self.terminal.new_zeros(b, n_new - n_old, a)], 1)
+        new_term = self.terminal.new_full((b, n_new - n_old, a), self.unvisited_terminal)
+        self.terminal = torch.cat([self.terminal, new_term], 1)
         self.visited = torch.cat([self.visited, self.visited.new_zeros(b, n_new - n_old, a)], 1)
 
     def ensure_capacity(self, max_index: int) -> None:
@@ -248,9 +275,14 @@ class TransitionTable(nn.Module):
         )
 
     # ------------------------------------------------------------------ reading
+    def replay_pairs(self) -> torch.Tensor:
+        """(B,) number of pairs replays sample from (see ``replay_states``)."""
+        return self.num_states.clamp(min=self.min_replay_states) * self.num_actions
+
     def pair_indices(self, u: torch.Tensor) -> torch.Tensor:
-        """u: (B, K) uniforms -> flat pair indices (B, K) uniform over the known pairs of each agent."""
-        pairs = (self.num_states.clamp(min=1) * self.num_actions).to(torch.float64)
+        """u: (B, K) uniforms -> flat pair indices (B, K) uniform over the replayed pairs of each agent
+        (the known pairs, or all ``max_nodes`` states' pairs with ``replay_states="all"``)."""
+        pairs = self.replay_pairs().to(torch.float64)
         return torch.minimum((u * pairs[:, None]).long(), (pairs[:, None] - 1).long())
 
     def gather(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -295,7 +327,7 @@ class TransitionTable(nn.Module):
             torch.arange(n, device=self.next_node.device).view(1, n, 1).expand_as(self.next_node)
         )
         self.reward.zero_()
-        self.terminal.zero_()
+        self.terminal.fill_(self.unvisited_terminal)
         self.visited.zero_()
         self.num_states.zero_()
 
@@ -339,7 +371,9 @@ class TransitionTableStorage(Storage):
         return self.table.to_tensordict(index)
 
     def __len__(self) -> int:
-        return int(self.table.num_states.max().item()) * self.table.num_actions
+        t = self.table
+        n = int(t.num_states.max().item())
+        return (max(n, t.min_replay_states) if t.replay_states == "all" else n) * t.num_actions
 
     def state_dict(self) -> dict[str, Any]:
         return {k: v.clone() for k, v in self.table.state_dict().items()}

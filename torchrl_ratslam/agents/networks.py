@@ -85,6 +85,11 @@ class BatchedSRNetworks(nn.Module):
         seeds: one seed per agent (Glorot initialisation draws from ``torch.Generator(seed)``).
         reward_model: ``"mlp"`` or ``"linear"``.
         trainable: register the blocks as Parameters (online nets) or buffers (target nets).
+        identical_init: all A SR networks of an agent start from the same weights (one Glorot draw, then
+            the reward model; CoBeL-RL's ``clone()`` semantics), also for the input rows added by growth.
+            ``False``: each action network is drawn separately (the earlier default).
+        reward: keep a reward model (``False`` for target networks: their reward model is never read;
+            ``rw_flat`` is then ``None`` and a saved ``rw_flat`` is ignored on load).
 
     Example:
         >>> nets = BatchedSRNetworks(5, seeds=[0, 1])
@@ -92,6 +97,8 @@ class BatchedSRNetworks(nn.Module):
         torch.Size([2, 4, 2, 5])
         >>> nets.q_nodes(torch.tensor([[0], [1]])).shape           # (B, K, A)
         torch.Size([2, 1, 4])
+        >>> bool((nets.sr_flat[:, 1:] == nets.sr_flat[:, :1]).all())  # identical per-action networks
+        True
     """
 
     def __init__(
@@ -103,6 +110,8 @@ class BatchedSRNetworks(nn.Module):
         seeds: Sequence[int] = (0,),
         reward_model: str = "mlp",
         trainable: bool = True,
+        identical_init: bool = True,
+        reward: bool = True,
         dtype=torch.float32,
         device=None,
     ) -> None:
@@ -116,33 +125,40 @@ class BatchedSRNetworks(nn.Module):
         self.seeds = [int(s) for s in seeds]
         n, h, a = int(n_states), int(hidden), int(num_actions)
         self.layout = SRNetworkLayout(n, h, a, reward_model)
+        self.identical_init = bool(identical_init)
         b = len(self.seeds)
         sr = torch.zeros(b, a, self.layout.sr_size, dtype=dtype)
         rw = torch.zeros(b, 1, self.layout.rw_size, dtype=dtype)
         for bb, seed in enumerate(self.seeds):  # initialisation only, not a hot path
             gen = torch.Generator().manual_seed(seed)
-            for aa in range(a):
+            for aa in range(1 if self.identical_init else a):
                 for name, fi, fo in (("w1", n, h), ("w2", h, h), ("w3", h, n)):
                     off, shape = self.layout.sr[name]
                     sr[bb, aa, off : off + math.prod(shape)] = _glorot(gen, fi, fo, shape, dtype).reshape(-1)
+            if self.identical_init:
+                sr[bb, 1:] = sr[bb, :1]
             entries = (("w1", n, h), ("w2", h, h), ("w3", h, 1)) if reward_model == "mlp" else (("w", n, 1),)
             for name, fi, fo in entries:
                 off, shape = self.layout.rw[name]
                 rw[bb, 0, off : off + math.prod(shape)] = _glorot(gen, fi, fo, shape, dtype).reshape(-1)
         self.trainable = bool(trainable)
-        self._set_blocks(sr.to(device), rw.to(device))
+        self.has_reward = bool(reward)
+        self._set_blocks(sr.to(device), rw.to(device) if self.has_reward else None)
 
-    def _set_blocks(self, sr: torch.Tensor, rw: torch.Tensor) -> None:
+    def _set_blocks(self, sr: torch.Tensor, rw: torch.Tensor | None) -> None:
         if self.trainable:
             self.sr_flat = nn.Parameter(sr)
-            self.rw_flat = nn.Parameter(rw)
+            if rw is None:
+                self.register_parameter("rw_flat", None)
+            else:
+                self.rw_flat = nn.Parameter(rw)
         else:
-            self.sr_flat = sr
-            self.rw_flat = rw
             if "sr_flat" not in self._buffers:
-                del self.sr_flat, self.rw_flat
                 self.register_buffer("sr_flat", sr)
                 self.register_buffer("rw_flat", rw)
+            else:
+                self.sr_flat = sr
+                self.rw_flat = rw
         self._view_cache = None
 
     # ------------------------------------------------------------------ views
@@ -169,27 +185,30 @@ class BatchedSRNetworks(nn.Module):
         Without arguments: cached views of the detached blocks (no gradient tracking).
         """
         if sr_flat is None:
+            rw = self.rw_flat
             key = (
                 id(self.sr_flat),
                 self.sr_flat.data_ptr(),
                 tuple(self.sr_flat.shape),
-                self.rw_flat.data_ptr(),
+                None if rw is None else rw.data_ptr(),
             )
             cache = self._view_cache
             if cache is None or cache[0] != key:
-                cache = (key, self._make_views(self.sr_flat.detach(), self.rw_flat.detach()))
+                cache = (key, self._make_views(self.sr_flat.detach(), None if rw is None else rw.detach()))
                 self._view_cache = cache
             return cache[1]
         return self._make_views(sr_flat, rw_flat)
 
-    def _make_views(self, sr: torch.Tensor, rw: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _make_views(self, sr: torch.Tensor, rw: torch.Tensor | None) -> dict[str, torch.Tensor]:
         b, a, h = sr.shape[0], self.num_actions, self.layout.hidden
         # (B * A * sr_rows, H) and (B * rw_rows, H): row g * sr_rows + s is w1[s] of network g
-        out = {"sr_rows": sr.view(-1, h), "rw_rows": rw.view(-1, h)}
+        out = {"sr_rows": sr.view(-1, h)}
         for name, (off, shape) in self.layout.sr.items():
             out["sr_" + name] = sr[:, :, off : off + math.prod(shape)].view(b, a, *shape)
-        for name, (off, shape) in self.layout.rw.items():
-            out["rw_" + name] = rw[:, 0, off : off + math.prod(shape)].view(b, *shape)
+        if rw is not None:  # networks without a reward model (targets) have only the sr_* views
+            out["rw_rows"] = rw.view(-1, h)
+            for name, (off, shape) in self.layout.rw.items():
+                out["rw_" + name] = rw[:, 0, off : off + math.prod(shape)].view(b, *shape)
         return out
 
     # ------------------------------------------------------------------ maths
@@ -248,14 +267,15 @@ class BatchedSRNetworks(nn.Module):
 
     # ------------------------------------------------------------------ growth
     def grown_blocks(
-        self, sr: torch.Tensor, rw: torch.Tensor, n_new: int, *, fill_new: bool
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Copies of the blocks laid out for ``n_new`` states.
+        self, sr: torch.Tensor, rw: torch.Tensor | None, n_new: int, *, fill_new: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Copies of the blocks laid out for ``n_new`` states (``rw=None`` gives ``None`` back).
 
         Old weights keep their values. With ``fill_new``: new SR input rows and new reward-MLP input rows
-        get Glorot values (drawn from the agent's seed and ``n_new``); new SR output columns and new
-        linear-reward weights start at zero, so every old state's SR, reward and Q are unchanged.
-        Without ``fill_new`` every new entry is zero (Adam moments).
+        get Glorot values (drawn from the agent's seed and ``n_new``; one draw shared by the A action
+        networks with ``identical_init``); new SR output columns and new linear-reward weights start at
+        zero, so every old state's SR, reward and Q are unchanged. Without ``fill_new`` every new entry
+        is zero (Adam moments).
         """
         old, new = self.layout, self.layout.resized(n_new)
         b, h, n0 = sr.shape[0], old.hidden, old.n
@@ -265,7 +285,11 @@ class BatchedSRNetworks(nn.Module):
             (sr, old.sr, new.sr, new.sr_size, ("w1",)),
             (rw, old.rw, new.rw, new.rw_size, ("w1",)),
         ):
+            if block is None:
+                out.append(None)
+                continue
             g = block.shape[1]
+            g_draw = 1 if self.identical_init else g
             dst_block = block.new_zeros(b, g, size_new)
             for name, (off, shape) in lay_old.items():
                 off_new, shape_new = lay_new[name]
@@ -274,8 +298,8 @@ class BatchedSRNetworks(nn.Module):
                 dst[(slice(None), slice(None)) + tuple(slice(0, s) for s in shape)] = src
                 if fill_new and name in glorot_names:
                     for bb, gen in enumerate(gens):  # growth events are rare; not a hot path
-                        vals = _glorot(gen, n_new, h, (g, n_new - n0, h), block.dtype)
-                        dst[bb, :, n0:] = vals.to(block.device)
+                        vals = _glorot(gen, n_new, h, (g_draw, n_new - n0, h), block.dtype)
+                        dst[bb, :, n0:] = vals.to(block.device)  # (1, ...) broadcasts over the A nets
                 dst_block[:, :, off_new : off_new + math.prod(shape_new)] = dst.reshape(b, g, -1)
             out.append(dst_block)
         return out[0], out[1]
@@ -285,7 +309,8 @@ class BatchedSRNetworks(nn.Module):
         """Enlarge to ``n_new`` states, keeping every learned value (see :meth:`grown_blocks`)."""
         if n_new <= self.n_states:
             return
-        sr, rw = self.grown_blocks(self.sr_flat.detach(), self.rw_flat.detach(), n_new, fill_new=True)
+        rw = None if self.rw_flat is None else self.rw_flat.detach()
+        sr, rw = self.grown_blocks(self.sr_flat.detach(), rw, n_new, fill_new=True)
         self.layout = self.layout.resized(n_new)
         self._set_blocks(sr, rw)
 
@@ -319,6 +344,8 @@ class BatchedSRNetworks(nn.Module):
                     state_dict[key] = torch.nn.functional.pad(t, (0, size - raw))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        if self.rw_flat is None:  # checkpoints that still hold the (never read) target reward model
+            state_dict.pop(prefix + "rw_flat", None)
         self.pad_saved_blocks(state_dict, [prefix + "sr_flat"], [prefix + "rw_flat"])
         n_saved = self.saved_state_count(state_dict, prefix)
         if n_saved is not None and n_saved > self.n_states:

@@ -274,15 +274,15 @@ class TrueExploration(ActionPolicy):
         known_key: str = "known_action_mask",
         **kwargs,
     ) -> None:
+        if not isinstance(policy, ActionPolicy):  # before reading its attributes below
+            raise ValueError(f"policy: expected an ActionPolicy, got {type(policy).__name__}")
+        if isinstance(policy, TrueExploration):
+            raise ValueError("policy: TrueExploration cannot wrap another TrueExploration")
         kwargs.setdefault("seed", policy.seed)
         kwargs.setdefault("action_encoding", policy.action_encoding)
         kwargs.setdefault("num_actions", policy.num_actions)
         kwargs.setdefault("node_key", policy.node_key)
         super().__init__(mask_key=known_key, **kwargs)
-        if not isinstance(policy, ActionPolicy):
-            raise ValueError(f"policy: expected an ActionPolicy, got {type(policy).__name__}")
-        if isinstance(policy, TrueExploration):
-            raise ValueError("policy: TrueExploration cannot wrap another TrueExploration")
         if not 0.0 <= float(tau) <= 1.0:
             raise ValueError(f"tau: expected in [0, 1], got {tau}")
         self.policy = policy

@@ -108,12 +108,15 @@ def sr_targets(
     gamma: float,
     ignore_terminal: bool = True,
     follow_up_state: bool = False,
+    terminal_target: str = "phi",
     index: ReplayIndex | None = None,
 ) -> torch.Tensor:
     """SR targets ``y = phi + gamma psi_target[a*](s')`` with ``a* = argmax_a' R(psi_target[a'](s'))``.
 
     nets: online :class:`BatchedSRNetworks` (its reward model ranks the actions); target: target networks.
-    node, next_node: (B, K) int64; terminal: (B, K) bool (used only when ``ignore_terminal=False``).
+    node, next_node: (B, K) int64; terminal: (B, K) bool (used only when ``ignore_terminal=False``: the
+    target of a terminal transition is ``phi``, or ``phi(s) + gamma phi(s')`` with
+    ``terminal_target="cobel"`` and ``follow_up_state=False``, CoBeL-RL 3.0.1's).
     Returns y: (B, K, n). Ties in ``argmax`` go to the first action.
     """
     b, k = node.shape
@@ -130,6 +133,8 @@ def sr_targets(
     y = torch.index_select(psi.view(g * k, n), 0, pick).view(b, k, n).mul_(gamma)
     if not ignore_terminal:
         y.mul_((~terminal).to(y.dtype).unsqueeze(-1))
+        if terminal_target == "cobel" and not follow_up_state:
+            y.view(-1).index_add_(0, (idx.phi + next_node).view(-1), terminal.to(y.dtype).view(-1) * gamma)
     feat = next_node if follow_up_state else node
     y.view(-1).index_add_(0, (idx.phi + feat).view(-1), idx.ones)
     return y

@@ -234,8 +234,8 @@ if numba is not None:
     @_njit
     def _replay_agents(
         node, action, reward, next_node, terminal, active,
-        sr, rw, tsr, trw, m_sr, v_sr, m_rw, v_rw, st_sr, st_rw, loss_sr, loss_rw,
-        lay, hd, linear, ignore_terminal, follow_up, gamma, lr, beta1, beta2, eps, tau, fast,
+        sr, rw, tsr, m_sr, v_sr, m_rw, v_rw, st_sr, st_rw, loss_sr, loss_rw,
+        lay, hd, linear, ignore_terminal, cobel_terminal, follow_up, gamma, lr, beta1, beta2, eps, tau, fast,
     ):  # fmt: skip
         b_n, k_n = node.shape
         a_n = sr.shape[1]
@@ -310,6 +310,8 @@ if numba is not None:
                 if not ignore_terminal and terminal[b, k]:  # torch: y * (~terminal)
                     for j in range(n):
                         yk[j] = yk[j] * zero
+                    if cobel_terminal and not follow_up:  # CoBeL-RL: phi(s) + gamma phi(s')
+                        yk[next_node[b, k]] += gam
                 f = next_node[b, k] if follow_up else node[b, k]
                 yk[f] += one
             # ---- online SR networks: each sample through its own action's network
@@ -424,7 +426,6 @@ if numba is not None:
                 _adam(r_blk, g_rw, m_rw[b, 0], v_rw[b, 0], float(st_rw[b, 0]), lr, beta1, beta2, eps)
                 for a in range(a_n):
                     _lerp(tsr[b, a], sr[b, a], tau)
-                _lerp(trw[b, 0], r_blk, tau)
 
 
 if numba is not None:
@@ -490,7 +491,7 @@ def _views(agent) -> tuple:
     nets, tgt = agent.networks, agent.target_networks
     opt_sr, opt_rw = agent.optimizer_sr, agent.optimizer_reward
     tensors = (
-        nets.sr_flat, nets.rw_flat, tgt.sr_flat, tgt.rw_flat, opt_sr.exp_avg, opt_sr.exp_avg_sq,
+        nets.sr_flat, nets.rw_flat, tgt.sr_flat, opt_sr.exp_avg, opt_sr.exp_avg_sq,
         opt_rw.exp_avg, opt_rw.exp_avg_sq, opt_sr.steps, opt_rw.steps,
     )  # fmt: skip
     lay = nets.layout
@@ -543,7 +544,8 @@ def replay_numba(agent, node, action, reward, next_node, terminal, active, threa
     outs = (loss_sr.numpy(), loss_rw.numpy())
     lr, beta1, beta2, eps = opt_sr._hyper()
     scalars = (
-        lay_arr, lay.hidden, lay.reward_model == "linear", loss.ignore_terminal, loss.follow_up_state,
+        lay_arr, lay.hidden, lay.reward_model == "linear", loss.ignore_terminal,
+        loss.terminal_target == "cobel", loss.follow_up_state,
         loss.gamma, lr, beta1, beta2, eps, agent.tau, dtype == torch.float32,
     )  # fmt: skip
 

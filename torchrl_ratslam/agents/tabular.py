@@ -87,8 +87,10 @@ class TabularSR(NodeAgent):
     @torch.no_grad()
     def learn(self, node, action, reward, next_node, terminal, active=None):
         """TD updates from (B, K) transitions, applied in order along K."""
+        node, action, reward, next_node, terminal = self._check_transitions(
+            node, action, reward, next_node, terminal
+        )
         act = self._active(active)
-        self._check_nodes(torch.cat([node, next_node], 1))
         bi = _bk_index(self.n_agents, self.device)
         n = self.n_states
         for k in range(node.shape[1]):  # sequential replay samples; agents vectorised
@@ -182,8 +184,11 @@ class DynaQ(NodeAgent):
 
     @torch.no_grad()
     def learn(self, node, action, reward, next_node, terminal, active=None):
+        """Q-learning updates from (B, K) transitions, applied in order along K."""
+        node, action, reward, next_node, terminal = self._check_transitions(
+            node, action, reward, next_node, terminal
+        )
         act = self._active(active)
-        self._check_nodes(torch.cat([node, next_node], 1))
         bi = _bk_index(self.n_agents, self.device)
         for k in range(node.shape[1]):  # sequential replay samples; agents vectorised
             s, a, s2 = node[:, k], action[:, k], next_node[:, k]

@@ -21,6 +21,7 @@ import gymnasium as gym
 from .batched_env import BatchedMazeEnv
 from .datasets import DatasetError, RosBagDataset, VideoOdometryDataset, read_odometry_csv
 from .exploration import exploration_actions, exploration_order
+from .graph_env import GraphEnv
 from .gym_env import MazeEnv
 from .layouts import (
     ACTION_DELTAS,
@@ -46,6 +47,7 @@ __all__ = [
     "BatchedMazeEnv",
     "DatasetError",
     "FIGURE_EIGHT_LOOPS",
+    "GraphEnv",
     "GridLayout",
     "LAYOUTS",
     "LayoutError",

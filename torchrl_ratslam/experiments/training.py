@@ -145,7 +145,6 @@ def train(
         )
     if policy is not None:
         agent.policy = policy
-    _outer_policy(agent).action_encoding = _action_encoding(env)
     n_env = batch[0] if batch else 1
     if memory is None:
         memory = make_table_buffer(
@@ -178,15 +177,22 @@ def train(
 
     if seed is not None:
         env.set_seed(int(seed))
-    collector = Collector(
-        env,
-        agent,
-        frames_per_batch=n_env,
-        total_frames=-1,
-        max_frames_per_traj=max_steps if max_steps is not None else None,
-        use_buffers=False,
-        auto_register_policy_transforms=False,
-    )
+    outer = _outer_policy(agent)
+    own_encoding = outer.action_encoding  # the env's encoding while training; the policy's own afterwards
+    outer.action_encoding = _action_encoding(env)
+    try:
+        collector = Collector(
+            env,
+            agent,
+            frames_per_batch=n_env,
+            total_frames=-1,
+            max_frames_per_traj=max_steps if max_steps is not None else None,
+            use_buffers=False,
+            auto_register_policy_transforms=False,
+        )
+    except BaseException:
+        outer.action_encoding = own_encoding
+        raise
     done_trials = stats.done
     logged = int(done_trials.min())
     last_ckpt = logged
@@ -254,6 +260,7 @@ def train(
     finally:
         collector.shutdown()
         bar.close()
+        outer.action_encoding = own_encoding
     shape = (trials, *batch)
     return TrainResult(
         lat.reshape(shape),

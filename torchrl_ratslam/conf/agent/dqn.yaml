@@ -9,5 +9,7 @@ dtype: float32
 replay_batch_size: 32
 replays_per_step: 1
 memory: table
+replay_states: known     # known | all (max_nodes states, CoBeL-RL)
+unvisited_terminal: false
 seed: 0
 max_nodes: 64
