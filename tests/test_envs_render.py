@@ -1,7 +1,11 @@
-"""Renderer and ray casting: conventions, exact rotation equivariance, geometry against closed forms."""
+"""Renderer and ray casting: conventions, exact rotation equivariance, geometry against closed forms; the
+sign of the panoramic view-template angle on rendered panoramas."""
+
+import math
 
 import numpy as np
 import pytest
+import torch
 
 from torchrl_ratslam.envs import (
     TOLMAN_LAYOUT,
@@ -13,6 +17,7 @@ from torchrl_ratslam.envs import (
     cast_grid,
     cast_segments,
 )
+from torchrl_ratslam.ratslam import LocalViewCells, RatSLAMConfig
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +145,32 @@ def test_image_noise_is_seeded():
     assert SensorNoise().image(img, np.random.default_rng(0)) is img
     with pytest.raises(ValueError, match="image_std"):
         SensorNoise(image_std=-1.0)
+
+
+@pytest.mark.parametrize("k", [1, 5, 16, -7, 32])
+def test_turn_gives_vt_rad_plus_delta_under_the_maze_preset(tolman, k):
+    """The renderer's columns run clockwise (``th + fov/2 - (c + 0.5) pitch``), so a turn by +delta
+    (counter-clockwise) moves the panorama to higher columns. The maze preset reads panoramas in that
+    order (``vt_panoramic_column_order="cw"``) and reports vt_rad = +delta, the heading change the pose
+    cells add to the template's stored heading; OpenRatSLAM's comparison ("ccw") gives -delta on them."""
+    lay, world, r = tolman
+    cfg = RatSLAMConfig.from_preset("maze")
+    assert cfg.vt_panoramic_column_order == "cw" and cfg.template_x_size == r.width // 4
+    delta = k * 4 * r.col_pitch  # k template columns of 4 image columns
+    poses = _cell_poses(lay, world, th=0.7)[[0, 11, 30]]
+    turned = poses.copy()
+    turned[:, 2] += delta
+    before, after = torch.from_numpy(r.render(poses)), torch.from_numpy(r.render(turned))
+
+    def wrap(a):  # to (-pi, pi]
+        a = math.remainder(a, 2 * math.pi)
+        return a + 2 * math.pi if a <= -math.pi else a
+
+    for order, want in (("cw", wrap(delta)), ("ccw", wrap(-delta))):
+        lv = LocalViewCells(cfg.replace(vt_panoramic_column_order=order), 3, dtype=torch.float64)
+        lv.step(before)
+        out = lv.step(after)
+        assert out["template_id"].tolist() == [0, 0, 0] and not out["new_template"].any()
+        assert float(out["vt_error"].max()) < 1e-12  # whole column pitches: the same rays, rolled
+        assert out["vt_rad"].tolist() == pytest.approx([want] * 3, abs=1e-12), order
+    assert wrap(delta) == pytest.approx(k / 64 * 2 * math.pi if k != 32 else math.pi)

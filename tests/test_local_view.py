@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchrl_ratslam.ratslam import LocalViewCells, RatSLAMConfig, VisualOdometry
+from torchrl_ratslam.ratslam import LocalViewCells, RatSLAMConfig, VisualOdometry, local_view
 
 pytestmark = pytest.mark.usefixtures("backend")  # numba kernels and tensor path alike
 
@@ -20,8 +20,38 @@ def _smooth_image(g: torch.Generator, h: int = 32, w: int = 128) -> torch.Tensor
     return (img * 255).to(torch.uint8)
 
 
+def _wrap(a: float) -> float:
+    """``a`` wrapped to (-pi, pi]."""
+    r = math.remainder(a, 2 * math.pi)
+    return r + 2 * math.pi if r <= -math.pi else r
+
+
+def _offset_errors(cur: torch.Tensor, tmpl: torch.Tensor, lv: LocalViewCells, profile: bool = False):
+    """Mean absolute error at every offset of ``lv.offsets`` (a list), by index arithmetic: panoramic
+    ``current[c]`` against ``template[(c + o) mod X]`` ("ccw", OpenRatSLAM) or ``current[(c + o) mod X]``
+    against ``template[c]`` ("cw"); otherwise current columns ``[S, X - S)`` against template columns
+    ``[o, o + X - 2S)``. ``profile``: compare the column means instead (the column lower bound)."""
+    c = lv.config
+    tx = c.template_x_size
+    if profile:
+        cur, tmpl = cur.mean(0, keepdim=True), tmpl.mean(0, keepdim=True)
+    offs = torch.tensor(lv.offsets.tolist())
+    if c.vt_panoramic:
+        idx = (torch.arange(tx)[None, :] + offs[:, None]) % tx  # (n_off, X): (c + o) mod X
+        if c.vt_panoramic_column_order == "ccw":
+            a, b = cur[:, None, :], tmpl[:, idx]
+        else:
+            a, b = cur[:, idx], tmpl[:, None, :]
+    else:
+        S = c.vt_shift_match
+        idx = offs[:, None] + torch.arange(tx - 2 * S)[None, :]  # (n_off, w): o + c
+        a, b = cur[:, None, S : tx - S], tmpl[:, idx]
+    return (a - b).abs().mean(dim=(0, 2)).tolist()
+
+
 def _exhaustive(lv: LocalViewCells, view: torch.Tensor) -> tuple[int, float, float]:
-    """Reference matcher: loops over every template and offset (stream 0)."""
+    """Reference matcher: every template (a loop) at every offset (stream 0); ties: lowest template id,
+    then lowest offset."""
     c = lv.config
     tx = c.template_x_size
     best = (math.inf, -1, 0)
@@ -30,12 +60,7 @@ def _exhaustive(lv: LocalViewCells, view: torch.Tensor) -> tuple[int, float, flo
         cur = view[0].double()
         if abs(float(T.mean() - cur.mean())) > c.vt_match_threshold + 0.005:
             continue
-        for o in lv.offsets.tolist():
-            if c.vt_panoramic:
-                err = float((torch.roll(cur, -o, dims=1) - T).abs().mean())
-            else:
-                S = c.vt_shift_match
-                err = float((cur[:, S : tx - S] - T[:, o : o + tx - 2 * S]).abs().mean())
+        for o, err in zip(lv.offsets.tolist(), _offset_errors(cur, T, lv), strict=True):
             if err < best[0] - 1e-12:
                 best = (err, t, o)
     if best[0] > c.vt_match_threshold:
@@ -89,21 +114,64 @@ def test_different_image_makes_new_template():
     assert int(lv.num_templates[0]) == 2
 
 
-@pytest.mark.parametrize("shift_cols", [0, 8, 37, -20, 64])
-def test_panoramic_circular_shift_gives_relative_angle(shift_cols):
+@pytest.mark.parametrize("order", ["ccw", "cw"])
+@pytest.mark.parametrize("shift_cols", [0, 8, 37, -20, 32, 64])
+def test_panoramic_circular_shift_gives_relative_angle(shift_cols, order):
+    """Content moved ``s`` template columns to the right: ``current[c + s] = template[c]``. OpenRatSLAM's
+    comparison (current[c] with template[c + o]) matches at ``o = -s mod 64`` and reports ``-s`` columns;
+    the "cw" comparison (current[c + o] with template[c]) matches at ``o = s``. Half a turn is +pi."""
     g = torch.Generator().manual_seed(3)
-    cfg = RatSLAMConfig(vt_panoramic=True, template_x_size=64, template_y_size=16, vt_step_match=1)
-    lv = LocalViewCells(cfg, 1)
+    cfg = RatSLAMConfig(
+        vt_panoramic=True,
+        vt_panoramic_column_order=order,
+        template_x_size=64,
+        template_y_size=16,
+        vt_step_match=1,
+    )
+    lv = LocalViewCells(cfg, 1, dtype=torch.float64)
     img = _smooth_image(g, 32, 256)
     lv.step(img[None])
     turned = torch.roll(img, shift_cols * 4, dims=1)  # 4 image columns per template column
     out = lv.step(turned[None])
-    assert int(out["template_id"]) == 0
-    expect = math.remainder(shift_cols / 64 * 2 * math.pi, 2 * math.pi)
-    step = 2 * math.pi / 64
-    diff = abs(math.remainder(float(out["vt_rad"]) - expect, 2 * math.pi))
-    assert diff <= step + 1e-6
-    assert -math.pi < float(out["vt_rad"]) <= math.pi
+    assert int(out["template_id"]) == 0 and float(out["vt_error"]) == 0.0
+    o = (shift_cols if order == "cw" else -shift_cols) % 64
+    rad = o / 64 * 2.0 * math.pi  # OpenRatSLAM's formula and order of operations
+    expect = rad - 2.0 * math.pi if rad > math.pi else rad
+    assert float(out["vt_rad"]) == expect  # bit-equal in float64
+    sign = 1 if order == "cw" else -1
+    assert expect == pytest.approx(_wrap(sign * shift_cols / 64 * 2 * math.pi), abs=1e-12)
+
+
+def test_panoramic_sign_on_a_one_hot_view():
+    """A single bright column at template column 1, now at column 4. OpenRatSLAM ("ccw") compares
+    current[c] with template[(c + o) mod 8]: the bright columns meet at 4 + o = 1 (mod 8), o = 5, so
+    vt_rad = 5/8 * 2 pi - 2 pi = -3 pi / 4; "cw" compares current[(c + o) mod 8] with template[c]: 1 + o = 4,
+    o = 3, vt_rad = +3 pi / 4. Every other offset misses by 2 bright cells of 16 (error 0.25)."""
+    tmpl = torch.zeros(1, 2, 8, dtype=torch.float64)
+    tmpl[0, :, 1] = 1.0
+    cur = torch.zeros(1, 2, 8, dtype=torch.float64)
+    cur[0, :, 4] = 1.0
+    for order, rad in (("ccw", 5 / 8 * 2.0 * math.pi - 2.0 * math.pi), ("cw", 3 / 8 * 2.0 * math.pi)):
+        cfg = RatSLAMConfig(
+            vt_panoramic=True,
+            vt_panoramic_column_order=order,
+            template_x_size=8,
+            template_y_size=2,
+            vt_step_match=1,
+            vt_match_threshold=0.1,
+        )
+        lv = LocalViewCells(cfg, 1, dtype=torch.float64)
+        lv.step_view(tmpl)
+        out = lv.step_view(cur)
+        assert int(out["template_id"]) == 0 and float(out["vt_error"]) == 0.0
+        assert float(out["vt_rad"]) == rad
+        assert rad == pytest.approx({"ccw": -0.75, "cw": 0.75}[order] * math.pi)
+        shifted = cur.clone()
+        shifted[0, :, 4], shifted[0, :, 3] = 0.0, 1.0  # content one column to the left (lower index)
+        tid, err, r = lv.match(shifted)
+        assert int(tid) == 0 and float(err) == 0.0
+        # "ccw": 3 + o = 1, o = 6, -pi/2; "cw": 1 + o = 3, o = 2, +pi/2
+        assert float(r) == pytest.approx({"ccw": -0.5, "cw": 0.5}[order] * math.pi, abs=1e-12)
 
 
 @pytest.mark.parametrize("shift", [-4, -2, 3, 4])
@@ -146,20 +214,84 @@ def test_normalisation_and_patch_normalisation_hand_worked():
     view = lv.preprocess(torch.tensor([[[0.1, 0.2, 0.3]]]))
     assert torch.allclose(view, torch.tensor([[[0.25, 0.5, 0.75]]]), atol=1e-6)  # mean 0.2 -> 0.5
     cfg = RatSLAMConfig(template_x_size=3, template_y_size=1, vt_shift_match=0, vt_patch_normalise=1)
-    lv = LocalViewCells(cfg, 1)
-    view = lv.preprocess(torch.tensor([[[0.0, 0.3, 0.9]]]))
-    # pixel 0: window {0, 0.3}: mu 0.15, sigma 0.15 -> ((0-0.15)/0.15+3)/6 = 1/3
-    # pixel 1: window {0, .3, .9}: mu 0.4, sigma sqrt(0.14) -> ((0.3-0.4)/0.37417+3)/6
-    s1 = math.sqrt(((0 - 0.4) ** 2 + (0.3 - 0.4) ** 2 + (0.9 - 0.4) ** 2) / 3)
-    expect = [1 / 3, ((0.3 - 0.4) / s1 + 3) / 6, ((0.9 - 0.6) / 0.3 + 3) / 6]
-    assert view[0, 0].tolist() == pytest.approx(expect, abs=1e-5)
+    lv = LocalViewCells(cfg, 1, dtype=torch.float64)
+    view = lv.preprocess(torch.tensor([[[0.0, 0.3, 0.9]]], dtype=torch.float64))
+    # 3x3 windows with clamped indices: the single row repeats 3 times and the edge column once more.
+    # cell 0: {0, 0, 0.3}: mu 0.1, sigma sqrt(0.02), z = -1/sqrt(2)   (in-image only would give 1/3)
+    # cell 1: {0, 0.3, 0.9}: mu 0.4, sigma sqrt(0.14)
+    # cell 2: {0.3, 0.9, 0.9}: mu 0.7, sigma sqrt(0.08), z = +1/sqrt(2)
+    s1 = math.sqrt(0.14)
+    expect = [(3 - 1 / math.sqrt(2)) / 6, ((0.3 - 0.4) / s1 + 3) / 6, (3 + 1 / math.sqrt(2)) / 6]
+    assert view[0, 0].tolist() == pytest.approx(expect, abs=1e-12)
 
 
-@pytest.mark.parametrize("panoramic", [False, True])
-def test_pruned_matcher_equals_exhaustive_search(panoramic):
+def test_patch_normalisation_clamps_window_indices_in_both_directions():
+    """2 x 3 template, p = 1: the window of cell (0, 0) has row indices {0, 0, 1} and column indices
+    {0, 0, 1}, so cell (0, 0) counts 4 times, (0, 1) and (1, 0) twice, (1, 1) once (of 9). With values
+    a = b = c = 0, d = 0.9: mu = 0.1, sigma^2 = (8 * 0.01 + 0.64) / 9 = 0.08, z(a) = -1 / (2 sqrt 2).
+    Averaging the in-image cells only would give mu = 0.225 and about 0.404 instead."""
+    cfg = RatSLAMConfig(template_x_size=3, template_y_size=2, vt_shift_match=0, vt_patch_normalise=1)
+    lv = LocalViewCells(cfg, 1, dtype=torch.float64)
+    v = torch.tensor([[[0.0, 0.0, 0.5], [0.0, 0.9, 0.5]]], dtype=torch.float64)
+    out = lv.preprocess(v)
+    assert float(out[0, 0, 0]) == pytest.approx((3 - 1 / (2 * math.sqrt(2))) / 6, abs=1e-12)
+    # cell (1, 2): rows {0, 1, 1}, columns {1, 2, 2}: weights (0,1):1 (0,2):2 (1,1):2 (1,2):4 ->
+    # values 0 x1, 0.5 x6, 0.9 x2: mu = 4.8 / 9, z = (0.5 - mu) / sigma
+    vals = [0.0] + [0.5] * 6 + [0.9] * 2
+    mu = sum(vals) / 9
+    sd = math.sqrt(sum((x - mu) ** 2 for x in vals) / 9)
+    assert float(out[0, 1, 2]) == pytest.approx(((0.5 - mu) / sd + 3) / 6, abs=1e-12)
+    # a window wider than the template (p = 3: 7 x 7 on 2 x 3) still clamps: for cell (0, 0) the row
+    # indices -3..3 become 0 x4, 1 x3 and the column indices 0 x4, 1 x1, 2 x2
+    big = LocalViewCells(cfg.replace(vt_patch_normalise=3), 1, dtype=torch.float64).preprocess(v)
+    w = torch.tensor([[4.0], [3.0]], dtype=torch.float64) * torch.tensor([[4.0, 1.0, 2.0]])
+    mu = float((w * v[0]).sum() / 49)
+    sd = math.sqrt(float((w * (v[0] - mu) ** 2).sum() / 49))
+    assert float(big[0, 0, 0]) == pytest.approx(((0.0 - mu) / sd + 3) / 6, abs=1e-12)
+
+
+def test_patch_normalisation_flat_windows_and_min_std():
+    """Flat windows (all cells equal) give 0.5, the limit of z = 0; OpenRatSLAM's result there is
+    rounding noise (1/3 or 2/3) or, with an exact mean, 0/0 clipped to 1. ``sigma < min_std`` gives 0.5
+    (strict, as OpenRatSLAM)."""
+    cfg = RatSLAMConfig(template_x_size=5, template_y_size=1, vt_shift_match=0, vt_patch_normalise=1)
+    v = torch.tensor([[[0.2, 0.2, 0.2, 0.7, 0.7]]], dtype=torch.float64)
+    out = LocalViewCells(cfg, 1, dtype=torch.float64).preprocess(v)
+    # windows {.2,.2,.2} {.2,.2,.2} {.2,.2,.7} {.2,.7,.7} {.7,.7,.7}; sigma of the mixed ones sqrt(1/18)
+    z = (0.5 / 3) / math.sqrt(1 / 18)  # = 1/sqrt(2)
+    assert out[0, 0].tolist() == pytest.approx([0.5, 0.5, (3 - z) / 6, (3 + z) / 6, 0.5], abs=1e-12)
+    sigma = math.sqrt(0.5**2 * 2 / 9)  # 0.2357...
+    above = LocalViewCells(cfg.replace(vt_min_patch_normalisation_std=0.24), 1, dtype=torch.float64)
+    assert above.preprocess(v)[0, 0].tolist() == [0.5] * 5  # sigma < 0.24 everywhere
+    below = LocalViewCells(cfg.replace(vt_min_patch_normalisation_std=0.23), 1, dtype=torch.float64)
+    assert below.preprocess(v)[0, 0].tolist() == pytest.approx(out[0, 0].tolist(), abs=1e-12)
+    assert 0.23 < sigma < 0.24
+    # values that the summation order cannot reproduce exactly (0.1 * 9 / 9 != 0.1) are still flat
+    f = LocalViewCells(cfg, 1, dtype=torch.float32).preprocess(torch.full((1, 1, 5), 0.1))
+    assert f.tolist() == [[[0.5] * 5]]
+
+
+def test_patch_normalisation_backends_agree():
+    """The numba kernel and the tensor path: same float64 operations (summation order aside)."""
+    from torchrl_ratslam.ratslam.local_view import _patch_normalise
+
+    g = torch.Generator().manual_seed(9)
+    for shape, p in (((3, 16, 64), 2), ((2, 3, 4), 2), ((1, 2, 2), 5), ((2, 10, 60), 1)):
+        v = torch.rand(shape, generator=g, dtype=torch.float64)
+        v[0, :, : min(3, shape[2])] = 0.3  # flat windows too
+        a, b = _patch_normalise(v, p, 0.0), _patch_normalise(v, p, 0.0, numba=True)
+        assert float((a - b).abs().max()) < 1e-14
+        assert torch.equal(a == 0.5, b == 0.5)
+        a32 = _patch_normalise(v.float(), p, 0.0)
+        assert a32.dtype == torch.float32 and float((a32.double() - a).abs().max()) < 1e-7
+
+
+@pytest.mark.parametrize(("panoramic", "order"), [(False, "ccw"), (True, "ccw"), (True, "cw")])
+def test_pruned_matcher_equals_exhaustive_search(panoramic, order):
     g = torch.Generator().manual_seed(5)
     cfg = RatSLAMConfig(
         vt_panoramic=panoramic,
+        vt_panoramic_column_order=order,
         template_x_size=32,
         template_y_size=6,
         vt_shift_match=3,
@@ -260,19 +392,38 @@ def _column_bound_min(lv: LocalViewCells, view: torch.Tensor, s: int) -> float:
         T = lv.templates[s, t].double()
         if abs(float(T.mean() - cur.mean())) > c.vt_match_threshold + 0.005:
             continue
-        for o in lv.offsets.tolist():
-            shifted = torch.roll(cur, -o, dims=1)
-            best = min(best, float((shifted.mean(0) - T.mean(0)).abs().mean()))
+        best = min(best, *_offset_errors(cur, T, lv, profile=True))
     return best
 
 
-@pytest.mark.parametrize(("tx", "step"), [(32, 1), (30, 1), (31, 1), (64, 2)])
-def test_panoramic_batched_matcher_equals_exhaustive_search(tx, step):
+@pytest.mark.parametrize(
+    ("tx", "step", "order", "patch", "dense"),
+    [
+        (32, 1, "ccw", 0, False),
+        (30, 1, "cw", 0, False),
+        (30, 1, "cw", 0, True),
+        (31, 1, "ccw", 0, False),
+        (64, 2, "ccw", 0, False),
+        (64, 2, "cw", 0, False),
+        (32, 1, "ccw", 2, True),
+    ],
+)
+def test_panoramic_batched_matcher_equals_exhaustive_search(tx, step, order, patch, dense, monkeypatch):
     """Several streams at once (coarse block bound for tx = 32, 30, 64; none for the prime 31): exact
-    revisits, rotated and noisy revisits, novel views and views no template's mean is near."""
+    revisits, rotated and noisy revisits, novel views and views no template's mean is near. ``dense``:
+    the tensor path scores every pair by one cdist (as it does when most pairs are candidates, e.g.
+    with patch normalised templates, whose means are all near 0.5)."""
+    if dense:
+        monkeypatch.setattr(local_view, "_DENSE_PAIRS", 1 << 40)
     g = torch.Generator().manual_seed(11 + tx)
     cfg = RatSLAMConfig(
-        vt_panoramic=True, template_x_size=tx, template_y_size=5, vt_step_match=step, vt_match_threshold=0.05
+        vt_panoramic=True,
+        vt_panoramic_column_order=order,
+        template_x_size=tx,
+        template_y_size=5,
+        vt_step_match=step,
+        vt_match_threshold=0.05,
+        vt_patch_normalise=patch,
     )
     B = 4
     lv = LocalViewCells(cfg, B)

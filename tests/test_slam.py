@@ -315,6 +315,17 @@ def test_python_float_odometry_keeps_double_precision():
     assert float(slam.experience_map.accum_time[0]) in (0.0, 0.1)
 
 
+def test_default_configuration_is_warning_free():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        RatSLAM()
+        slam = RatSLAM("openratslam", dtype=torch.float64)
+        slam.step(None, vtrans=0.1, vrot=0.0, dt=0.1)
+        slam.step(torch.zeros(60, 80, dtype=torch.uint8), vtrans=0.1, vrot=0.0, dt=0.1)
+
+
 def test_inactive_streams_are_untouched_and_clear_restarts():
     frames = _loop_frames(12, seed=14, laps=1)
     slam = RatSLAM(CFG, batch_size=(2,))

@@ -56,6 +56,7 @@ import math
 import warnings
 
 import torch
+import torch.nn.functional as F
 
 from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
@@ -64,6 +65,7 @@ from torchrl_ratslam.ratslam.cpu_kernels import local_view as lv_kernels
 __all__ = ["LocalViewCells", "image_to_grey"]
 
 _LB_SLACK = 1e-5  # float rounding allowance between the lower bound and the exact error
+_DENSE_PAIRS = 4  # tensor path, panoramic: all pairs by cdist once 1 / _DENSE_PAIRS are candidates
 
 
 def image_to_grey(images: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -137,13 +139,10 @@ class LocalViewCells:
                 self._starts = tx - self.offsets
                 self._start_sel = self._starts
         else:
-            if 2 * self.shift >= tx:  # only reachable with template_x_size == 1 (OpenRatSLAM's code default)
+            if 2 * self.shift >= tx:
+                # only reachable with template_x_size == 1 (OpenRatSLAM's code default; RatSLAMConfig
+                # refuses it for wider templates): a one-column template has no shift to compare
                 self.shift = (tx - 1) // 2
-                warnings.warn(
-                    f"LocalViewCells: vt_shift_match={config.vt_shift_match} leaves no overlap for "
-                    f"template_x_size={tx}; using {self.shift}",
-                    stacklevel=2,
-                )
             self.offsets = torch.arange(0, 2 * self.shift + 1, config.vt_step_match, device=self.device)
             if self.shift % config.vt_step_match:
                 warnings.warn(
@@ -153,6 +152,9 @@ class LocalViewCells:
                     stacklevel=2,
                 )
         self.profiles = self._profiles(self.templates)
+        # per-stream bounds of the numba exact-error kernel (float64, CPU): the threshold, or none
+        self._thr_bound = torch.full((self.B,), config.vt_match_threshold + _LB_SLACK, dtype=torch.float64)
+        self._no_bound = torch.full((self.B,), math.inf, dtype=torch.float64)
 
     # ------------------------------------------------------------------------------ preprocessing
     def crop_bounds(self, height: int, width: int) -> tuple[int, int, int, int]:
@@ -199,7 +201,8 @@ class LocalViewCells:
             view = crop.reshape(-1, ty, by, tx, bx).mean(dim=(2, 4))
         if c.vt_normalisation > 0:
             mean = view.mean(dim=(1, 2), keepdim=True)
-            scaled = torch.clamp(view * (c.vt_normalisation / mean.clamp(min=1e-12)), 0.0, 1.0)
+            # OpenRatSLAM's order of operations: v * N / mean (a zero mean leaves the view as it is)
+            scaled = torch.clamp(view * c.vt_normalisation / mean.clamp(min=1e-12), 0.0, 1.0)
             view = torch.where(mean > 0, scaled, view)
         if c.vt_patch_normalise > 0:
             view = _patch_normalise(
@@ -265,6 +268,7 @@ class LocalViewCells:
             # get the column bound.
             e1 = self._least_bound_error(view, lb_ok)
             bnd = (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)[:, None, None]  # (B, 1, 1)
+            err_bound = bnd[:, 0, 0]
             cand = lb_ok <= bnd  # (B, T, n_off)
             pairs = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
             n_c = torch.bincount(pairs[0], minlength=B)
@@ -277,10 +281,11 @@ class LocalViewCells:
                 pairs = cand.nonzero(as_tuple=True)
         else:
             cand = lb_ok <= thr + _LB_SLACK  # (B, T, n_off)
+            err_bound = self._thr_bound
             pairs = cand.nonzero(as_tuple=True) if bool(cand.any()) else None
         if pairs is not None and pairs[0].numel():
             b_idx, t_idx, o_idx = pairs
-            err = self._errors(view, b_idx, t_idx, o_idx)
+            err = self._errors(view, b_idx, t_idx, o_idx, err_bound)
             best = torch.full((B,), math.inf, dtype=err.dtype, device=self.device)
             best = best.scatter_reduce(0, b_idx, err, reduce="amin")
             K = err.numel()
@@ -318,17 +323,57 @@ class LocalViewCells:
         return self._errors(view, ar, t, lb[ar, t].argmin(dim=1))
 
     def _errors(
-        self, view: torch.Tensor, b_idx: torch.Tensor, t_idx: torch.Tensor, o_idx: torch.Tensor
+        self,
+        view: torch.Tensor,
+        b_idx: torch.Tensor,
+        t_idx: torch.Tensor,
+        o_idx: torch.Tensor,
+        bound: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Exact mean absolute errors ``(K,)`` of ``view (B, ty, tx)`` of stream ``b_idx (K,)`` against
-        template ``t_idx (K,)`` at offset number ``o_idx (K,)`` (see the module docstring)."""
+        template ``t_idx (K,)`` at offset number ``o_idx (K,)`` (see the module docstring).
+
+        ``bound (B,)`` float64: the numba kernel may stop a pair once its partial error exceeds its stream's
+        bound (OpenRatSLAM's fast break) and report that partial error: still above the bound, so such a
+        pair can neither win nor tie a pair within it. The tensor path gives every error in full; it
+        scores all pairs of a panoramic match by one batched ``cdist`` when at least a quarter of them are
+        candidates."""
         tx = self.config.template_x_size
-        tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
+        if self.backend == "numba":
+            if self.config.vt_panoramic:
+                cur_start, tmpl_start, w = self._starts[o_idx], torch.zeros_like(o_idx), tx
+            else:
+                cur_start, tmpl_start = torch.full_like(o_idx, self.shift), self.offsets[o_idx]
+                w = tx - 2 * self.shift
+            bound = self._no_bound if bound is None else bound.to(torch.float64)
+            out = torch.empty(b_idx.shape[0], dtype=self.dtype)
+            lv_kernels.exact_errors(
+                view.numpy(),
+                self.templates.numpy(),
+                b_idx.numpy(),
+                t_idx.numpy(),
+                cur_start.numpy(),
+                tmpl_start.numpy(),
+                w,
+                bound.numpy(),
+                out.numpy(),
+            )
+            return out
         if self.config.vt_panoramic:
-            # the compared current columns: columns [start, start + tx) of the view repeated twice
-            ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx)
+            ty = self.config.template_y_size
+            T = int(self.num_templates.max())
+            n_off = self.offsets.numel()
+            ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx): compared columns [start, start + tx)
+            if _DENSE_PAIRS * b_idx.numel() >= self.B * T * n_off:
+                # many candidates: every (offset, template) error of every stream by one batched cdist
+                # (far cheaper per pair than gathering each pair's columns)
+                q = ext.unfold(2, tx, 1)[:, :, self._start_sel]  # (B, ty, n_off, tx)
+                q = q.permute(0, 2, 1, 3).reshape(self.B, n_off, ty * tx)
+                tm = self.templates[:, :T].reshape(self.B, T, ty * tx)
+                return torch.cdist(q, tm, p=1)[b_idx, o_idx, t_idx] / (ty * tx)
             shifted = ext.unfold(2, tx, 1)[b_idx, :, self._starts[o_idx]]  # (K, ty, tx)
-            return (shifted - tmpl).abs().mean(dim=(1, 2))
+            return (shifted - self.templates[b_idx, t_idx]).abs().mean(dim=(1, 2))
+        tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
         o = self.offsets[o_idx]
         S = self.shift
         w = tx - 2 * S
@@ -482,26 +527,29 @@ def _patch_normalise(view: torch.Tensor, p: int, min_std: float, numba: bool = F
     """OpenRatSLAM's patch normalisation of ``view (B, ty, tx)``, per cell over the ``(2p+1)^2`` window
     whose indices are clamped to the template (edge cells repeat): ``mu`` and the population ``sigma``
     (two-pass, both sums divided by ``(2p+1)^2``), ``clip(((v - mu) / sigma + 3) / 6, 0, 1)``; 0.5 where
-    ``sigma < min_std`` or all cells of the window are equal (a flat window, decided exactly).
+    ``sigma < min_std`` or all cells of the window are equal (a flat window).
 
-    Computed in float64 (the numba kernel :func:`cpu_kernels.local_view.patch_normalise` or tensor
-    operations) and returned in ``view``'s dtype, so float32 templates are the rounded float64 result on
-    both backends."""
+    The sums run over the deviations ``y`` of the window's cells from the centre cell ``v``: ``mu = v +
+    mean(y)``, ``sigma^2 = mean((y - mean(y))^2)`` and ``v - mu = -mean(y)``. That is OpenRatSLAM's formula
+    up to rounding, and it makes ``sigma^2`` exactly 0 on flat windows and only there. Computed in
+    float64 (the numba kernel :func:`cpu_kernels.local_view.patch_normalise` or tensor operations, same
+    operations in the same order) and returned in ``view``'s dtype."""
     x = view.to(torch.float64)
     if numba:
         out = torch.empty_like(x)
         lv_kernels.patch_normalise(x.numpy(), int(p), float(min_std), out.numpy())
         return out.to(view.dtype)
-    ty, tx = x.shape[1:]
+    B, ty, tx = x.shape
     k = 2 * p + 1
     iy = torch.arange(-p, ty + p, device=x.device).clamp_(0, ty - 1)
     ix = torch.arange(-p, tx + p, device=x.device).clamp_(0, tx - 1)
-    win = x[:, iy][:, :, ix].unfold(1, k, 1).unfold(2, k, 1)  # (B, ty, tx, k, k), edge cells repeated
+    y = F.unfold(x[:, iy][:, :, ix][:, None], k)  # (B, k^2, ty tx): windows, edge cells repeated
+    y = y.sub_(x.reshape(B, 1, ty * tx))  # deviations from the centre cell
     n = float(k * k)
-    mu = win.sum(dim=(3, 4)) / n
-    d = win - mu[..., None, None]
-    sigma = torch.sqrt((d * d).sum(dim=(3, 4)) / n)
-    neutral = (win.amax(dim=(3, 4)) == win.amin(dim=(3, 4))) | (sigma < min_std)
-    z = (x - mu) / torch.where(neutral, torch.ones_like(sigma), sigma)
-    out = torch.clamp((z + 3.0) / 6.0, 0.0, 1.0)
-    return torch.where(neutral, torch.full_like(out, 0.5), out).to(view.dtype)
+    my = y.sum(dim=1) / n
+    var = y.sub_(my[:, None]).square_().sum(dim=1) / n
+    sigma = var.sqrt()
+    neutral = (var == 0) | (sigma < min_std)
+    z = -my / torch.where(neutral, torch.ones_like(sigma), sigma)
+    out = torch.where(neutral, torch.full_like(z, 0.5), torch.clamp((z + 3.0) / 6.0, 0.0, 1.0))
+    return out.reshape(B, ty, tx).to(view.dtype)

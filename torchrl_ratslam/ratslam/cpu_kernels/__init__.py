@@ -18,7 +18,9 @@ call, on the numpy views of the (contiguous, CPU) tensors, without copies:
   (:class:`~torchrl_ratslam.ratslam.ExperienceMap`); :func:`relax_links_sequential`: OpenRatSLAM's
   in-place Gauss-Seidel passes (``exp_relaxation="gauss_seidel"``).
 * :func:`block_means_u8` and :func:`l1_bounds`: template views of uint8 images and the column lower
-  bounds of local-view matching (:class:`~torchrl_ratslam.ratslam.LocalViewCells`).
+  bounds of local-view matching (:class:`~torchrl_ratslam.ratslam.LocalViewCells`);
+  :func:`patch_normalise` (OpenRatSLAM's clamped-window patch normalisation) and :func:`exact_errors`
+  (the exact errors of the candidate pairs).
 
 The kernels live in ``pose_cells.py``, ``experience_map.py`` and ``local_view.py`` of this package,
 named after the modules they serve; this file chooses between them and the tensor path.
@@ -55,7 +57,12 @@ from torchrl_ratslam.ratslam.cpu_kernels.experience_map import (
     relax_links,
     relax_links_sequential,
 )
-from torchrl_ratslam.ratslam.cpu_kernels.local_view import block_means_u8, l1_bounds
+from torchrl_ratslam.ratslam.cpu_kernels.local_view import (
+    block_means_u8,
+    exact_errors,
+    l1_bounds,
+    patch_normalise,
+)
 from torchrl_ratslam.ratslam.cpu_kernels.pose_cells import (
     pose_cell_block,
     pose_cell_centres,
@@ -76,6 +83,8 @@ __all__ = [
     "view_template_injection",
     "block_means_u8",
     "l1_bounds",
+    "patch_normalise",
+    "exact_errors",
     "experience_rule",
     "relax_links",
     "relax_links_sequential",

@@ -1,5 +1,5 @@
-"""Local-view kernels: template pre-processing (uint8 block means, patch normalisation) and the lower
-bounds of matching."""
+"""Local-view kernels: template pre-processing (uint8 block means, patch normalisation), the lower bounds
+and the exact errors of matching."""
 
 from __future__ import annotations
 
@@ -72,38 +72,64 @@ def l1_bounds(q, prof, ok, out):
 
 @jit
 def patch_normalise(view, p, min_std, out):
-    """OpenRatSLAM's patch normalisation (the semantics of ``local_view._patch_normalise``): per cell of
-    ``view (B, ty, tx)`` float64, over the ``(2p+1)^2`` window whose row and column indices are clamped to
-    the template (edge cells repeat), ``mu = sum / (2p+1)^2``, ``sigma = sqrt(sum (v - mu)^2 / (2p+1)^2)``
-    and ``out = clip(((v - mu) / sigma + 3) / 6, 0, 1)``; 0.5 where ``sigma < min_std`` or every cell of
-    the window is equal. ``out`` has ``view``'s shape and must not alias it."""
+    """OpenRatSLAM's patch normalisation (the semantics and the operations of
+    ``local_view._patch_normalise``): per cell ``v`` of ``view (B, ty, tx)`` float64, over the ``(2p+1)^2``
+    window whose row and column indices are clamped to the template (edge cells repeat), the deviations
+    ``y = cell - v`` give ``m = sum(y) / (2p+1)^2``, ``sigma^2 = sum((y - m)^2) / (2p+1)^2`` and ``out =
+    clip((-m / sigma + 3) / 6, 0, 1)``; 0.5 where ``sigma^2 == 0`` (a flat window: exactly then) or
+    ``sigma < min_std``. ``out`` has ``view``'s shape and must not alias it."""
     B, ty, tx = view.shape
     n = float((2 * p + 1) * (2 * p + 1))
     for b in range(B):
         for y in range(ty):
             for x in range(tx):
+                v = view[b, y, x]
                 s = 0.0
-                lo = view[b, y, x]
-                hi = lo
                 for yy in range(y - p, y + p + 1):
-                    cy = min(max(yy, 0), ty - 1)
+                    row = view[b, min(max(yy, 0), ty - 1)]
                     for xx in range(x - p, x + p + 1):
-                        v = view[b, cy, min(max(xx, 0), tx - 1)]
-                        s += v
-                        lo = min(lo, v)
-                        hi = max(hi, v)
-                if lo == hi:
-                    out[b, y, x] = 0.5
-                    continue
-                mu = s / n
+                        s += row[min(max(xx, 0), tx - 1)] - v
+                m = s / n
                 ss = 0.0
                 for yy in range(y - p, y + p + 1):
-                    cy = min(max(yy, 0), ty - 1)
+                    row = view[b, min(max(yy, 0), ty - 1)]
                     for xx in range(x - p, x + p + 1):
-                        d = view[b, cy, min(max(xx, 0), tx - 1)] - mu
+                        d = (row[min(max(xx, 0), tx - 1)] - v) - m
                         ss += d * d
-                sigma = math.sqrt(ss / n)
-                if sigma < min_std:
+                var = ss / n
+                sigma = math.sqrt(var)
+                if var == 0.0 or sigma < min_std:
                     out[b, y, x] = 0.5
                 else:
-                    out[b, y, x] = min(1.0, max(0.0, ((view[b, y, x] - mu) / sigma + 3.0) / 6.0))
+                    out[b, y, x] = min(1.0, max(0.0, (-m / sigma + 3.0) / 6.0))
+
+
+@jit
+def exact_errors(view, templates, b_idx, t_idx, cur_start, tmpl_start, w, bound, out):
+    """Mean absolute errors of the local-view match for ``K`` (stream, template, offset) pairs:
+    ``out[k] = sum_{y, c < w} |view[b, y, (cur_start[k] + c) mod tx] - templates[b, t, y, tmpl_start[k] +
+    c]| / (ty * w)`` with ``b = b_idx[k]``, ``t = t_idx[k]``, accumulated in float64.
+
+    ``view (B, ty, tx)``, ``templates (B, T, ty, tx)`` (any strides), index arrays ``(K,)`` int64,
+    ``bound (B,)`` float64 and ``out (K,)``. Like OpenRatSLAM's fast break, a pair stops after the row
+    where its partial error exceeds ``bound[b]``; ``out`` is then that partial error (above the bound, a
+    lower bound of the exact one). ``bound = inf`` gives every error in full."""
+    K = out.shape[0]
+    ty, tx = view.shape[1], view.shape[2]
+    size = float(ty * w)
+    for k in range(K):
+        b, t = b_idx[k], t_idx[k]
+        cs, ts = cur_start[k], tmpl_start[k]
+        lim = bound[b] * size
+        acc = 0.0
+        n1 = min(w, tx - cs)  # columns before the current view wraps round
+        for y in range(ty):
+            cur = view[b, y]
+            tm = templates[b, t, y]
+            for c in range(n1):
+                acc += abs(float(cur[cs + c]) - float(tm[ts + c]))
+            for c in range(n1, w):
+                acc += abs(float(cur[cs + c - tx]) - float(tm[ts + c]))
+            if acc > lim:
+                break
+        out[k] = acc / size
