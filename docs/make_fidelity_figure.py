@@ -49,25 +49,35 @@ def _template_ids(name: str) -> tuple[np.ndarray, np.ndarray]:
 
 def main() -> None:
     fig, axes = plt.subplots(1, 4, figsize=(18, 4.4))
-    for ax, trace in zip(axes[:2], ["circle", "figure_eight"], strict=True):
+    ax = axes[0]
+    rec, _ = _drive("pc_odo_circle", "pc_odo.ini", "numba", torch.float64, with_map=False)
+    ref = _ref_centres(read_out(TRACE_DIR / "pc_odo_circle.out"))
+    ax.plot(*_unwrap(rec["centre"][:, :2], 21).T, lw=1.5, label="torchrl-ratslam")
+    ax.plot(*ref[::25, :2].T, ".", ms=4, color="k", label="OpenRatSLAM (every 25th frame)")
+    ax.set(xlim=(0, 21), ylim=(0, 21), aspect="equal", xlabel="x (cells)", ylabel="y (cells)")
+    err = _torus_error(rec["centre"], ref)
+    ax.set_title(f"packet centre, circle (2,000 frames)\nlargest difference {err.max():.1e} cells")
+    ax.legend(loc="lower left", fontsize=8)
+    ax = axes[1]
+    for trace in ["circle", "figure_eight", "reverse", "rot_exact_cell", "rot_neg_2p3_cells"]:
         rec, _ = _drive(f"pc_odo_{trace}", "pc_odo.ini", "numba", torch.float64, with_map=False)
-        ref = _ref_centres(read_out(TRACE_DIR / f"pc_odo_{trace}.out"))
-        err = _torus_error(rec["centre"], ref)
-        ax.plot(*_unwrap(rec["centre"][:, :2], 21).T, lw=1.5, label="torchrl-ratslam")
-        ax.plot(*ref[::10, :2].T, ".", ms=3, color="k", label="OpenRatSLAM (every 10th frame)")
-        ax.set(xlim=(0, 21), ylim=(0, 21), aspect="equal", xlabel="x (cells)", ylabel="y (cells)")
-        ax.set_title(f"packet centre, {trace.replace('_', '-')}\nlargest difference {err.max():.2g} cells")
+        err = _torus_error(rec["centre"], _ref_centres(read_out(TRACE_DIR / f"pc_odo_{trace}.out")))
+        ax.semilogy(np.maximum(err, 1e-17), lw=1, label=trace.replace("_", "-"))
         print(f"pose cells {trace}: max difference {err.max():.3g} cells, to frame 443 {err[:443].max():.3g}")
-    axes[0].legend(loc="lower left", fontsize=8)
+    ax.axvline(443, color="0.5", ls="--", lw=1)
+    ax.text(455, 1e-3, "figure-eight reaches the seam:\nOpenRatSLAM loses mass there", fontsize=8)
+    ax.set(xlabel="frame", ylabel="|ours - OpenRatSLAM| (cells)", ylim=(1e-17, 10))
+    ax.set_title("packet centre difference, odometry traces")
+    ax.legend(loc="center right", fontsize=7)
     rec, _ = _drive("pc_views_corridor_offset", "pc_views.ini", "numba", torch.float64, with_map=True)
     out = read_out(TRACE_DIR / "pc_views_corridor_offset.out")
     ax = axes[2]
     ax.plot(rec["exp_id"], lw=1.2, label="torchrl-ratslam")
-    ax.plot(out["exp_id"][::3], ".", ms=3, color="k", label="OpenRatSLAM")
+    ax.plot(np.arange(len(out["exp_id"]))[::3], out["exp_id"][::3], ".", ms=3, color="k", label="OpenRatSLAM")
     same = float((rec["exp_id"] == out["exp_id"]).mean())
     ax.set(xlabel="frame", ylabel="current experience id")
     n_exp, n_link = rec["num_exps"][-1], rec["num_links"][-1]
-    ax.set_title(f"experience map, scripted views\n{same:.0%} of frames agree, {n_exp} experiences")
+    ax.set_title(f"experience map, scripted corridor views\n{same:.0%} of frames agree, {n_exp} experiences")
     print(f"experience map: {same:.1%} frames agree; {n_exp} experiences, {n_link} links")
     ids, ref_ids = _template_ids("pano")
     ax = axes[3]
