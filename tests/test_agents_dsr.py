@@ -1,4 +1,4 @@
-"""Dyna-DSR: convergence on deterministic chains, DESIGN.md semantics point by point, growth, batching."""
+"""Dyna-DSR: convergence on deterministic chains, the docs/agents.md semantics, growth, batching."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Dyna-DSR (deep successor representation with a Dyna memory; CoBeL-RL semantics, DESIGN.md section 6)."""
+"""Dyna-DSR (deep successor representation with a Dyna memory; CoBeL-RL semantics, docs/agents.md)."""
 
 from __future__ import annotations
 
@@ -158,7 +158,7 @@ class DynaDSRLoss(LossModule):
 
 
 class DynaDSR(NodeAgent):
-    """Dyna-DSR agent (DESIGN.md section 6): one SR network per action (online + target, initialised
+    """Dyna-DSR agent (docs/agents.md): one SR network per action (online + target, initialised
     identically), a reward model on ``phi(s')``, ``Q(s, a) = R(psi_a(s))``, soft target update ``tau``
     after every replay, Adam (Keras form) on the MSE losses.
 

@@ -1,4 +1,4 @@
-"""The (state, action) table memory of DESIGN.md section 6, and its replay-buffer face.
+"""The (state, action) table memory of docs/agents.md, and its replay-buffer face.
 
 :class:`TransitionTable` keeps, for every agent ``b``, node ``s`` and action ``a``, the latest next node,
 terminal flag and a running reward (``R <- R + rate (r - R)``, rate 0.9). Unvisited pairs are self-loops
@@ -475,7 +475,7 @@ def _identity(x):
 
 
 def make_table_buffer(table: TransitionTable, batch_size: int = 32, seed: int = 0) -> TensorDictReplayBuffer:
-    """TensorDictReplayBuffer over a :class:`TransitionTable` (DESIGN.md section 6 memory).
+    """TensorDictReplayBuffer over a :class:`TransitionTable` (the memory of docs/agents.md).
 
     Example:
         >>> rb = make_table_buffer(TransitionTable(max_nodes=8, batch_size=(3,)), batch_size=32)

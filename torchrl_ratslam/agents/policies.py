@@ -1,4 +1,4 @@
-"""Exploration policies over masked Q-values (thesis 5.1, 5.5; DESIGN.md section 6).
+"""Exploration policies over masked Q-values (thesis 5.1, 5.5; docs/agents.md).
 
 Every policy is a :class:`~tensordict.nn.TensorDictModuleBase` that reads ``action_value`` ``(*batch, A)``
 and a boolean mask ``(*batch, A)``, and writes ``action`` (categorical ``(*batch,)`` or one-hot

@@ -106,7 +106,7 @@ def train(
             collector); ``None`` relies on the env's own truncation.
         memory: a ``TensorDictReplayBuffer`` (default: the (state, action) table with
             ``replay_batch_size``); see ``make_table_buffer`` / ``make_fifo_buffer``.
-        replays_per_step: replays after each env step (DESIGN.md: 1).
+        replays_per_step: replays after each env step (the thesis: 1).
         logger: a TorchRL logger (e.g. ``torchrl.record.loggers.csv.CSVLogger``): per trial
             ``escape_latency``, ``reward``, ``known_states`` (means over simulations), ``env{b}/...`` if
             ``log_per_env``.

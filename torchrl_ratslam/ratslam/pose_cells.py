@@ -5,15 +5,19 @@ measured counter-clockwise from the +x axis, and path integration moves layer ``
 ``(cos, sin)`` of that heading in (x, y) index space (OpenRatSLAM mirrors x/y; we do not). All three
 axes wrap around.
 
-One :meth:`PoseCellNetwork.step` is, in this order (DESIGN.md section 4):
+One :meth:`PoseCellNetwork.step` is, in this order:
 
 1. view-cell injection (:meth:`on_view_template`, called first by :class:`~torchrl_ratslam.ratslam.RatSLAM`),
 2. attractor dynamics: excitation ``P <- K_e * P``, inhibition ``P <- P - K_i * P``, global inhibition
    ``P <- max(P - pc_global_inhib, 0)``, normalisation to sum 1,
 3. path integration: rotation along theta, then translation of each theta layer along its heading
    (rotate-then-translate is the order OpenRatSLAM's experience map integrates odometry in; a maze step
-   that turns and drives in one frame is then integrated correctly),
-4. packet centre: argmax, wrapped +-``pc_cells_to_avg`` window, circular mean per axis.
+   that turns and drives in one frame is then integrated correctly); with
+   ``pc_path_integration_order="translate_rotate"`` OpenRatSLAM's pose-cell order, translation first,
+4. packet centre: argmax, wrapped +-``pc_cells_to_avg`` window, circular mean per axis in OpenRatSLAM's
+   form (cell ``k`` at angle ``(k + 1) 2 pi / n``, one cell subtracted after ``atan2``).
+
+``docs/fidelity.md`` compares all of this with OpenRatSLAM's own output.
 
 Both Gaussian kernels are exactly separable, so each 3-D circular convolution is three 1-D circular
 convolutions, applied as small banded circulant matrix products along x, y and theta (six matrix

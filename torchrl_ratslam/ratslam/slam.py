@@ -1,6 +1,6 @@
 """RatSLAM: one synchronous, deterministic step per frame for B independent streams.
 
-Per frame (DESIGN.md section 4): visual odometry (when no odometry is given) -> local view cells
+Per frame (README, "RatSLAM core"): visual odometry (when no odometry is given) -> local view cells
 (match / new template) -> pose cells (view injection, attractor dynamics, path integration, packet
 centre) -> experience map (odometry, create / link / jump, relaxation). OpenRatSLAM runs these as
 asynchronous ROS nodes, so its maps depend on playback speed; here they do not.

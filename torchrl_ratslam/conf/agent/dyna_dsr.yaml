@@ -1,4 +1,4 @@
-# Dyna-DSR (DESIGN.md section 6): SR MLP per action (n-64-64-n, tanh), reward model, soft target update
+# Dyna-DSR (docs/agents.md): SR MLP per action (n-64-64-n, tanh), reward model, soft target update
 name: dyna_dsr
 gamma: 0.9
 lr: 0.001
