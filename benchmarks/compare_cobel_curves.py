@@ -43,21 +43,13 @@ def run_cobel(seeds: int, trials: int, max_steps: int, epsilon: float) -> list[l
     from cobel.misc.gridworld_tools import make_open_field
     from cobel.network import TorchNetwork
     from cobel.policy import EpsilonGreedy
-    from torch import nn
 
     torch.set_num_threads(1)
 
+    from record_cobel_replay import mlp as _mlp  # same folder: the networks of the recorded replay
+
     def mlp(n_in, n_out, gen):
-        net = nn.Sequential(
-            nn.Linear(n_in, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, n_out)
-        )
-        net = net.double()
-        with torch.no_grad():
-            for layer in net:
-                if isinstance(layer, nn.Linear):
-                    nn.init.xavier_uniform_(layer.weight, generator=gen)
-                    layer.bias.zero_()
-        return net
+        return _mlp(n_in, 64, n_out, gen)
 
     out = []
     for seed in range(seeds):
