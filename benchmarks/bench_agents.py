@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ratslam.agents import BatchedRNG, DynaDSR, EpsilonGreedy, TransitionTable
-from torchrl_ratslam.agents.sr_numba import numba_enabled
+from torchrl_ratslam.backends import numba_available
 
 
 def grid_next(h: int = 5, w: int = 10) -> torch.Tensor:
@@ -33,11 +33,11 @@ def grid_next(h: int = 5, w: int = 10) -> torch.Tensor:
     return torch.stack([right, up, left, down], 1)
 
 
-def bench(b: int, dtype, steps: int, device, repeat: int = 1, numba: bool = True) -> float:
+def bench(b: int, dtype, steps: int, device, repeat: int = 1, backend: str = "numba") -> float:
     nxt = grid_next().to(device)
     n = nxt.shape[0]
     agent = DynaDSR(
-        n, seed=0, batch_size=(b,), dtype=dtype, device=device, policy=EpsilonGreedy(0.3), numba=numba
+        n, seed=0, batch_size=(b,), dtype=dtype, device=device, policy=EpsilonGreedy(0.3), backend=backend
     )
     table = TransitionTable(n, batch_size=(b,), device=device)
     table.num_states.fill_(n)
@@ -89,12 +89,12 @@ def main() -> None:
     for backend in args.backends.split(","):
         if backend not in ("numba", "torch"):
             raise ValueError(f"--backends: expected 'numba' and/or 'torch', got {backend!r}")
-        if backend == "numba" and not numba_enabled():
-            print("numba: not available (or TORCHRL_RATSLAM_BACKEND=torch), skipped")
+        if backend == "numba" and not numba_available():
+            print("numba: not available, skipped")
             continue
         for dtype in (torch.float32, torch.float64):
             for b in [int(x) for x in args.batches.split(",")]:
-                sps = bench(b, dtype, args.steps, device, args.repeat, numba=backend == "numba")
+                sps = bench(b, dtype, args.steps, device, args.repeat, backend=backend)
                 name = str(dtype).split(".")[-1]
                 print(f"{backend:>8} {b:>4} {name:>8} {sps:>20.0f} {sps * b:>26.0f}")
 

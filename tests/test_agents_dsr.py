@@ -386,7 +386,7 @@ def test_terminal_target_option_and_adam_eps(numba):
         y_phi[0, 1], torch.tensor([0.0, 1.0, 0.0, 0.0])
     )
     kw = dict(seed=0, ignore_terminal=False, terminal_target="cobel", adam_eps=1e-8, dtype=torch.float64)
-    ref, fast = DynaDSR(4, numba=False, **kw), DynaDSR(4, numba=numba, **kw)
+    ref, fast = DynaDSR(4, backend="torch", **kw), DynaDSR(4, backend="numba" if numba else "torch", **kw)
     assert ref.optimizer_sr.eps == fast.optimizer_reward.eps == 1e-8
     for agent in (ref, fast):
         agent.learn(node, torch.tensor([[0, 1, 1]]), torch.tensor([[0.0, 1.0, 0.0]]), nxt, term)
@@ -402,7 +402,7 @@ def test_terminal_target_option_and_adam_eps(numba):
 def test_learn_rejects_bad_actions_and_shapes_on_both_paths(numba):
     """An action outside [0, 4) raises ValueError on the numba path too (it used to drop the sample
     silently), and 1-D input raises a ValueError naming the argument instead of a bare IndexError."""
-    agent = DynaDSR(4, seed=0, numba=numba)
+    agent = DynaDSR(4, seed=0, backend="numba" if numba else "torch")
     before = {k: v.clone() for k, v in agent.state_dict().items()}
     s, s2, r, t = (
         torch.tensor([[0, 1]]),

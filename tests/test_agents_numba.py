@@ -12,11 +12,12 @@ import torch
 pytest.importorskip("numba")
 
 from torchrl_ratslam.agents import DynaDSR, sr_numba  # noqa: E402
+from torchrl_ratslam.backends import ENV_FLAG  # noqa: E402
 
 
 def _pair(dtype, b=3, n=9, **kw):
     kw = dict(seed=[3, 7, 11][:b], batch_size=(b,), dtype=dtype, **kw)
-    ref, fast = DynaDSR(n, numba=False, **kw), DynaDSR(n, numba=True, **kw)
+    ref, fast = DynaDSR(n, backend="torch", **kw), DynaDSR(n, backend="numba", **kw)
     assert fast.use_numba and not ref.use_numba
     return ref, fast
 
@@ -93,7 +94,7 @@ def test_numba_skips_networks_without_samples_and_survives_growth():
 def test_numba_thread_split_and_reruns_are_bitwise_identical():
     runs = []
     for threads in (1, 2, 1):
-        agent = DynaDSR(9, seed=0, batch_size=(5,), numba=True)
+        agent = DynaDSR(9, seed=0, batch_size=(5,), backend="numba")
         for s, a, r, s2, term in _batches(5, 9, 32, 3, seed=4):
             sr_numba.replay_numba(agent, s, a, r, s2, term, None, threads=threads)
         runs.append(agent.state_dict())
@@ -112,11 +113,18 @@ def test_fast_tanh_matches_libm_tanh():
     assert rel.max() < 1e-6
 
 
-def test_env_flag_forces_torch_path(monkeypatch):
-    monkeypatch.setenv(sr_numba.ENV_FLAG, "torch")
-    assert not sr_numba.numba_enabled()
+def test_backend_choice_has_the_package_wide_meaning(monkeypatch):
+    """``auto`` follows TORCHRL_RATSLAM_BACKEND; an explicit ``numba`` insists (it used to fall back
+    silently) and raises where it cannot run; float64 ``auto`` above 4 agents picks torch (faster)."""
+    monkeypatch.setenv(ENV_FLAG, "torch")
     assert not DynaDSR(4, seed=0).use_numba
-    assert not DynaDSR(4, seed=0, numba=True).use_numba
-    monkeypatch.setenv(sr_numba.ENV_FLAG, "auto")
-    assert DynaDSR(4, seed=0).use_numba
-    assert not DynaDSR(4, seed=0, numba=False).use_numba
+    assert DynaDSR(4, seed=0, backend="numba").use_numba  # explicit request wins, as in the core
+    monkeypatch.setenv(ENV_FLAG, "auto")
+    assert DynaDSR(4, seed=0).use_numba and DynaDSR(4, seed=0).backend == "numba"
+    assert not DynaDSR(4, seed=0, backend="torch").use_numba
+    assert DynaDSR(4, seed=0, batch_size=(5,), dtype=torch.float64).backend == "torch"
+    assert DynaDSR(4, seed=0, batch_size=(5,), dtype=torch.float64, backend="numba").use_numba
+    with pytest.raises(ValueError, match="backend='numba' runs on the CPU only"):
+        DynaDSR(4, seed=0, device="meta", backend="numba")
+    with pytest.raises(ValueError, match="backend='cuda', expected one of"):
+        DynaDSR(4, seed=0, backend="cuda")

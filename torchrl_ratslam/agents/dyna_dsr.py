@@ -8,11 +8,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
+from ..backends import resolve_backend
 from .base import NodeAgent, agent_seeds
 from .networks import BatchedSRNetworks
 from .optim import BlockAdam
 from .sr_kernels import ReplayIndex, grouped_sr_grads, reward_grads, sr_targets
-from .sr_numba import numba_enabled, q_numba, replay_numba
+from .sr_numba import q_numba, replay_numba
 
 #: targets at terminal transitions (with ``ignore_terminal=False``): ``phi(s)`` / CoBeL-RL's
 #: ``phi(s) + gamma phi(s')``
@@ -173,10 +174,11 @@ class DynaDSR(NodeAgent):
         identical_init: the A action networks start from one Glorot draw (default; CoBeL-RL's ``clone()``
             semantics). ``False``: drawn one after the other (the earlier default, same numbers as then).
         dtype: float32 or float64 (the thesis's networks ran in float64).
-        numba: replay through the numba CPU kernel (:mod:`~torchrl_ratslam.agents.sr_numba`, same numbers
-            as the torch path). ``None`` (default): on CPU when numba is importable and the environment
-            variable ``TORCHRL_RATSLAM_BACKEND`` is not ``torch`` (float64: only up to 4 agents, where it is
-            faster); ``False`` forces the torch path. The kernel splits the agents over
+        backend: ``"auto"`` (default), ``"numba"`` or ``"torch"``, as everywhere in the package
+            (:mod:`torchrl_ratslam.backends`): ``"numba"`` replays through the compiled CPU kernel
+            (:mod:`~torchrl_ratslam.agents.sr_numba`, same numbers as the torch path) and raises where it
+            cannot run; ``"auto"`` uses it on the CPU unless ``TORCHRL_RATSLAM_BACKEND=torch``, in float64
+            only up to 4 agents (above that the torch path is faster). The kernel splits the agents over
             ``torch.get_num_threads()`` threads (results do not depend on it).
 
     The target networks have no reward model (the targets rank ``a*`` with the online one); checkpoints
@@ -208,7 +210,7 @@ class DynaDSR(NodeAgent):
         adam_eps: float = 1e-7,
         identical_init: bool = True,
         dtype=torch.float32,
-        numba: bool | None = None,
+        backend: str = "auto",
         **kwargs,
     ) -> None:
         super().__init__(n_states, **kwargs)
@@ -220,9 +222,10 @@ class DynaDSR(NodeAgent):
             raise ValueError(f"adam_eps: expected > 0, got {adam_eps}")
         self.seeds = agent_seeds(seed, self.batch_size)
         self.tau = float(tau)
-        # float64 tanh in the kernel is libm's scalar tanh: above 4 agents the torch path is faster
-        auto = numba_enabled() and (dtype == torch.float32 or self.n_agents <= 4)
-        self.use_numba = auto if numba is None else bool(numba) and numba_enabled()
+        self.backend = resolve_backend(backend, self.device, "DynaDSR")
+        if backend == "auto" and dtype == torch.float64 and self.n_agents > 4:
+            self.backend = "torch"  # the kernel's float64 tanh is libm's scalar one: torch is faster here
+        self.use_numba = self.backend == "numba"
         common = dict(
             seeds=self.seeds,
             reward_model=reward_model,

@@ -16,13 +16,13 @@ Loops are sequential (no ``parallel=True``): agent ``b`` depends only on its own
 deterministic and do not depend on how agents are split between threads (:func:`replay_numba` can split
 them over threads; each thread runs a disjoint range of agents).
 
-Choice: :func:`numba_enabled` (numba importable and the environment variable ``TORCHRL_RATSLAM_BACKEND``,
-shared with the RatSLAM core's :mod:`~torchrl_ratslam.ratslam.cpu_kernels`, not set to ``torch``);
-``DynaDSR(..., numba=False)`` forces the torch path for one agent.
+Choice: ``DynaDSR(..., backend="auto" | "numba" | "torch")``, with the meaning every module of the
+package gives it (:mod:`torchrl_ratslam.backends`; the environment variable ``TORCHRL_RATSLAM_BACKEND``
+is shared with the RatSLAM core).
 
 Example:
     >>> from torchrl_ratslam.agents import DynaDSR
-    >>> agent = DynaDSR(6, seed=0, numba=True)
+    >>> agent = DynaDSR(6, seed=0, backend="numba")
     >>> agent.learn(torch.tensor([[0, 1]]), torch.tensor([[0, 0]]), torch.tensor([[0.0, 1.0]]),
     ...             torch.tensor([[1, 2]]), torch.tensor([[False, False]]))["loss_sr"].shape
     torch.Size([1])
@@ -40,14 +40,6 @@ try:  # optional at import time: without numba the torch path is used
     import numba
 except ImportError:  # pragma: no cover - numba is a core dependency
     numba = None
-
-ENV_FLAG = "TORCHRL_RATSLAM_BACKEND"
-
-
-def numba_enabled() -> bool:
-    """True when numba is importable and ``TORCHRL_RATSLAM_BACKEND`` is not ``torch``."""
-    return numba is not None and os.environ.get(ENV_FLAG, "auto").strip().lower() != "torch"
-
 
 def _njit(fn):
     return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)

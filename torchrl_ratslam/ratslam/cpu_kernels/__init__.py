@@ -23,7 +23,8 @@ call, on the numpy views of the (contiguous, CPU) tensors, without copies:
   (the exact errors of the candidate pairs).
 
 The kernels live in ``pose_cells.py``, ``experience_map.py`` and ``local_view.py`` of this package,
-named after the modules they serve; this file chooses between them and the tensor path.
+named after the modules they serve; the choice between them and the tensor path is
+:func:`torchrl_ratslam.backends.resolve_backend` (one meaning for the whole package).
 
 The torch implementations stay the reference (and the CUDA path); the tests check that both agree.
 Set the environment variable ``TORCHRL_RATSLAM_BACKEND=torch`` (or pass ``backend="torch"``) to use the
@@ -45,11 +46,11 @@ Example:
 
 from __future__ import annotations
 
-import os
 import threading
 
 import torch
 
+from torchrl_ratslam.backends import resolve_backend
 from torchrl_ratslam.ratslam.cpu_kernels._jit import HAVE_NUMBA as _HAVE_NUMBA
 from torchrl_ratslam.ratslam.cpu_kernels._jit import numba
 from torchrl_ratslam.ratslam.cpu_kernels.experience_map import (
@@ -90,37 +91,9 @@ __all__ = [
     "relax_links_sequential",
 ]
 
-_BACKENDS = ("auto", "numba", "torch")
-
-
 def available() -> bool:
     """True when numba can be imported (the compiled CPU kernels exist)."""
     return _HAVE_NUMBA
-
-
-def resolve_backend(backend: str, device, owner: str) -> str:
-    """``"numba"`` or ``"torch"`` for a module on ``device``.
-
-    ``"auto"`` picks numba on the CPU when it is importable and ``TORCHRL_RATSLAM_BACKEND`` is not
-    ``"torch"``; ``"numba"`` insists (error without numba or off the CPU); ``"torch"`` always uses the
-    tensor-operation path (any device)."""
-    if backend not in _BACKENDS:
-        raise ValueError(f"{owner}: backend={backend!r}, expected one of {_BACKENDS}")
-    on_cpu = getattr(device, "type", str(device)) == "cpu"
-    if backend == "torch":
-        return "torch"
-    if backend == "numba":
-        if not _HAVE_NUMBA:
-            raise ValueError(f"{owner}: backend='numba' but numba cannot be imported: pip install numba")
-        if not on_cpu:
-            raise ValueError(f"{owner}: backend='numba' runs on the CPU only, got device {device}")
-        return "numba"
-    env = os.environ.get("TORCHRL_RATSLAM_BACKEND", "auto")
-    if env not in _BACKENDS:
-        raise ValueError(f"TORCHRL_RATSLAM_BACKEND={env!r}: expected one of {_BACKENDS}")
-    if env == "torch" or not on_cpu or not _HAVE_NUMBA:
-        return "torch"
-    return "numba"
 
 
 _PARALLEL = threading.Lock()  # numba's default threading layer takes one parallel call at a time
