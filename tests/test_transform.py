@@ -282,6 +282,25 @@ def test_save_load_and_state_dict_resume(tmp_path):
         assert nodes == ref_nodes[30:], how
 
 
+def test_checkpoint_restore_has_the_file_checks():
+    """``load_state_dict`` (``set_extra_state``) runs the checks ``load`` runs: a checkpoint of another
+    batch size or without the transform's marker is refused and the transform keeps its state."""
+    two = _maze_env("blodgett", batch=2)
+    two.rollout(3, break_when_any_done=False)
+    sd = two.transform.state_dict()
+    one = _maze_env("blodgett", batch=1)
+    one.rollout(2, break_when_any_done=False)
+    nodes_before = one.transform._node.clone()
+    with pytest.raises(ValueError, match=r"checkpoint has batch size \(2,\), the env has \(1,\)"):
+        one.transform.load_state_dict(sd)
+    assert torch.equal(one.transform._node, nodes_before)
+    key = next(k for k in sd if k.endswith("_extra_state"))
+    bad = dict(sd)
+    bad[key] = {**sd[key], "meta": {**sd[key]["meta"], "transform": "other"}}
+    with pytest.raises(ValueError, match="holds no RatSLAMTransform graph"):
+        _maze_env("blodgett", batch=2).transform.load_state_dict(bad)
+
+
 def test_topology_graph_coarsening_and_plot():
     g = TopologyGraph(batch_size=1, capacity=8)
     g.ensure_nodes(torch.tensor([4]))

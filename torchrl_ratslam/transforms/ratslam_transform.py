@@ -428,27 +428,35 @@ class RatSLAMTransform(Transform):
     def load(self, path: str | Path) -> None:
         """Replace the map and graph by those of a file written by :meth:`save` (validated first)."""
         slam, extra, meta = load_map_file(path, device=self.slam_device)
+        self._restore(slam, extra, meta, f"map file {str(path)!r}")
+
+    def _restore(
+        self, slam: RatSLAM, extra: dict[str, torch.Tensor], meta: dict[str, Any], source: str
+    ) -> None:
+        """The one restore path of :meth:`load` and :meth:`set_extra_state`: check everything (marker,
+        batch size, graph, current nodes, last masks), then replace the state; ``source`` names the
+        file or checkpoint in errors. Nothing changes when a check fails."""
         if meta.get("transform") != "RatSLAMTransform":
-            raise ValueError(f"map file {str(path)!r} holds no RatSLAMTransform graph")
+            raise ValueError(f"{source} holds no RatSLAMTransform graph")
         if self._bs is not None and tuple(slam.batch_size) != tuple(self._bs):
             raise ValueError(
-                f"map file {str(path)!r} has batch size {tuple(slam.batch_size)}, "
-                f"the env has {tuple(self._bs)}"
+                f"{source} has batch size {tuple(slam.batch_size)}, the env has {tuple(self._bs)}"
             )
         graph = TopologyGraph(slam.B, self.max_nodes, self.num_actions, self.grow, self.slam_device)
         graph.load_state_dict(
             {k[len("extra.graph.") :]: v for k, v in extra.items() if k.startswith("extra.graph.")}
         )
-        if "extra.node" not in extra or tuple(extra["extra.node"].shape) != (slam.B,):
-            raise ValueError(f"map file {str(path)!r}: 'extra.node' missing or of the wrong shape")
+        node = extra.get("extra.node")
+        if not isinstance(node, torch.Tensor) or tuple(node.shape) != (slam.B,):
+            raise ValueError(f"{source}: 'extra.node' missing or of the wrong shape (expected ({slam.B},))")
+        last = {k[len("extra.last.") :]: v for k, v in extra.items() if k.startswith("extra.last.")}
+        for key, v in last.items():
+            if not isinstance(v, torch.Tensor) or v.shape[:1] != (slam.B,):
+                raise ValueError(f"{source}: 'extra.last.{key}' has the wrong shape, expected ({slam.B}, …)")
         self.config = slam.config
         self.slam, self.graph, self._bs = slam, graph, torch.Size(slam.batch_size)
-        self._node = extra["extra.node"].to(self.slam_device).long()
-        self._last = {
-            k[len("extra.last.") :]: v.to(self.slam_device)
-            for k, v in extra.items()
-            if k.startswith("extra.last.")
-        }
+        self._node = node.to(self.slam_device).long()
+        self._last = {k: v.to(self.slam_device) for k, v in last.items()}
 
     def get_extra_state(self) -> dict[str, Any]:
         """Checkpoint support through ``state_dict()``: all tensors plus the config."""
@@ -464,20 +472,18 @@ class RatSLAMTransform(Transform):
         }
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`get_extra_state` (through ``load_state_dict``), with :meth:`load`'s checks."""
         if not state:
             return
+        missing = [k for k in ("config", "meta", "slam", "image_shape", "extra") if k not in state]
+        if missing:
+            raise ValueError(f"RatSLAMTransform checkpoint: missing {missing}")
         config = RatSLAMConfig.from_dict(json.loads(state["config"]))
-        bs = torch.Size(state["meta"]["batch_size"])
+        meta = state["meta"]
+        bs = torch.Size(meta.get("batch_size", ()))
         slam = RatSLAM(config, batch_size=tuple(bs), device=self.slam_device, dtype=self.slam_dtype)
         slam.load_state_dict(state["slam"], image_shape=state["image_shape"])
-        extra = state["extra"]
-        graph = TopologyGraph(slam.B, self.max_nodes, self.num_actions, self.grow, self.slam_device)
-        graph.load_state_dict(
-            {k[len("extra.graph.") :]: v for k, v in extra.items() if k.startswith("extra.graph.")}
-        )
-        self.config, self.slam, self.graph, self._bs = config, slam, graph, bs
-        self._node = extra["extra.node"].to(self.slam_device).long()
-        self._last = {k[len("extra.last.") :]: v for k, v in extra.items() if k.startswith("extra.last.")}
+        self._restore(slam, state["extra"], meta, "RatSLAMTransform checkpoint")
 
     def __repr__(self) -> str:
         n = None if self.graph is None else self.graph.num_nodes.tolist()
