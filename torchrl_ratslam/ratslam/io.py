@@ -36,8 +36,7 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "atomic_save_tensors",
-    "load_map_file",
-    "load_ratslam",
+    "read_map_file",
     "read_metadata",
     "save_ratslam",
 ]
@@ -147,27 +146,22 @@ def load_tensors(path: str | Path) -> dict[str, torch.Tensor]:
         raise ValueError(f"map file {str(path)!r} is corrupt: {e}") from None
 
 
-def load_ratslam(path: str | Path, device: torch.device | str | None = None):
-    """Load a map file written by :func:`save_ratslam` into a new ``RatSLAM``."""
-    return load_map_file(path, device=device)[0]
-
-
-def load_map_file(path: str | Path, device: torch.device | str | None = None):
-    """``(slam, extra_tensors, extra_metadata)`` from a map file written by :func:`save_ratslam`."""
-    from torchrl_ratslam.ratslam.slam import RatSLAM
-
+def read_map_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """``(tensors, fields)`` of a map file written by :func:`save_ratslam`, all validated: the CPU tensors
+    and the decoded metadata ``config`` (a :class:`RatSLAMConfig`), ``batch_size``, ``dtype``,
+    ``image_shape``, ``pose_cell_method`` and ``extra`` (the extra metadata). The file format only:
+    :meth:`RatSLAM.load <torchrl_ratslam.ratslam.RatSLAM.load>` builds the map from them."""
     meta = read_metadata(path)
     try:
-        config = RatSLAMConfig.from_dict(json.loads(meta["config"]))
-        batch_size = tuple(json.loads(meta["batch_size"]))
-        dtype = _DTYPES[meta["dtype"]]
         image_shape = json.loads(meta["image_shape"])
-        method = meta.get("pose_cell_method", "auto")
-        extra_meta = json.loads(meta.get("extra", "{}"))
+        fields = {
+            "config": RatSLAMConfig.from_dict(json.loads(meta["config"])),
+            "batch_size": tuple(json.loads(meta["batch_size"])),
+            "dtype": _DTYPES[meta["dtype"]],
+            "image_shape": tuple(image_shape) if image_shape is not None else None,
+            "pose_cell_method": meta.get("pose_cell_method", "auto"),
+            "extra": json.loads(meta.get("extra", "{}")),
+        }
     except (KeyError, json.JSONDecodeError, TypeError) as e:
         raise ValueError(f"map file {str(path)!r} has incomplete metadata: {e!r}") from None
-    tensors = load_tensors(path)
-    slam = RatSLAM(config, batch_size=batch_size, device=device, dtype=dtype, pose_cell_method=method)
-    slam.load_state_dict(tensors, image_shape=tuple(image_shape) if image_shape is not None else None)
-    extra = {k: v for k, v in tensors.items() if k.startswith("extra.")}
-    return slam, extra, extra_meta
+    return load_tensors(path), fields

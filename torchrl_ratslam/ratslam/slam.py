@@ -30,6 +30,7 @@ from tensordict import TensorDict
 
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap
+from torchrl_ratslam.ratslam.io import read_map_file, save_ratslam
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
 from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
 from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
@@ -466,17 +467,29 @@ class RatSLAM:
 
     def save(self, path: str | Path) -> Path:
         """Write the whole state to a safetensors map file (atomic: temporary file, then rename)."""
-        from torchrl_ratslam.ratslam.io import save_ratslam
-
         return save_ratslam(self, path)
 
     @classmethod
     def load(cls, path: str | Path, device: torch.device | str | None = None) -> RatSLAM:
         """Read a map file written by :meth:`save`; continuing from it gives exactly the result of
         never stopping. Corrupt, truncated, foreign or newer-version files raise ``ValueError``."""
-        from torchrl_ratslam.ratslam.io import load_ratslam
+        return cls.load_with_extra(path, device)[0]
 
-        return load_ratslam(path, device=device)
+    @classmethod
+    def load_with_extra(
+        cls, path: str | Path, device: torch.device | str | None = None
+    ) -> tuple[RatSLAM, dict[str, torch.Tensor], dict[str, Any]]:
+        """:meth:`load`, plus the ``extra.*`` tensors and the extra metadata that
+        :func:`~torchrl_ratslam.ratslam.io.save_ratslam` stored beside the map (e.g. a transform's
+        topology graph)."""
+        tensors, f = read_map_file(path)
+        slam = cls(
+            f["config"], batch_size=f["batch_size"], device=device, dtype=f["dtype"],
+            pose_cell_method=f["pose_cell_method"],
+        )  # fmt: skip
+        slam.load_state_dict(tensors, image_shape=f["image_shape"])
+        extra = {k: v for k, v in tensors.items() if k.startswith("extra.")}
+        return slam, extra, f["extra"]
 
     def __repr__(self) -> str:
         return (

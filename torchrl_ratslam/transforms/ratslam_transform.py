@@ -32,7 +32,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_ratslam.ratslam import RatSLAM, RatSLAMConfig
-from torchrl_ratslam.ratslam.io import load_map_file, save_ratslam
+from torchrl_ratslam.ratslam.io import save_ratslam
 from torchrl_ratslam.transforms.topology_graph import MaxNodesExceeded, TopologyGraph
 
 __all__ = ["MaxNodesExceeded", "RatSLAMTransform"]
@@ -427,7 +427,7 @@ class RatSLAMTransform(Transform):
 
     def load(self, path: str | Path) -> None:
         """Replace the map and graph by those of a file written by :meth:`save` (validated first)."""
-        slam, extra, meta = load_map_file(path, device=self.slam_device)
+        slam, extra, meta = RatSLAM.load_with_extra(path, device=self.slam_device)
         self._restore(slam, extra, meta, f"map file {str(path)!r}")
 
     def _restore(
