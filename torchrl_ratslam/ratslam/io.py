@@ -75,7 +75,7 @@ def save_ratslam(
     """Save a :class:`~torchrl_ratslam.ratslam.RatSLAM` to ``path`` (see the module docstring).
 
     ``extra_tensors`` (names must start with ``extra.``) and ``extra_metadata`` (JSON-serialisable) travel
-    in the same file, e.g. a transform's topology graph; read them back with :func:`load_map_file`."""
+    in the same file, e.g. a transform's topology graph; read them back with ``RatSLAM.load_with_extra``."""
     extra_tensors = dict(extra_tensors or {})
     bad = [k for k in extra_tensors if not k.startswith("extra.")]
     if bad:
