@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from torchrl_ratslam.angles import wrap_angle
+
 __all__ = ["StreamItem", "odometry_from_poses", "wrap_angle"]
 
 
@@ -32,11 +34,6 @@ class StreamItem:
     dt: float
     pose: tuple[float, float, float] | None
     time: float
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def odometry_from_poses(times: np.ndarray, poses: np.ndarray) -> dict[str, np.ndarray]:

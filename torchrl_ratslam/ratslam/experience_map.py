@@ -15,6 +15,7 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from torchrl_ratslam.angles import wrap_angle
 from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 
@@ -22,16 +23,6 @@ __all__ = ["ExperienceMap", "wrap_angle"]
 
 _TWO_PI = 2.0 * math.pi
 _LOAD = "ExperienceMap.load_state_dict: "
-
-
-def wrap_angle(x: torch.Tensor) -> torch.Tensor:
-    """Wrap angles (rad) to ``(-pi, pi]``, elementwise.
-
-    Example:
-        >>> float(wrap_angle(torch.tensor(-math.pi)))  # doctest: +ELLIPSIS
-        3.14159...
-    """
-    return x - _TWO_PI * torch.ceil((x - math.pi) / _TWO_PI)
 
 
 # name -> (kind, trailing shape kind). kind: "float" | "int"; shape: "B", "BN", "BN3", "BL"
