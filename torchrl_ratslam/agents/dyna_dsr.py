@@ -13,7 +13,7 @@ from .base import NodeAgent, agent_seeds
 from .networks import BatchedSRNetworks
 from .optim import BlockAdam
 from .sr_kernels import ReplayIndex, grouped_sr_grads, reward_grads, sr_targets
-from .sr_numba import q_numba, replay_numba
+from .sr_numba import KernelViews, q_numba, replay_numba
 
 #: targets at terminal transitions (with ``ignore_terminal=False``): ``phi(s)`` / CoBeL-RL's
 #: ``phi(s) + gamma phi(s')``
@@ -226,6 +226,7 @@ class DynaDSR(NodeAgent):
         if backend == "auto" and dtype == torch.float64 and self.n_agents > 4:
             self.backend = "torch"  # the kernel's float64 tanh is libm's scalar one: torch is faster here
         self.use_numba = self.backend == "numba"
+        self.kernel_views = KernelViews()  # the numpy views the numba kernels work on
         common = dict(
             seeds=self.seeds,
             reward_model=reward_model,

@@ -96,7 +96,7 @@ class BlockAdam(nn.Module):
         self.steps.add_(active.reshape(self.steps.shape).to(self.steps.dtype))
         return [[t for t, k in zip(lst, keep) if k] for lst in lists]
 
-    def _hyper(self) -> tuple[float, float, float, float]:
+    def hyper_parameters(self) -> tuple[float, float, float, float]:
         return self.lr, self.beta1, self.beta2, self.eps
 
     @staticmethod
@@ -126,7 +126,7 @@ class BlockAdam(nn.Module):
     def step(self, param: torch.Tensor, grad: torch.Tensor, active: torch.Tensor | None = None) -> None:
         """In-place update of ``param`` (B, G, P) from ``grad`` (B, G, P); ``active`` (B, G) bool."""
         self._check(param, grad)
-        self._fused(self._prepare(param, grad, active), *self._hyper())
+        self._fused(self._prepare(param, grad, active), *self.hyper_parameters())
 
     @staticmethod
     @torch.no_grad()
@@ -138,7 +138,7 @@ class BlockAdam(nn.Module):
         groups: dict[tuple, list] = {}
         for opt, p, g, act in zip(optimizers, params, grads, actives, strict=True):
             lists = opt._prepare(p, g, act)
-            acc = groups.setdefault(opt._hyper() + (p.dtype, p.device), [[], [], [], [], []])
+            acc = groups.setdefault(opt.hyper_parameters() + (p.dtype, p.device), [[], [], [], [], []])
             for dst, src in zip(acc, lists):
                 dst.extend(src)
         for key, lists in groups.items():

@@ -478,30 +478,48 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
-def _views(agent) -> tuple:
-    """numpy views (no copies) of the agent's blocks, cached while the tensors stay the same."""
-    nets, tgt = agent.networks, agent.target_networks
-    opt_sr, opt_rw = agent.optimizer_sr, agent.optimizer_reward
-    tensors = (
-        nets.sr_flat, nets.rw_flat, tgt.sr_flat, opt_sr.exp_avg, opt_sr.exp_avg_sq,
-        opt_rw.exp_avg, opt_rw.exp_avg_sq, opt_sr.steps, opt_rw.steps,
-    )  # fmt: skip
-    lay = nets.layout
-    key = tuple((t.data_ptr(), tuple(t.shape), t.dtype) for t in tensors) + (lay.n, lay.reward_model)
-    cache = getattr(agent, "_numba_views", None)
-    if cache is None or cache[0] != key:
-        for t in tensors:
-            if not t.is_contiguous():
-                raise ValueError("numba path: expected contiguous parameter and moment blocks")
-        cache = (key, [t.detach().numpy() for t in tensors], layout_array(lay))
-        agent._numba_views = cache
-    return cache[1], cache[2]
+class KernelViews:
+    """The numpy views (no copies) of a :class:`~torchrl_ratslam.agents.DynaDSR`'s parameter, moment and
+    step-count blocks that the kernels work on, rebuilt only when a block is replaced (growth, loading).
+    The agent owns one (``agent.kernel_views``); the kernels only read through it.
+
+    Example:
+        >>> from torchrl_ratslam.agents import DynaDSR
+        >>> agent = DynaDSR(4, seed=0)
+        >>> blocks, layout = agent.kernel_views.get(agent)
+        >>> len(blocks), blocks[0].shape == tuple(agent.networks.sr_flat.shape)
+        (9, True)
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._blocks: list[np.ndarray] = []
+        self._layout: np.ndarray | None = None
+
+    def get(self, agent) -> tuple[list[np.ndarray], np.ndarray]:
+        """``(blocks, layout_array)`` of ``agent``, refreshed if any block changed."""
+        nets, tgt = agent.networks, agent.target_networks
+        opt_sr, opt_rw = agent.optimizer_sr, agent.optimizer_reward
+        tensors = (
+            nets.sr_flat, nets.rw_flat, tgt.sr_flat, opt_sr.exp_avg, opt_sr.exp_avg_sq,
+            opt_rw.exp_avg, opt_rw.exp_avg_sq, opt_sr.steps, opt_rw.steps,
+        )  # fmt: skip
+        lay = nets.layout
+        key = tuple((t.data_ptr(), tuple(t.shape), t.dtype) for t in tensors) + (lay.n, lay.reward_model)
+        if self._key != key:
+            for t in tensors:
+                if not t.is_contiguous():
+                    raise ValueError("numba path: expected contiguous parameter and moment blocks")
+            self._blocks = [t.detach().numpy() for t in tensors]
+            self._layout = layout_array(lay)
+            self._key = key
+        return self._blocks, self._layout
 
 
 def q_numba(agent, node: torch.Tensor) -> torch.Tensor:
     """Q-values of the online networks through the numba kernel: node (B, K) int64 -> (B, K, A)."""
     nets = agent.networks
-    blocks, lay_arr = _views(agent)
+    blocks, lay_arr = agent.kernel_views.get(agent)
     b, k = node.shape
     out = torch.empty(b, k, nets.num_actions, dtype=nets.sr_flat.dtype)
     _q_agents(
@@ -521,12 +539,12 @@ def replay_numba(agent, node, action, reward, next_node, terminal, active, threa
     """
     nets, loss = agent.networks, agent.loss_module
     opt_sr, opt_rw = agent.optimizer_sr, agent.optimizer_reward
-    if opt_sr._hyper() != opt_rw._hyper():
+    if opt_sr.hyper_parameters() != opt_rw.hyper_parameters():
         raise ValueError("numba path: the two optimizers need equal hyper-parameters")
     dtype = nets.sr_flat.dtype
     b = nets.n_agents
     lay = nets.layout
-    blocks, lay_arr = _views(agent)
+    blocks, lay_arr = agent.kernel_views.get(agent)
     act = np.ones(b, dtype=np.bool_) if active is None else active.reshape(b).numpy()
     ints = [x.contiguous().numpy() for x in (node, action, next_node)]
     r = reward.to(dtype).contiguous().numpy()
@@ -534,7 +552,7 @@ def replay_numba(agent, node, action, reward, next_node, terminal, active, threa
     loss_sr = torch.empty(b, dtype=dtype)
     loss_rw = torch.empty(b, dtype=dtype)
     outs = (loss_sr.numpy(), loss_rw.numpy())
-    lr, beta1, beta2, eps = opt_sr._hyper()
+    lr, beta1, beta2, eps = opt_sr.hyper_parameters()
     scalars = (
         lay_arr, lay.hidden, lay.reward_model == "linear", loss.ignore_terminal,
         loss.terminal_target == "cobel", loss.follow_up_state,
