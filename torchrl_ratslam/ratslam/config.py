@@ -30,7 +30,9 @@ from typing import Any
 __all__ = ["RatSLAMConfig", "PRESETS", "OPENRATSLAM_SEMANTICS"]
 
 
-def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+def _field(
+    default: Any, doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False
+):
     return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open})
 
 
@@ -57,20 +59,20 @@ class RatSLAMConfig:
     """
 
     # --- local view cells -------------------------------------------------------------------------
-    image_crop_x_min: int = _f(0, "first image column used for templates", lo=0)
-    image_crop_x_max: int = _f(-1, "one past the last column (-1: image width)", lo=-1)
-    image_crop_y_min: int = _f(0, "first image row used for templates", lo=0)
-    image_crop_y_max: int = _f(-1, "one past the last row (-1: image height)", lo=-1)
-    template_x_size: int = _f(1, "template width after block-mean resize", lo=1)
-    template_y_size: int = _f(1, "template height after block-mean resize", lo=1)
-    vt_shift_match: int = _f(25, "max column shift S (non-panoramic)", lo=0)
-    vt_step_match: int = _f(5, "column step between compared shifts", lo=1)
-    vt_match_threshold: float = _f(0.03, "mean abs difference under which a template matches", lo=0.0)
-    vt_active_decay: float = _f(1.0, "decay added when a template repeats; floor of all decays", lo=0.0)
-    vt_normalisation: float = _f(0.0, "scale template so its mean equals this (0: off)", lo=0.0, hi=1.0)
-    vt_patch_normalise: int = _f(0, "patch normalisation half width p (0: off)", lo=0)
-    vt_min_patch_normalisation_std: float = _f(0.0, "std under which a patch maps to 0.5", lo=0.0)
-    vt_panoramic: bool = _f(False, "compare with circular column shifts (360 degree images)")
+    image_crop_x_min: int = _field(0, "first image column used for templates", lo=0)
+    image_crop_x_max: int = _field(-1, "one past the last column (-1: image width)", lo=-1)
+    image_crop_y_min: int = _field(0, "first image row used for templates", lo=0)
+    image_crop_y_max: int = _field(-1, "one past the last row (-1: image height)", lo=-1)
+    template_x_size: int = _field(1, "template width after block-mean resize", lo=1)
+    template_y_size: int = _field(1, "template height after block-mean resize", lo=1)
+    vt_shift_match: int = _field(25, "max column shift S (non-panoramic)", lo=0)
+    vt_step_match: int = _field(5, "column step between compared shifts", lo=1)
+    vt_match_threshold: float = _field(0.03, "mean abs difference under which a template matches", lo=0.0)
+    vt_active_decay: float = _field(1.0, "decay added when a template repeats; floor of all decays", lo=0.0)
+    vt_normalisation: float = _field(0.0, "scale template so its mean equals this (0: off)", lo=0.0, hi=1.0)
+    vt_patch_normalise: int = _field(0, "patch normalisation half width p (0: off)", lo=0)
+    vt_min_patch_normalisation_std: float = _field(0.0, "std under which a patch maps to 0.5", lo=0.0)
+    vt_panoramic: bool = _field(False, "compare with circular column shifts (360 degree images)")
     vt_panoramic_column_order: str = _choice(
         "ccw",
         "panoramic only: which way the column index of a 360-degree image turns, seen from above. 'ccw' "
@@ -80,18 +82,18 @@ class RatSLAMConfig:
         ("ccw", "cw"),
     )
     # --- pose cell network ------------------------------------------------------------------------
-    pc_dim_xy: int = _f(21, "pose cells along x and y", lo=1)
-    pc_dim_th: int = _f(36, "pose cells along theta", lo=1)
-    pc_w_e_dim: int = _f(7, "excitation kernel width (odd)", lo=1)
-    pc_w_i_dim: int = _f(5, "inhibition kernel width (odd)", lo=1)
-    pc_w_e_var: float = _f(1.0, "excitation kernel standard deviation (cells)", lo=0.0, lo_open=True)
-    pc_w_i_var: float = _f(2.0, "inhibition kernel standard deviation (cells)", lo=0.0, lo_open=True)
-    pc_global_inhib: float = _f(0.00002, "global inhibition subtracted from every cell", lo=0.0)
-    pc_vt_inject_energy: float = _f(0.15, "view-cell injection energy (thesis delta)", lo=0.0)
-    pc_cell_x_size: float = _f(1.0, "metres per pose cell", lo=0.0, lo_open=True)
-    pc_vt_restore: float = _f(0.05, "decay restored per template event", lo=0.0)
-    pc_cells_to_avg: int = _f(3, "half width of the window used to find the packet centre", lo=0)
-    pc_vt_recent_exclusion: int = _f(
+    pc_dim_xy: int = _field(21, "pose cells along x and y", lo=1)
+    pc_dim_th: int = _field(36, "pose cells along theta", lo=1)
+    pc_w_e_dim: int = _field(7, "excitation kernel width (odd)", lo=1)
+    pc_w_i_dim: int = _field(5, "inhibition kernel width (odd)", lo=1)
+    pc_w_e_var: float = _field(1.0, "excitation kernel standard deviation (cells)", lo=0.0, lo_open=True)
+    pc_w_i_var: float = _field(2.0, "inhibition kernel standard deviation (cells)", lo=0.0, lo_open=True)
+    pc_global_inhib: float = _field(0.00002, "global inhibition subtracted from every cell", lo=0.0)
+    pc_vt_inject_energy: float = _field(0.15, "view-cell injection energy (thesis delta)", lo=0.0)
+    pc_cell_x_size: float = _field(1.0, "metres per pose cell", lo=0.0, lo_open=True)
+    pc_vt_restore: float = _field(0.05, "decay restored per template event", lo=0.0)
+    pc_cells_to_avg: int = _field(3, "half width of the window used to find the packet centre", lo=0)
+    pc_vt_recent_exclusion: int = _field(
         10, "the most recent N templates do not inject (OpenRatSLAM hard-codes 10)", lo=0
     )
     pc_path_integration_order: str = _choice(
@@ -100,7 +102,7 @@ class RatSLAMConfig:
         "experience map integrates odometry in) or 'translate_rotate' (OpenRatSLAM's pose cells)",
         ("rotate_translate", "translate_rotate"),
     )
-    exp_delta_pc_threshold: float = _f(2.0, "pose-cell distance that makes a new experience", lo=0.0)
+    exp_delta_pc_threshold: float = _field(2.0, "pose-cell distance that makes a new experience", lo=0.0)
     # --- experience map ---------------------------------------------------------------------------
     exp_view_angle: str = _choice(
         "frame",
@@ -124,23 +126,23 @@ class RatSLAMConfig:
         "also counts the first frame's travel)",
         ("origin", "odometry"),
     )
-    exp_correction: float = _f(0.5, "relaxation correction rate alpha (Eq. 2.13)", lo=0.0, hi=1.0)
-    exp_loops: int = _f(10, "relaxation passes per frame", lo=0)
-    exp_initial_em_deg: float = _f(90.0, "heading of the first experience (degrees)")
+    exp_correction: float = _field(0.5, "relaxation correction rate alpha (Eq. 2.13)", lo=0.0, hi=1.0)
+    exp_loops: int = _field(10, "relaxation passes per frame", lo=0)
+    exp_initial_em_deg: float = _field(90.0, "heading of the first experience (degrees)")
     # --- visual odometry --------------------------------------------------------------------------
-    vtrans_image_x_min: int = _f(0, "translation crop first column", lo=0)
-    vtrans_image_x_max: int = _f(-1, "translation crop end column (-1: width)", lo=-1)
-    vtrans_image_y_min: int = _f(0, "translation crop first row", lo=0)
-    vtrans_image_y_max: int = _f(-1, "translation crop end row (-1: height)", lo=-1)
-    vrot_image_x_min: int = _f(0, "rotation crop first column", lo=0)
-    vrot_image_x_max: int = _f(-1, "rotation crop end column (-1: width)", lo=-1)
-    vrot_image_y_min: int = _f(0, "rotation crop first row", lo=0)
-    vrot_image_y_max: int = _f(-1, "rotation crop end row (-1: height)", lo=-1)
-    camera_fov_deg: float = _f(50.0, "horizontal field of view (degrees)", lo=0.0, hi=360.0, lo_open=True)
-    camera_hz: float = _f(10.0, "frame rate used to turn pixel shifts into rates", lo=0.0, lo_open=True)
-    vtrans_scaling: float = _f(100.0, "translation per unit profile difference", lo=0.0)
-    vtrans_max: float = _f(20.0, "cap on estimated translation speed", lo=0.0)
-    vo_max_shift: int = _f(40, "largest profile shift searched (pixels)", lo=1)
+    vtrans_image_x_min: int = _field(0, "translation crop first column", lo=0)
+    vtrans_image_x_max: int = _field(-1, "translation crop end column (-1: width)", lo=-1)
+    vtrans_image_y_min: int = _field(0, "translation crop first row", lo=0)
+    vtrans_image_y_max: int = _field(-1, "translation crop end row (-1: height)", lo=-1)
+    vrot_image_x_min: int = _field(0, "rotation crop first column", lo=0)
+    vrot_image_x_max: int = _field(-1, "rotation crop end column (-1: width)", lo=-1)
+    vrot_image_y_min: int = _field(0, "rotation crop first row", lo=0)
+    vrot_image_y_max: int = _field(-1, "rotation crop end row (-1: height)", lo=-1)
+    camera_fov_deg: float = _field(50.0, "horizontal field of view (degrees)", lo=0.0, hi=360.0, lo_open=True)
+    camera_hz: float = _field(10.0, "frame rate used to turn pixel shifts into rates", lo=0.0, lo_open=True)
+    vtrans_scaling: float = _field(100.0, "translation per unit profile difference", lo=0.0)
+    vtrans_max: float = _field(20.0, "cap on estimated translation speed", lo=0.0)
+    vo_max_shift: int = _field(40, "largest profile shift searched (pixels)", lo=1)
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -181,7 +181,9 @@ class ExperienceMap:
 
     # ------------------------------------------------------------------------------------------------
     # input checks
-    def _vec(self, name: str, x: Any, *, integer: bool = False, allow_scalar: bool = False) -> torch.Tensor:
+    def _check_vector(
+        self, name: str, x: Any, *, integer: bool = False, allow_scalar: bool = False
+    ) -> torch.Tensor:
         # Python / numpy numbers keep double precision (torch.as_tensor(0.1) would round to float32)
         t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
         t = t.to(self.device)
@@ -222,15 +224,16 @@ class ExperienceMap:
             vtrans: ``(B,)`` forward speed (m/s). ``vrot``: ``(B,)`` turn rate (rad/s).
             dt: ``(B,)`` or scalar time step (s, >= 0).
         """
-        vtrans = self._vec("vtrans", vtrans, allow_scalar=True)
-        vrot = self._vec("vrot", vrot, allow_scalar=True)
-        dt = self._vec("dt", dt, allow_scalar=True)
+        vtrans = self._check_vector("vtrans", vtrans, allow_scalar=True)
+        vrot = self._check_vector("vrot", vrot, allow_scalar=True)
+        dt = self._check_vector("dt", dt, allow_scalar=True)
         if bool((dt < 0).any()):
             raise ValueError("ExperienceMap: dt has negative entries: expected dt >= 0")
-        self._integrate(vtrans, vrot, dt)
+        self.integrate_validated(vtrans, vrot, dt)
 
-    def _integrate(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> None:
-        """:meth:`integrate_odometry` on already validated ``(B,)`` tensors of this map's dtype/device."""
+    def integrate_validated(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor) -> None:
+        """:meth:`integrate_odometry` without its checks, for callers that validated already (``RatSLAM``'s
+        per-frame path): ``(B,)`` tensors of this map's dtype and device, ``dt >= 0``, all finite."""
         facing = wrap_angle(self.accum_facing + vrot * dt)
         step = vtrans * dt
         self.accum_facing = facing
@@ -299,17 +302,17 @@ class ExperienceMap:
         pc = pc.to(self.dtype)
         if not bool(torch.isfinite(pc).all()):
             raise ValueError("ExperienceMap: pc_centre contains non-finite values: expected finite numbers")
-        vt = self._vec("vt_id", vt_id, integer=True)
+        vt = self._check_vector("vt_id", vt_id, integer=True)
         if bool((vt < 0).any()):
             raise ValueError("ExperienceMap: vt_id has negative entries: expected template ids >= 0")
-        vt_rad = self._vec("vt_rad", vt_rad)
-        pc_rad = vt_rad if pc_vt_rad is None else self._vec("pc_vt_rad", pc_vt_rad)
+        vt_rad = self._check_vector("vt_rad", vt_rad)
+        pc_rad = vt_rad if pc_vt_rad is None else self._check_vector("pc_vt_rad", pc_vt_rad)
         allow = self._mask("allow_create", allow_create)
         act = self._mask("active", active)
         # from here on nothing can fail: inputs are valid
-        return self._update(pc, vt, vt_rad, allow, act, pc_rad)
+        return self.update_validated(pc, vt, vt_rad, allow, act, pc_rad)
 
-    def _update(
+    def update_validated(
         self,
         pc: torch.Tensor,
         vt: torch.Tensor,
@@ -318,7 +321,8 @@ class ExperienceMap:
         act: torch.Tensor,
         pc_rad: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        """:meth:`update` on validated inputs: ``pc (B, 3)``, ``vt_rad (B,)`` and ``pc_rad (B,)`` (default
+        """:meth:`update` without its checks, for callers that validated already (``RatSLAM``'s per-frame
+        path): ``pc (B, 3)``, ``vt_rad (B,)`` and ``pc_rad (B,)`` (default
         ``vt_rad``) of this map's dtype, ``vt (B,)`` int64 >= 0, ``allow`` / ``act`` (B,) bool, all on this
         map's device."""
         B, dev = self.batch_size, self.device

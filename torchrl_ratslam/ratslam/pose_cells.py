@@ -123,7 +123,7 @@ class PoseCellNetwork:
         self._ke = gaussian_kernel_1d(config.pc_w_e_dim, config.pc_w_e_var)
         self._ki = gaussian_kernel_1d(config.pc_w_i_dim, config.pc_w_i_var)
         self._circ_cache: dict[tuple[str, int], torch.Tensor] = {}
-        self._tab: dict | None = None
+        self._consts: dict | None = None
         self._centre_stale = False  # only inside step_many: the centre is read out after its last frame
         self._translate_first = config.pc_path_integration_order == "translate_rotate"
         self.activity = torch.zeros(self.B, X, X, TH, device=self.device, dtype=dtype)
@@ -404,7 +404,7 @@ class PoseCellNetwork:
 
     def _frames_numba(self, trans: torch.Tensor, rot: torch.Tensor, read_centre: bool = True) -> torch.Tensor:
         """``F`` full-grid frames (``trans``, ``rot`` (B, F) float64 cells) in one compiled call."""
-        ke, ki, cw = self._kernel_consts()
+        ke, ki, heading_w = self._kernel_consts()
         P = self.activity.contiguous().clone()
         centre = self.centre.clone()
         cpu_kernels.run_pose_cell_frames(
@@ -416,7 +416,7 @@ class PoseCellNetwork:
             float(self.config.pc_global_inhib),
             trans.contiguous().numpy(),
             rot.contiguous().numpy(),
-            cw,
+            heading_w,
             int(self.config.pc_cells_to_avg),
             bool(self._centre_stale),
             self._translate_first,
@@ -435,7 +435,8 @@ class PoseCellNetwork:
         ke, ki, _ = self._kernel_consts()
         heading = th_index.to(torch.float64) * (2 * math.pi / self.shape[2])  # (B, th)
         ang = heading[:, None, :] + torch.tensor([0.0, math.pi], dtype=torch.float64)[None, :, None]
-        cw = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=2), dim=2)  # (B,2,3,2,th)
+        # (B, 2, 3, 2, th)
+        heading_w = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=2), dim=2)
         totals = np.empty(self.B)
         cpu_kernels.pose_cell_block(
             block.numpy(),
@@ -444,7 +445,7 @@ class PoseCellNetwork:
             float(self.config.pc_global_inhib),
             trans.contiguous().numpy(),
             rot.contiguous().numpy(),
-            cw.contiguous().numpy(),
+            heading_w.contiguous().numpy(),
             totals,
             self._translate_first,
         )
@@ -504,8 +505,8 @@ class PoseCellNetwork:
     def _tables(self) -> dict:
         """Per-grid constants, built once: index ranges, the packet read-out window and its angles,
         and the per-position axis tables used by the sparse-region check."""
-        if self._tab is not None:
-            return self._tab
+        if self._consts is not None:
+            return self._consts
         X, Y, TH = self.shape
         dev, dt = self.device, self.dtype
         r = self.config.pc_cells_to_avg
@@ -518,7 +519,7 @@ class PoseCellNetwork:
             ang = (pos.to(torch.float64) + 1) * 2.0 * math.pi / n  # OpenRatSLAM: cell k at (k + 1) 2 pi / n
             win.append(pos)
             trig.append(torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).to(dt))
-        self._tab = {
+        self._consts = {
             "batch": torch.arange(self.B, device=dev),
             "arange": [torch.arange(n, device=dev) for n in self.shape],
             "th_index": torch.arange(TH, device=dev)[None, :].expand(self.B, TH),
@@ -532,7 +533,7 @@ class PoseCellNetwork:
             "axis": torch.cat([torch.full((n,), a, device=dev) for a, n in enumerate(self.shape)]),
             "n": torch.cat([torch.full((n,), n, device=dev) for n in self.shape]),
         }
-        return self._tab
+        return self._consts
 
     def _circ(self, which: str, n: int) -> torch.Tensor:
         key = (which, n)
@@ -627,16 +628,17 @@ class PoseCellNetwork:
         n_max = max(math.ceil(top), 1)
         backwards = (trans < 0).long()
         if th_index is self._tables()["th_index"]:
-            cw = self._tables()["heading_w"][backwards]  # (B, 3, 2, TH)
+            heading_w = self._tables()["heading_w"][backwards]  # (B, 3, 2, TH)
         else:
             heading = th_index.to(torch.float64) * (2 * math.pi / self.shape[2])
             ang = heading + backwards[:, None].to(torch.float64) * math.pi  # (B, th)
-            cw = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=1), dim=1)
+            heading_w = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=1), dim=1)
         n_sub = torch.clamp(torch.ceil(speed), min=1)  # per-stream sub-steps (batched == separate)
         v = speed / n_sub
         for s in range(n_max):
             vs = (v * (s < n_sub)) if n_max > 1 else v
-            w = (vs[:, None, None, None] * cw).to(P.dtype)[:, :, :, None, None, :]  # (B, 3, 2, 1, 1, th)
+            # (B, 3, 2, 1, 1, th)
+            w = (vs[:, None, None, None] * heading_w).to(P.dtype)[:, :, :, None, None, :]
             pos, neg = w[:, 0], w[:, 1]
             keep = 1 - w[:, 2]
             P = _shift_axis(P, keep[:, 0], pos[:, 0], neg[:, 0], 1)

@@ -230,7 +230,7 @@ class RatSLAM:
         dt_t = self._flat_scalar("dt", dt, default=1.0 / self.config.camera_hz)
         if bool((dt_t < 0).any()):
             raise ValueError("dt: negative time step")
-        frz = self._flat_mask("frozen", frozen)
+        frozen_mask = self._flat_mask("frozen", frozen)
         act = ~self._flat_mask("active", False) if active is None else self._flat_mask("active", active)
         if img is None:
             if vtrans_t is None or vrot_t is None:
@@ -246,7 +246,7 @@ class RatSLAM:
             vtrans_t = vo_t if vtrans_t is None else vtrans_t
             vrot_t = vo_r if vrot_t is None else vrot_t
         vtrans_t, vrot_t, dt_t = vtrans_t * act, vrot_t * act, dt_t * act  # inactive: no motion
-        lv = self.local_view.step(img, allow_create=~frz, active=act)
+        lv = self.local_view.step(img, allow_create=~frozen_mask, active=act)
         tid, rad = lv["template_id"], lv["vt_rad"]
         seen = tid >= 0  # frozen streams that matched nothing have no template this frame
         reloc = self._relocalise & seen & ~lv["new_template"]
@@ -260,7 +260,7 @@ class RatSLAM:
         self.pose_cells.on_view_template(tid, rad, active=seen)
         centre = self.pose_cells.step(vtrans_t, vrot_t, dt_t, active=act)
         em = self.experience_map
-        em._integrate(vtrans_t.to(em.dtype), vrot_t.to(em.dtype), dt_t.to(em.dtype))
+        em.integrate_validated(vtrans_t.to(em.dtype), vrot_t.to(em.dtype), dt_t.to(em.dtype))
         em_vt = torch.where(seen, tid, em.prev_vt)
         em_active = act & (seen | (em.prev_vt >= 0))
         em_rad = torch.where(seen, rad, torch.zeros_like(rad)).to(em.dtype)
@@ -268,7 +268,9 @@ class RatSLAM:
             pc_rad = self.pose_cells.vt_delta_rad.to(em.dtype)
         else:
             pc_rad = em_rad
-        em_out = em._update(centre.to(em.dtype), em_vt.clamp(min=0), em_rad, ~frz, em_active, pc_rad)
+        em_out = em.update_validated(
+            centre.to(em.dtype), em_vt.clamp(min=0), em_rad, ~frozen_mask, em_active, pc_rad
+        )
         self.frame = self.frame + act.long()
         return self._output(
             template_id=tid,
@@ -318,7 +320,7 @@ class RatSLAM:
         em = self.experience_map
         vt, vr, d = vt.to(em.dtype), vr.to(em.dtype), d.to(em.dtype)
         for f in range(F):
-            em._integrate(vt[:, f], vr[:, f], d[:, f])
+            em.integrate_validated(vt[:, f], vr[:, f], d[:, f])
         self.frame = self.frame + F * act.long()
         return centre.reshape(*bs, 3)
 
@@ -351,7 +353,7 @@ class RatSLAM:
         accumulator only; no view is matched and the map makes no create / link / jump decision."""
         centre = self.pose_cells.step(vtrans, vrot, dt, active=act)
         em = self.experience_map
-        em._integrate(vtrans.to(em.dtype), vrot.to(em.dtype), dt.to(em.dtype))
+        em.integrate_validated(vtrans.to(em.dtype), vrot.to(em.dtype), dt.to(em.dtype))
         self.frame = self.frame + act.long()
         cur = em.current
         pose = em.exp_pose[torch.arange(self.B, device=self.device), cur.clamp(min=0)]

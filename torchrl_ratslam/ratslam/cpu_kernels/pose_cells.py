@@ -260,9 +260,9 @@ def _shift(P, flag, keep, pos, neg, axis, dst, flag_out):
 
 
 @jit
-def _translate(P, flag, trans, cw, tmp, f_tmp, w3):
+def _translate(P, flag, trans, heading_w, tmp, f_tmp, w3):
     """Move each theta slot by ``trans`` cells along its heading in ``ceil(|trans|)`` sub-steps of at most
-    one cell; ``cw (2, 3, 2, nt)`` float64: per direction (forward, backwards) ``max(c, 0)``,
+    one cell; ``heading_w (2, 3, 2, nt)`` float64: per direction (forward, backwards) ``max(c, 0)``,
     ``max(-c, 0)``, ``|c|`` of ``c = (cos, sin)(heading)``. Each sub-step shifts along x into ``tmp``
     and along y back into ``P``; flags in ``flag``. ``w3 (3, nt)``: weight scratch."""
     speed = abs(trans)
@@ -277,9 +277,9 @@ def _translate(P, flag, trans, cw, tmp, f_tmp, w3):
     for _ in range(n_sub):
         for axis in range(2):
             for t in range(nt):
-                pos[t] = P.dtype.type(v * cw[back, 0, axis, t])
-                neg[t] = P.dtype.type(v * cw[back, 1, axis, t])
-                keep[t] = one - P.dtype.type(v * cw[back, 2, axis, t])
+                pos[t] = P.dtype.type(v * heading_w[back, 0, axis, t])
+                neg[t] = P.dtype.type(v * heading_w[back, 1, axis, t])
+                keep[t] = one - P.dtype.type(v * heading_w[back, 2, axis, t])
             if axis == 0:
                 _shift(P, flag, keep, pos, neg, 0, tmp, f_tmp)
             else:
@@ -384,22 +384,22 @@ def _scratch(P, width):
 
 
 @jit
-def _path_integrate(P, flag, total, trans, rot, cw, tmp, f_tmp, w3, buf, translate_first):
+def _path_integrate(P, flag, total, trans, rot, heading_w, tmp, f_tmp, w3, buf, translate_first):
     """Normalise by ``total`` and path-integrate one frame: rotation then translation (the normalisation
     folded into the rotation weights), or with ``translate_first`` OpenRatSLAM's order (normalise,
     translate, rotate)."""
     if translate_first:
         _normalise_rotate(P, flag, total, 0.0, buf)
-        _translate(P, flag, trans, cw, tmp, f_tmp, w3)
+        _translate(P, flag, trans, heading_w, tmp, f_tmp, w3)
         if rot != 0.0:
             _normalise_rotate(P, flag, 1.0, rot, buf)
     else:
         _normalise_rotate(P, flag, total, rot, buf)
-        _translate(P, flag, trans, cw, tmp, f_tmp, w3)
+        _translate(P, flag, trans, heading_w, tmp, f_tmp, w3)
 
 
 @jit
-def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale, translate_first):
+def _stream_frames(P, centre, ke, ki, g, trans, rot, heading_w, r, stale, translate_first):
     """``F`` frames of one stream, in place on ``P (X, Y, TH)`` and ``centre (3,)``; ``trans``,
     ``rot (F,)`` (see :func:`pose_cell_frames`)."""
     nx, ny, nt = P.shape
@@ -426,13 +426,13 @@ def _stream_frames(P, centre, ke, ki, g, trans, rot, cw, r, stale, translate_fir
             out[ix, iy, it] = 1.0
             f_out[ix, iy] = True
             total = 1.0
-        _path_integrate(out, f_out, total, trans[f], rot[f], cw, s1, f1, w3, buf, translate_first)
+        _path_integrate(out, f_out, total, trans[f], rot[f], heading_w, s1, f1, w3, buf, translate_first)
     _write_back(out, f_out, P)
     _centre(P, f_out, r, centre)
 
 
 @jit
-def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale, translate_first):
+def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, heading_w, r, stale, translate_first):
     """``F`` full-grid pose-cell frames for ``B`` streams, in place.
 
     Args:
@@ -440,7 +440,7 @@ def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale, tran
         centre: ``(B, 3)`` packet centres (cells); replaced by the centre after the last frame.
         ke, ki: excitation / inhibition 1-D kernels (activity dtype).
         g: global inhibition. trans, rot: ``(B, F)`` float64 translation / rotation in cells per frame.
-        cw: ``(2, 3, 2, TH)`` float64 heading weights (see :func:`_translate`). r: read-out radius.
+        heading_w: ``(2, 3, 2, TH)`` float64 heading weights (see :func:`_translate`). r: read-out radius.
         stale: the stored centre is out of date (recompute it before it is needed for a re-seed).
         translate_first: OpenRatSLAM's path-integration order (translate, then rotate) instead of
             rotate-then-translate.
@@ -448,24 +448,29 @@ def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, cw, r, stale, tran
     A stream whose activity dies (total <= 0 after global inhibition) restarts with one unit at the
     rounded centre of its activity before that frame, as the torch path does."""
     for b in range(activity.shape[0]):
-        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale, translate_first)
+        _stream_frames(
+            activity[b], centre[b], ke, ki, g, trans[b], rot[b], heading_w, r, stale, translate_first
+        )
 
 
 @jit_parallel
-def pose_cell_frames_parallel(activity, centre, ke, ki, g, trans, rot, cw, r, stale, translate_first):
+def pose_cell_frames_parallel(activity, centre, ke, ki, g, trans, rot, heading_w, r, stale, translate_first):
     """:func:`pose_cell_frames` with the streams spread over numba's threads. Each stream is computed
     whole by one thread, so the result does not depend on the thread count or scheduling."""
     for b in prange(activity.shape[0]):
-        _stream_frames(activity[b], centre[b], ke, ki, g, trans[b], rot[b], cw, r, stale, translate_first)
+        _stream_frames(
+            activity[b], centre[b], ke, ki, g, trans[b], rot[b], heading_w, r, stale, translate_first
+        )
 
 
 @jit
-def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals, translate_first):
+def pose_cell_block(block, ke, ki, g, trans, rot, heading_w, totals, translate_first):
     """One attractor + path-integration step on a sub-torus block per stream, in place.
 
-    ``block (B, sx, sy, st)`` (C-contiguous), ``trans``/``rot (B,)`` float64 cells, ``cw (B, 2, 3, 2, st)``
-    float64 heading weights of each theta slot. ``totals (B,)`` receives the activity total after global
-    inhibition; a stream with total <= 0 is left unchanged (the caller falls back to the full grid)."""
+    ``block (B, sx, sy, st)`` (C-contiguous), ``trans``/``rot (B,)`` float64 cells,
+    ``heading_w (B, 2, 3, 2, st)`` float64 heading weights of each theta slot. ``totals (B,)`` receives
+    the activity total after global inhibition; a stream with total <= 0 is left unchanged (the caller
+    falls back to the full grid)."""
     B, nx, ny, nt = block.shape
     out, s1, s2, f_in, f_out, f1, f3, buf, pad, plane, w3 = _scratch(block[0], max(ke.shape[0], ki.shape[0]))
     for b in range(B):
@@ -474,7 +479,7 @@ def pose_cell_block(block, ke, ki, g, trans, rot, cw, totals, translate_first):
         totals[b] = total
         if total <= 0.0:
             continue
-        _path_integrate(out, f_out, total, trans[b], rot[b], cw[b], s1, f1, w3, buf, translate_first)
+        _path_integrate(out, f_out, total, trans[b], rot[b], heading_w[b], s1, f1, w3, buf, translate_first)
         _write_back(out, f_out, block[b])
 
 
