@@ -24,6 +24,31 @@ def test_compose_swaps_groups_from_the_command_line():
     assert cfg.ratslam.pc_dim_xy == 11 and cfg.ratslam.vt_match_threshold == 0.05
 
 
+CALLS: list[dict] = []
+
+
+def recording_env(**kwargs):
+    """A user's own env factory for ``env._target_``: records its arguments, builds the maze."""
+    from torchrl_ratslam.envs import make_maze_env
+
+    CALLS.append(kwargs)
+    return make_maze_env(**kwargs)
+
+
+def test_env_target_is_instantiated():
+    """``conf/env``'s ``_target_`` is honoured (hydra ``instantiate``), with the run's batch and seed."""
+    from torchrl_ratslam.train import build_env
+
+    CALLS.clear()
+    cfg = compose_config([*FAST, "simulations=3", "seed=7", f"env._target_={__name__}.recording_env"])
+    env = build_env(cfg)
+    assert len(CALLS) == 1 and CALLS[0]["batch_size"] == 3 and CALLS[0]["seed"] == 7
+    assert CALLS[0]["backend"] == "torchrl" and isinstance(CALLS[0]["noise"], dict)
+    assert tuple(env.batch_size) == (3,)
+    with pytest.raises(Exception, match="no_such_factory"):
+        build_env(compose_config([*FAST, "env._target_=torchrl_ratslam.envs.no_such_factory"]))
+
+
 def test_short_run_writes_logs_map_figures_and_resumes(tmp_path):
     cfg = compose_config([*FAST, "trials=2", "simulations=2", "plots=true"])
     result = run(cfg, tmp_path)

@@ -33,7 +33,6 @@ from torchrl.envs import TransformedEnv
 from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ratslam.agents import build_agent, build_policy
-from torchrl_ratslam.envs import make_maze_env
 from torchrl_ratslam.experiments.training import TrainResult, agent_config, train
 from torchrl_ratslam.ratslam import RatSLAMConfig
 from torchrl_ratslam.transforms import RatSLAMTransform, premap
@@ -53,16 +52,24 @@ def compose_config(overrides: list[str] | None = None, config_name: str = "train
 
 
 def build_env(cfg: DictConfig) -> TransformedEnv:
-    """``conf/env`` as a natively batched TorchRL maze (``simulations`` streams) + RatSLAMTransform."""
+    """``conf/env`` as a natively batched TorchRL env (``simulations`` streams) + RatSLAMTransform.
+
+    The env is ``hydra.utils.instantiate`` of ``conf/env`` (``_target_``, default
+    :func:`~torchrl_ratslam.envs.make_maze_env`) with ``backend="torchrl"``, ``batch_size=simulations``,
+    the run's seed when the env's is null and ``max_steps`` when the run sets it; a ``_target_`` of your
+    own receives the same keyword arguments and must return a TorchRL env of batch size
+    ``(simulations,)``."""
+    from hydra.utils import instantiate
+
     env_kw: dict[str, Any] = OmegaConf.to_container(cfg.env, resolve=True)
-    env_kw.pop("_target_", None)
+    target = env_kw.pop("_target_", None) or "torchrl_ratslam.envs.make_maze_env"
     env_kw["backend"] = "torchrl"
     env_kw["batch_size"] = int(cfg.simulations)
     if env_kw.get("seed") is None:
         env_kw["seed"] = int(cfg.seed)
     if cfg.max_steps is not None:  # the maze truncates trials itself (keeps the transform un-cloned)
         env_kw["max_steps"] = int(cfg.max_steps)
-    base = make_maze_env(**env_kw)
+    base = instantiate({"_target_": target, **env_kw}, _convert_="all")
     ratslam_cfg = RatSLAMConfig.from_dict(OmegaConf.to_container(cfg.ratslam, resolve=True))
     t = cfg.transform
     transform = RatSLAMTransform(
