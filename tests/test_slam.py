@@ -308,6 +308,20 @@ def test_map_is_in_metres_and_radians_in_both_dtypes(dtype):
     assert torch.allclose(steps, torch.full_like(steps, turn), atol=1e-4)
 
 
+def test_plot_pose_cells_draws_into_given_axes():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    slam = RatSLAM(CFG)
+    _run(slam, _loop_frames(12, seed=2, laps=0.5), n_places=12)
+    fig, axes = plt.subplots(1, 3)
+    assert slam.plot_pose_cells(0, ax=axes) is fig
+    assert all(len(a.images) == 1 for a in axes)  # one max projection in each given axis
+    plt.close(fig)
+
+
 def test_python_float_odometry_keeps_double_precision():
     slam = RatSLAM(CFG, dtype=torch.float64)
     out = slam.step(_loop_frames(12, seed=1)[0], vtrans=0.1, vrot=0.3, dt=0.1)

@@ -424,9 +424,10 @@ class RatSLAM:
         """Experience map (nodes and links) of one stream as a matplotlib figure."""
         return self.experience_map.plot(stream, ax=ax)
 
-    def plot_pose_cells(self, stream: int = 0):
-        """Max projections of one stream's pose-cell activity as a matplotlib figure."""
-        return self.pose_cells.plot(stream)
+    def plot_pose_cells(self, stream: int = 0, ax=None):
+        """Max projections of one stream's pose-cell activity as a matplotlib figure (``ax``: three axes
+        to draw into, as :meth:`PoseCellNetwork.plot`)."""
+        return self.pose_cells.plot(stream, ax=ax)
 
     # ------------------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, torch.Tensor]:
