@@ -83,7 +83,8 @@ def test_relaxation_kernel_equals_tensor_path():
         L = src.numel()
         geo = torch.rand(3, L, generator=g, dtype=torch.float64)
         for m in maps:
-            m._grow(n, L)
+            m.state.grow("N", n)
+            m.state.grow("L", L)
             m.exp_pose[b, :n] = pose
             m.num_exps[b] = n
             m.link_src[b, :L], m.link_dst[b, :L] = src, dst

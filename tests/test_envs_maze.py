@@ -210,7 +210,7 @@ def test_render_cache_gives_the_renderer_images_and_keeps_noise_fresh():
     for a in ([0, 1], [1, 1], [2, 0], [0, 3], [1, 2]):
         oc, op = cached.step(a), plain.step(a)
         assert np.array_equal(oc["pixels"], op["pixels"])
-    assert 0 < len(cached._render_cache) <= 4096
+    assert 0 < cached.cached_renders <= 4096 and plain.cached_renders == 0
     noisy = MazeCore(MazeConfig(layout="blodgett", noise={"image_std": 5.0}), batch_size=1, rng_seed=0)
     a, b = noisy.reset()["pixels"], noisy.reset()["pixels"]
     assert not np.array_equal(a, b)  # same pose, fresh noise on the cached image

@@ -174,3 +174,32 @@ def test_turn_gives_vt_rad_plus_delta_under_the_maze_preset(tolman, k):
         assert float(out["vt_error"].max()) < 1e-12  # whole column pitches: the same rays, rolled
         assert out["vt_rad"].tolist() == pytest.approx([want] * 3, abs=1e-12), order
     assert wrap(delta) == pytest.approx(k / 64 * 2 * math.pi if k != 32 else math.pi)
+
+
+def test_plot_world_returns_fig_and_ax_with_every_layer(tolman):
+    """plot_world(..., ax=None) -> (fig, ax): walls image, experience nodes and links (one segment per
+    link), a trajectory line and the pose; with ax given it draws into that axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection, PathCollection
+
+    from torchrl_ratslam.envs import plot_world
+
+    lay, world, _ = tolman
+    nodes = world.cell_center(lay.free_cells[:5, 0], lay.free_cells[:5, 1])
+    edges = np.array([[0, 1], [1, 2], [3, 4]])
+    traj = np.stack([nodes[:, 0], nodes[:, 1]], axis=1)
+    fig, ax = plot_world(world, pose=(*nodes[0], 0.0), trajectory=traj, exp_nodes=nodes, exp_edges=edges)
+    assert fig is ax.figure and len(ax.images) == 1
+    (links,) = [c for c in ax.collections if type(c) is LineCollection]
+    assert len(links.get_segments()) == len(edges)
+    scatters = [c for c in ax.collections if type(c) is PathCollection]
+    assert [len(c.get_offsets()) for c in scatters] == [len(nodes)]
+    assert any(line.get_label() == "trajectory" for line in ax.lines)
+    plt.close(fig)
+    fig2, ax2 = plt.subplots()
+    assert plot_world(World.rectangle_room(2.0, 1.0, seed=0), ax=ax2) == (fig2, ax2)
+    assert len(ax2.lines) == 1  # the room polygon
+    plt.close(fig2)

@@ -682,8 +682,8 @@ def test_plot_draws_experiences_and_links():
     for k in range(4):
         odo(em, 1.0, 0.0)
         step(em, [k, 0, 0], k)
-    fig = em.plot(0)
-    ax = fig.axes[0]
+    fig, ax = em.plot(0)
+    assert ax.figure is fig
     lines = ax.collections[0]
     assert len(lines.get_segments()) == 3
     assert ax.collections[1].get_offsets().shape == (4, 2)
@@ -729,3 +729,35 @@ def test_one_pass_hand_worked_with_wrapped_facing_error_and_hub():
     expected = np.stack([hub, n1, n2])
     expected[:, 2] = (expected[:, 2] + PI) % (2 * PI) - PI  # th stored in (-pi, pi]
     np.testing.assert_allclose(em.poses(0).numpy(), expected, atol=1e-7)  # heading loads as float32
+
+
+# ---------------------------------------------------------------------------------------------------
+# decided, then applied: the action codes
+def test_action_codes_follow_the_rule_case_by_case():
+    """A hand-driven walk through every case of the rule, with the MapAction each frame must report."""
+    from torchrl_ratslam.ratslam import MapAction as A
+
+    em = ExperienceMap(cfg(), batch_size=1, dtype=torch.float64)
+
+    def act(pc, vt, allow=None):
+        return A(int(step(em, pc, vt, allow=allow)["action"][0]))
+
+    assert act([1, 1, 1], 0) is A.CREATE  # the first experience
+    assert act([1, 1, 1], 0) is A.NOTHING  # same view, same cell
+    odo(em, 1.0, 0.0)
+    assert act([5, 1, 1], 1) is A.CREATE_LINKED  # a new view
+    assert act([9, 1, 1], 1) is A.CREATE_LINKED  # same view, moved past the threshold: no close one
+    assert act([1.2, 1, 1], 0) is A.CLOSE_LOOP  # back at experience 0: loop closure, new link 2 -> 0
+    assert em.links(0).tolist() == [[0, 1], [1, 2], [2, 0]]
+    assert act([9, 1, 1], 1) is A.REVISIT  # back at 2: close, but 0 and 2 are linked already
+    assert int(em.current[0]) == 2 and int(em.num_links[0]) == 3
+    assert act([15, 1, 1], 7, allow=[False]) is A.NOTHING  # frozen: a new view adds nothing
+    assert act([6.5, 1, 1], 1, allow=[False]) is A.JUMP  # frozen, moved on: the closest of view 1
+    assert int(em.current[0]) == 1 and int(em.num_exps[0]) == 3
+    em.teleport(torch.tensor([True]))
+    assert act([3, 3, 3], 0) is A.JUMP  # after a teleport a seen view re-localises, without a link
+    em.teleport(torch.tensor([True]))
+    assert act([3, 3, 3], 9) is A.CREATE  # ... and an unseen one starts an unlinked experience
+    assert int(em.num_exps[0]) == 4 and int(em.num_links[0]) == 3
+    out = em.update(torch.zeros(1, 3), torch.tensor([0]), torch.zeros(1), active=torch.tensor([False]))
+    assert int(out["action"][0]) == A.NOTHING and not bool(out["new_exp"][0] | out["closed_loop"][0])

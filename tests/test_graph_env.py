@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import weakref
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -23,11 +25,14 @@ def test_specs(env):
     check_env_specs(env())
 
 
+_LAST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # env -> its last output
+
+
 def _step(env, action):
-    td = env.reset() if not hasattr(env, "_last") else env._last
+    td = _LAST[env] if env in _LAST else env.reset()
     td["action"] = torch.as_tensor(action)
     out = env.step(td)["next"]
-    env._last = out.clone()
+    _LAST[env] = out.clone()
     return out
 
 
@@ -135,4 +140,4 @@ def test_true_exploration_reads_the_env_masks():
         td = env.step(td)["next"]
         if td["done"].item():
             td = env.reset()
-    assert untried_taken >= 6 and env._tried[0, 0].tolist() == [True, False, False, True]
+    assert untried_taken >= 6 and env.tried_actions[0, 0].tolist() == [True, False, False, True]

@@ -458,3 +458,64 @@ def test_panoramic_batched_matcher_equals_exhaustive_search(tx, step, order, pat
                     assert math.isinf(float(err[s]))
                 assert float(rad[s]) == 0.0
     assert all(n > 0 for n in kinds.values()), kinds
+
+
+def test_state_dict_keys_and_load_checks_name_the_key():
+    """The saved local-view state is ``templates`` (trimmed to the largest count), ``num_templates`` and
+    ``current_id``; a reload rebuilds the derived means and lower-bound bank, so matching continues
+    exactly; bad states are refused naming the key, and a refused load changes nothing."""
+    g = torch.Generator().manual_seed(21)
+    for panoramic in (False, True):
+        cfg = RatSLAMConfig(
+            template_x_size=32, template_y_size=6, vt_shift_match=3, vt_step_match=1, vt_panoramic=panoramic
+        )
+        lv = LocalViewCells(cfg, 2, capacity=2)
+        views = [lv.preprocess(torch.stack([_smooth_image(g, 12, 64) for _ in range(2)])) for _ in range(5)]
+        for v in views:
+            lv.step_view(v, allow_create=torch.tensor([True, False]) if v is views[2] else None)
+        sd = lv.state_dict()
+        assert list(sd) == ["templates", "num_templates", "current_id"]
+        assert sd["templates"].shape == (2, 5, 6, 32) and sd["templates"].dtype == torch.float32
+        assert sd["num_templates"].tolist() == [5, 4] and sd["num_templates"].dtype == torch.int64
+        other = LocalViewCells(cfg, 2)
+        other.load_state_dict(sd)
+        assert torch.allclose(other.means[:, :5], lv.means[:, :5], rtol=1e-6, atol=0)
+        assert torch.allclose(other.profiles[:, :5], lv.profiles[:, :5], rtol=1e-6, atol=0)
+        for v in views:
+            for a, b in zip(lv.match(v), other.match(v), strict=True):
+                assert torch.equal(a, b)
+        before = {k: v.clone() for k, v in other.state_dict().items()}
+        bad_states = {
+            "templates": {**sd, "templates": sd["templates"].double()},
+            "num_templates": {**sd, "num_templates": torch.tensor([6, 0])},
+            "current_id": {**sd, "current_id": torch.tensor([5, 0])},
+        }
+        for key, bad in bad_states.items():
+            with pytest.raises(ValueError, match=f"LocalViewCells.load_state_dict: '{key}'"):
+                other.load_state_dict(bad)
+        with pytest.raises(ValueError, match="missing key 'current_id'"):
+            other.load_state_dict({k: v for k, v in sd.items() if k != "current_id"})
+        assert all(torch.equal(before[k], v) for k, v in other.state_dict().items())
+
+
+def test_visual_odometry_state_before_and_after_the_first_frame():
+    cfg = RatSLAMConfig.from_preset("virtual_tour")
+    vo = VisualOdometry(cfg, batch_size=2)
+    empty = vo.state_dict()
+    shapes = {k: tuple(v.shape) for k, v in empty.items()}
+    assert shapes == {"prev_trans": (2, 0), "prev_rot": (2, 0), "has_prev": (2,)}
+    g = torch.Generator().manual_seed(22)
+    imgs = [torch.stack([_smooth_image(g, 64, 256) for _ in range(2)]) for _ in range(3)]
+    vo.step(imgs[0])
+    sd = vo.state_dict()
+    assert sd["prev_trans"].shape[0] == 2 and sd["prev_trans"].shape[1] > 0 and sd["has_prev"].all()
+    fresh, again = VisualOdometry(cfg, batch_size=2), VisualOdometry(cfg, batch_size=2)
+    fresh.load_state_dict(sd)
+    again.load_state_dict(empty)
+    assert again.step(imgs[1])[0].tolist() == [0.0, 0.0]  # no previous frame yet
+    for a, b in zip(vo.step(imgs[1]), fresh.step(imgs[1]), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="'has_prev' has shape"):
+        fresh.load_state_dict({**sd, "has_prev": torch.ones(3, dtype=torch.bool)})
+    with pytest.raises(ValueError, match="missing key 'prev_rot'"):
+        fresh.load_state_dict({k: v for k, v in sd.items() if k != "prev_rot"})

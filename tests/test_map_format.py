@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import torch
 from test_slam import CFG, _loop_frames
 from test_transform import _maze_env
@@ -53,3 +54,54 @@ def test_v1_transform_map_loads_and_continues_as_an_uninterrupted_run():
         nodes.append(int(td["node"]))
     assert nodes == ref_nodes[30:]
     assert len(set(nodes)) > 3
+
+
+def _rewrite(path, out, edit_meta=None, drop=None):
+    """A copy of map file ``path`` with its metadata edited and / or tensor ``drop`` removed."""
+    from safetensors.torch import load_file, save_file
+
+    from torchrl_ratslam.ratslam.io import read_metadata
+
+    meta = dict(read_metadata(path))
+    if edit_meta:
+        edit_meta(meta)
+    tensors = {k: v for k, v in load_file(str(path)).items() if k != drop}
+    save_file(tensors, str(out), metadata=meta)
+    return out
+
+
+def test_version_2_files_describe_every_field_and_must_hold_them_all(tmp_path):
+    slam = RatSLAM(CFG, batch_size=(2,))
+    frames = [torch.stack([f, f.flip(1)]) for f in _loop_frames(12, seed=7, laps=1)]
+    for p in frames:
+        slam.step(p, vtrans=1.0, vrot=0.5, dt=0.1)
+    path = slam.save(tmp_path / "map.safetensors")
+    meta = read_metadata(path)
+    assert meta["format_version"] == "2"
+    fields = json.loads(meta["fields"])
+    assert set(fields) == set(slam.state_dict())
+    assert fields["experience_map.exp_pose"].startswith("(B, N, 3) float: map pose")
+    assert fields["slam.frame"].startswith("(B,) int64")
+    # a version-2 file without a declared field is refused (a version-1 file may lack vt_delta_rad)
+    short = _rewrite(path, tmp_path / "short.safetensors", drop="pose_cells.vt_delta_rad")
+    with pytest.raises(ValueError, match="disagree on 'pose_cells.vt_delta_rad'"):
+        RatSLAM.load(short)
+
+    def undescribe(m):
+        f = json.loads(m["fields"])
+        del f["pose_cells.vt_delta_rad"]
+        m["fields"] = json.dumps(f)
+
+    consistent = _rewrite(path, tmp_path / "c.safetensors", undescribe, drop="pose_cells.vt_delta_rad")
+    with pytest.raises(ValueError, match=r"\(format_version 2\) is missing 'pose_cells.vt_delta_rad'"):
+        RatSLAM.load(consistent)
+
+    def as_v1(m):
+        m["format_version"] = "1"
+        del m["fields"]
+
+    v1 = _rewrite(path, tmp_path / "v1.safetensors", as_v1, drop="pose_cells.vt_delta_rad")
+    assert RatSLAM.load(v1).pose_cells.vt_delta_rad.tolist() == [0.0, 0.0]
+    nofields = _rewrite(path, tmp_path / "nofields.safetensors", lambda m: m.pop("fields"))
+    with pytest.raises(ValueError, match="needs the 'fields' metadata"):
+        RatSLAM.load(nofields)

@@ -319,8 +319,10 @@ def test_view_template_id_must_be_known_or_next(bad):
 
 def test_step_leaves_the_callers_float64_tensors_alone():
     pc = PoseCellNetwork(RatSLAMConfig(), batch_size=1, dtype=torch.float64)
-    vtrans, vrot, dt = torch.tensor([0.5], dtype=torch.float64), torch.tensor([0.2], dtype=torch.float64), (
-        torch.tensor([0.1], dtype=torch.float64)
+    vtrans, vrot, dt = (
+        torch.tensor([0.5], dtype=torch.float64),
+        torch.tensor([0.2], dtype=torch.float64),
+        (torch.tensor([0.1], dtype=torch.float64)),
     )
     pc.step(vtrans, vrot, dt)
     assert vtrans.tolist() == [0.5] and vrot.tolist() == [0.2] and dt.tolist() == [0.1]
@@ -415,3 +417,39 @@ def test_sparse_region_is_no_larger_than_packet_plus_margins():
     assert tuple(flat.shape) == (1, size, size, size)
     assert th_index[0].tolist() == [(17 - size // 2 + k) % 35 for k in range(size)]
     assert int(flat[0, size // 2, size // 2, size // 2]) == (40 * 80 + 40) * 35 + 17  # centred on the peak
+
+
+def test_state_dict_round_trip_growth_and_load_checks():
+    """Keys, shapes and dtypes of the saved state; the view-template tables grow past their capacity
+    keeping every entry; ``vt_delta_rad`` may be absent (older map files); bad states are refused naming
+    the key and change nothing."""
+    pc = PoseCellNetwork(RatSLAMConfig(), batch_size=2, capacity=2)
+    for t in range(5):  # stream 0 registers 5 templates, stream 1 two
+        pc.on_view_template(torch.tensor([t, min(t, 1)]), torch.full((2,), 0.1, dtype=torch.float64))
+        pc.step(torch.tensor([0.2, 0.1]), torch.tensor([0.1, 0.0]), torch.ones(2))
+    assert pc.vt_cell.shape[1] >= 5 and pc.num_vt.tolist() == [5, 2]
+    sd = pc.state_dict()
+    assert list(sd) == ["activity", "centre", "vt_cell", "vt_decay", "num_vt", "current_vt", "vt_delta_rad"]
+    assert sd["vt_cell"].shape == (2, 5, 3) and sd["vt_decay"].shape == (2, 5)
+    assert sd["vt_delta_rad"].dtype == torch.float64 and sd["num_vt"].dtype == torch.int64
+    other = PoseCellNetwork(RatSLAMConfig(), batch_size=2)
+    other.load_state_dict(sd)
+    for k, v in other.state_dict().items():
+        assert torch.equal(v, sd[k]), k
+    old = {k: v for k, v in sd.items() if k != "vt_delta_rad"}
+    other.load_state_dict(old)
+    assert other.vt_delta_rad.tolist() == [0.0, 0.0] and other.injected.tolist() == [0.0, 0.0]
+    before = {k: v.clone() for k, v in other.state_dict().items()}
+    bad_states = {
+        "activity": {**sd, "activity": sd["activity"].double()},
+        "vt_decay": {**sd, "vt_decay": sd["vt_decay"][:, :3]},
+        "num_vt": {**sd, "num_vt": torch.tensor([6, 2])},
+        "current_vt": {**sd, "current_vt": torch.tensor([-2, 0])},
+        "vt_delta_rad": {**sd, "vt_delta_rad": sd["vt_delta_rad"].float()},
+    }
+    for key, bad in bad_states.items():
+        with pytest.raises(ValueError, match=f"PoseCellNetwork.load_state_dict: '{key}'"):
+            other.load_state_dict(bad)
+    with pytest.raises(ValueError, match="missing key 'centre'"):
+        other.load_state_dict({k: v for k, v in sd.items() if k != "centre"})
+    assert all(torch.equal(before[k], v) for k, v in other.state_dict().items())

@@ -317,7 +317,8 @@ def test_plot_pose_cells_draws_into_given_axes():
     slam = RatSLAM(CFG)
     _run(slam, _loop_frames(12, seed=2, laps=0.5), n_places=12)
     fig, axes = plt.subplots(1, 3)
-    assert slam.plot_pose_cells(0, ax=axes) is fig
+    got_fig, got_axes = slam.plot_pose_cells(0, ax=axes)
+    assert got_fig is fig and list(got_axes) == list(axes)
     assert all(len(a.images) == 1 for a in axes)  # one max projection in each given axis
     plt.close(fig)
 

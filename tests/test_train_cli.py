@@ -97,3 +97,96 @@ def test_cli_module_runs(tmp_path, module):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "escape latency per trial" in proc.stdout
     assert (tmp_path / "results.csv").exists()
+
+
+@pytest.fixture(scope="module")
+def mapped_env():
+    """The main job's env (blodgett, 1 simulation) after 12 random steps: a map with nodes and links."""
+    from torchrl_ratslam.train import build_env
+
+    env = build_env(compose_config([*FAST, "simulations=1"]))
+    torch.manual_seed(0)
+    env.rollout(12, break_when_any_done=False)
+    return env
+
+
+def _collections(ax, kind):
+    return [c for c in ax.collections if type(c) is kind]
+
+
+def test_experiment_plots_return_fig_and_ax_and_draw_every_node_and_link(mapped_env):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection, PathCollection
+
+    from torchrl_ratslam.experiments.plots import plot_experience_map, plot_learning_curve, plot_sr_matrix
+
+    em = mapped_env.transform.slam.experience_map
+    n, m = int(em.poses(0).shape[0]), int(em.links(0).shape[0])
+    assert n >= 2 and m >= 1
+    maze = mapped_env.base_env
+    x, y, _ = maze.start_pose()
+    for world in (None, maze.world):
+        fig, ax = plot_experience_map(mapped_env.transform, 0, world=world, origin=(float(x), float(y)))
+        assert fig is ax.figure and f"{n} experiences, {m} links" in ax.get_title()
+        (links,) = _collections(ax, LineCollection)
+        assert len(links.get_segments()) == m
+        (nodes,) = _collections(ax, PathCollection)
+        assert len(nodes.get_offsets()) == n
+        plt.close(fig)
+    lat = torch.tensor([[30, 20], [10, 12], [8, 9]])
+    fig, ax = plot_learning_curve(lat, label="dsr")
+    assert fig is ax.figure and len(ax.lines[0].get_xdata()) == 3 and ax.get_legend() is not None
+    assert plot_learning_curve(lat, ax=ax) == (fig, ax) and len(ax.lines) == 2  # draws into a given ax
+    plt.close(fig)
+    fig, ax = plot_sr_matrix(torch.eye(6), n_nodes=4)
+    assert fig is ax.figure and ax.images[0].get_array().shape == (4, 4) and len(fig.axes) == 2  # + colorbar
+    plt.close(fig)
+
+
+def test_topology_graph_plot_returns_fig_and_ax_with_nodes_arrows_and_ticks(mapped_env):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PathCollection
+    from matplotlib.text import Annotation
+
+    graph, transform = mapped_env.transform.graph, mapped_env.transform
+    n = int(graph.num_nodes[0])
+    known = int((graph.neighbour_table(0) >= 0).sum())
+    blocked = int(graph.blocked[0, :n].sum())
+    assert n >= 2 and known >= 1
+    fig, ax = graph.plot(0, transform.node_poses(0), current=1, masks={"known": graph.neighbours[0, :n] >= 0})
+    assert fig is ax.figure
+    nodes, ring = _collections(ax, PathCollection)
+    assert len(nodes.get_offsets()) == n and len(ring.get_offsets()) == 1
+    assert sum(isinstance(t, Annotation) for t in ax.texts) == known  # one arrow per known action
+    assert sum(t.get_text().isdigit() for t in ax.texts) == n  # node labels
+    assert len(ax.lines) == blocked  # one red tick per blocked action
+    assert any(t.get_text().startswith("node 1\nknown:") for t in ax.texts)
+    plt.close(fig)
+    fig, ax = graph.plot(0)  # no poses: nodes on a circle
+    assert len(_collections(ax, PathCollection)[0].get_offsets()) == n
+    plt.close(fig)
+
+
+def test_draw_experience_map_is_the_one_node_and_link_drawer():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_ratslam.plotting import FigAx, draw_experience_map, figure_and_axes
+
+    fig, ax = figure_and_axes()
+    poses = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 1.0], [1.0, 1.0, 2.0], [0.0, 1.0, 3.0]])
+    art = draw_experience_map(ax, poses, torch.tensor([[0, 1], [1, 2], [2, 3]]), current=3, labels=True)
+    assert len(art.nodes.get_offsets()) == 4 and len(art.links.get_segments()) == 3
+    assert art.current.get_offsets().tolist() == [[0.0, 1.0]] and len(art.labels) == 4
+    empty = draw_experience_map(ax, torch.zeros(0, 3), None, current=0)
+    assert empty.nodes is None and empty.links is None and empty.current is None
+    assert figure_and_axes(ax) == FigAx(fig, ax)
+    plt.close(fig)

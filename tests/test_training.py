@@ -250,3 +250,82 @@ def test_train_keeps_the_policys_own_action_encoding():
     with pytest.raises(RuntimeError, match="stop"):
         train(ChainGraphEnv(5), DynaQ(5), pol, trials=2, max_steps=20, progress=False, on_trial_end=boom)
     assert pol.action_encoding == "one_hot"
+
+
+class _Interrupt(RuntimeError):
+    pass
+
+
+@pytest.mark.parametrize(
+    "make_agent", [lambda: TabularSR(5, alpha=0.5), lambda: DynaQ(5, alpha=0.5)], ids=["tabular_sr", "dyna_q"]
+)
+def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path, make_agent):
+    """A run killed in its 4th trial (checkpoints after each trial) and resumed gives the statistics and
+    the agent of a run that was never interrupted."""
+    kw = dict(trials=6, max_steps=30, progress=False, replays_per_step=2)
+    full_agent = make_agent()
+    full = train(ChainGraphEnv(5), full_agent, EpsilonGreedy(0.3, seed=4), **kw)
+
+    def interrupt(info):
+        if int(info["trial"][0]) == 3:
+            raise _Interrupt("killed")
+
+    with pytest.raises(_Interrupt):
+        train(
+            ChainGraphEnv(5),
+            make_agent(),
+            EpsilonGreedy(0.3, seed=4),
+            checkpoint_dir=tmp_path,
+            on_trial_end=interrupt,
+            **kw,
+        )
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert saved["trials_completed"].tolist() == [3] and saved["escape_latency"][3:].eq(-1).all()
+    agent = make_agent()
+    resumed = train(
+        ChainGraphEnv(5), agent, EpsilonGreedy(0.3, seed=4), checkpoint_dir=tmp_path, resume=True, **kw
+    )
+    assert resumed.escape_latency.tolist() == full.escape_latency.tolist()
+    assert torch.equal(resumed.reward, full.reward) and resumed.trials_completed.item() == 6
+    for key, value in full_agent.state_dict().items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(agent.state_dict()[key], value), key
+
+
+def test_training_loop_subclass_hooks_and_train_agree():
+    """``train`` is ``TrainingLoop(...).run()``; a subclass sees every trial end through its hook and can
+    add entries to the checkpoint state."""
+    from torchrl_ratslam.experiments.training import TrainingLoop
+
+    class Recording(TrainingLoop):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.ended: list[tuple[int, int, int]] = []
+
+        def on_trial_end(self, info):
+            super().on_trial_end(info)
+            for b, t, lat in zip(info["env"], info["trial"], info["escape_latency"], strict=True):
+                self.ended.append((int(b), int(t), int(lat)))
+
+        def checkpoint_state(self):
+            return {**super().checkpoint_state(), "ended": list(self.ended)}
+
+    kw = dict(trials=4, max_steps=30, progress=False)
+    calls = []
+    loop = Recording(
+        ChainGraphEnv(5, batch_size=(2,)),
+        DynaQ(5, batch_size=(2,)),
+        EpsilonGreedy(0.3, seed=2),
+        on_trial_end=calls.append,
+        **kw,
+    )
+    res = loop.run()
+    ref = train(
+        ChainGraphEnv(5, batch_size=(2,)), DynaQ(5, batch_size=(2,)), EpsilonGreedy(0.3, seed=2), **kw
+    )
+    assert res.escape_latency.tolist() == ref.escape_latency.tolist()
+    assert sorted(loop.ended) == sorted(
+        (b, t, int(res.escape_latency[t, b])) for t in range(4) for b in range(2)
+    )
+    assert sum(len(c["trial"]) for c in calls) == 8  # the callback still runs
+    assert loop.checkpoint_state()["ended"] == loop.ended

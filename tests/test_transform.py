@@ -313,8 +313,8 @@ def test_topology_graph_coarsening_and_plot():
     assert assign.tolist() == [0, 0, 1, 2]
     assert coarse.neighbour_table(0).tolist() == [[1, -1, -1, -1], [-1, 2, -1, -1], [-1, -1, -1, -1]]
     assert g.blocked[0, 3].tolist() == [False, False, True, False]
-    ax = g.plot(0, poses, current=3, masks={"known": g.neighbours[0, :4] >= 0})
-    assert len(ax.patches) + len(ax.texts) > 0
+    fig, ax = g.plot(0, poses, current=3, masks={"known": g.neighbours[0, :4] >= 0})
+    assert fig is ax.figure and len(ax.patches) + len(ax.texts) > 0
 
 
 def test_motion_frames_fast_path_equals_frame_by_frame_ratslam():

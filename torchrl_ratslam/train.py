@@ -127,15 +127,20 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         on_trial_end=save_map,
     )
     transform.save(map_path)
-    with open(out / "results.csv", "w", newline="") as f:
-        rows = result.rows()
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["env", "trial"])
-        writer.writeheader()
-        writer.writerows(rows)
+    _write_results(result, out / "results.csv")
     if bool(cfg.plots):
         _figures(cfg, env, agent, result, out)
     env.close()
     return result
+
+
+def _write_results(result: TrainResult, path: Path) -> None:
+    """``results.csv``: one row per simulation and completed trial (:meth:`TrainResult.rows`)."""
+    with open(path, "w", newline="") as f:
+        rows = result.rows()
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["env", "trial"])
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def _logger(kind: str, out: Path):
@@ -153,6 +158,8 @@ def _logger(kind: str, out: Path):
 
 
 def _figures(cfg: DictConfig, env: TransformedEnv, agent, result: TrainResult, out: Path) -> None:
+    """``learning_curve.png``, ``experience_map.png`` (over the maze, map (0, 0) at the start pose) and,
+    for agents with an SR, ``sr_matrix.png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -160,26 +167,32 @@ def _figures(cfg: DictConfig, env: TransformedEnv, agent, result: TrainResult, o
 
     from torchrl_ratslam.experiments.plots import plot_experience_map, plot_learning_curve, plot_sr_matrix
 
+    def save(fig, name: str) -> None:
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+
     name = f"{cfg.agent.name} / {cfg.policy.name} on {cfg.env.layout}"
-    fig = plot_learning_curve(result.escape_latency, title=name)
-    fig.savefig(out / "learning_curve.png", dpi=120)
-    plt.close(fig)
-    core = env.base_env.core
-    start = core.centers[core.starts[0]]
-    fig = plot_experience_map(env.transform, 0, world=core.world, origin=(float(start[0]), float(start[1])))
-    fig.savefig(out / "experience_map.png", dpi=120)
-    plt.close(fig)
-    n = int(env.transform.num_nodes.reshape(-1)[0])
+    fig, _ = plot_learning_curve(result.escape_latency, title=name)
+    save(fig, "learning_curve.png")
+    maze = env.base_env
+    x, y, _ = maze.start_pose()
+    fig, _ = plot_experience_map(env.transform, 0, world=maze.world, origin=(float(x), float(y)))
+    save(fig, "experience_map.png")
+    sr = _first_sr_matrix(agent)
+    if sr is not None:
+        n = int(env.transform.num_nodes.reshape(-1)[0])
+        fig, _ = plot_sr_matrix(sr, n_nodes=n, title=f"SR along the greedy action ({cfg.agent.name})")
+        save(fig, "sr_matrix.png")
+
+
+def _first_sr_matrix(agent) -> torch.Tensor | None:
+    """The first simulation's SR matrix along the greedy action (or the agent's only one); None without."""
     sr = None
     if hasattr(agent, "greedy_sr_matrix"):
         sr = agent.greedy_sr_matrix()
     elif hasattr(agent, "sr_matrix"):
         sr = agent.sr_matrix()
-    if sr is not None:
-        sr = sr.reshape(-1, *sr.shape[-2:])[0]
-        fig = plot_sr_matrix(sr, n_nodes=n, title=f"SR along the greedy action ({cfg.agent.name})")
-        fig.savefig(out / "sr_matrix.png", dpi=120)
-        plt.close(fig)
+    return None if sr is None else sr.reshape(-1, *sr.shape[-2:])[0]
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="train")

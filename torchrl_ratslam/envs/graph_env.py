@@ -191,6 +191,12 @@ class GraphEnv(EnvBase):
         return cls(nxt, lay.goal_cells.tolist(), **kwargs)
 
     # ------------------------------------------------------------------ read-outs
+    @property
+    def tried_actions(self) -> torch.Tensor:
+        """``(B, n, A)`` bool (B = 1 for an unbatched env): exits already taken from each node, the
+        memory behind ``known_action_mask`` (kept across resets). A copy."""
+        return self._tried.clone()
+
     def shortest_path_lengths(self) -> torch.Tensor:
         """(n,) int64: fewest steps from each node to a goal (0 at goals, -1 if no goal is reachable)."""
         n = self.num_states

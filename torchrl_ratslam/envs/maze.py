@@ -44,68 +44,102 @@ class MazeOptionError(ValueError, TypeError):
     """An unknown maze option was passed (a ValueError; also a TypeError like any bad keyword argument)."""
 
 
+def _field(
+    default=None,
+    doc: str = "",
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    none_ok: bool = False,
+    default_factory=None,
+):
+    """A documented :class:`MazeConfig` field; ``int`` / ``float`` / ``bool`` fields are type- and
+    range-checked (``lo`` <= value <= ``hi``, ``lo`` excluded with ``lo_open``; None allowed with
+    ``none_ok``), the others by :meth:`MazeConfig.__post_init__` (as :class:`RatSLAMConfig`'s fields)."""
+    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "none_ok": none_ok}
+    if default_factory is not None:
+        return field(default_factory=default_factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _choice(default: str, doc: str, choices: tuple[str, ...]):
+    """A string field restricted to ``choices``."""
+    return field(default=default, metadata={"doc": doc, "choices": choices})
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_number(v) -> bool:
+    return _is_int(v) or isinstance(v, (float, np.floating))
+
+
 @dataclass
 class MazeConfig:
-    """Maze environment configuration (validated; errors name the key).
+    """Maze environment configuration: every field is documented (``metadata["doc"]`` of its dataclass
+    field) and checked on construction; a bad value raises ``ValueError`` naming the field and its range.
 
-    Args:
-        layout: a name in ``LAYOUTS`` ('tolman', 'blodgett', 'open_field') or an ASCII layout.
-        doors: one-way doors of the layout switched on.
-        cell_size: metres per cell. frames_per_step: F >= 1. frame_dt: seconds per frame.
-        height, width, fov_deg: panorama geometry. max_range: range-sensor clip (default 10 * cell_size).
-        step_reward, goal_reward: a step into a goal cell earns goal_reward, every other step step_reward;
-            rewarded=False switches the goal reward off (pre-exposure: goal steps earn step_reward).
-        mode: 'single_trial' (goal terminal, fixed start) or 'time_fixed' (goal not terminal, starts cycle).
-        start_cells: free-cell indices used as starts (default: the layout's 'S' cells).
-        goal_cells: free-cell indices of goals (default: the layout's 'G' cells).
-        max_steps: truncation limit per trial.
-        seed: texture seed of the world (rendering is then a pure function of the pose).
-        noise: SensorNoise or a dict of its fields.
-        render_cache: how many rendered panoramas to keep (keyed by pose; a maze revisits the same few
-            hundred poses, so steps mostly skip rendering). 0 disables. Image noise is added afterwards.
+    Steps: a step into a goal cell earns ``goal_reward``, every other step ``step_reward``. Modes:
+    ``'single_trial'`` (goal terminal, fixed start ``start_cells[0]``) or ``'time_fixed'`` (goal not
+    terminal, the starts cycle). ``start_cells`` / ``goal_cells`` are checked against the layout by
+    :class:`MazeCore`.
+
+    Example:
+        >>> MazeConfig(layout="blodgett").max_steps
+        1000
+        >>> MazeConfig(frames_per_step=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: MazeConfig.frames_per_step = 0: expected an integer >= 1 (frames per step: ...)
     """
 
-    layout: str = "tolman"
-    doors: bool = False
-    cell_size: float = 1.0
-    frames_per_step: int = 8
-    frame_dt: float = 0.1
-    height: int = 64
-    width: int = 256
-    fov_deg: float = 360.0
-    max_range: float | None = None
-    step_reward: float = -0.05
-    goal_reward: float = 5.0
-    rewarded: bool = True
-    mode: str = "single_trial"
-    start_cells: list[int] | None = None
-    goal_cells: list[int] | None = None
-    max_steps: int = 1000
-    seed: int = 0
-    noise: SensorNoise | dict = field(default_factory=SensorNoise)
-    render_cache: int = 4096
+    layout: str = _field(
+        "tolman", "a name in LAYOUTS ('tolman', 'blodgett', 'open_field') or an ASCII layout"
+    )
+    doors: bool = _field(False, "switch the layout's one-way doors on")
+    cell_size: float = _field(1.0, "metres per cell", lo=0.0, lo_open=True)
+    frames_per_step: int = _field(8, "frames per step: the first F // 2 turn, the rest drive", lo=1)
+    frame_dt: float = _field(0.1, "seconds per frame", lo=0.0, lo_open=True)
+    height: int = _field(64, "panorama height (pixels)", lo=2)
+    width: int = _field(256, "panorama width (pixels)", lo=1)
+    fov_deg: float = _field(360.0, "horizontal field of view (degrees)", lo=0.0, hi=360.0, lo_open=True)
+    max_range: float | None = _field(
+        None, "range-sensor clip in metres (None: 10 * cell_size)", lo=0.0, lo_open=True, none_ok=True
+    )
+    step_reward: float = _field(-0.05, "reward of a step that does not enter a goal cell")
+    goal_reward: float = _field(5.0, "reward of a step into a goal cell (while rewarded)")
+    rewarded: bool = _field(True, "goal reward on; False: pre-exposure, goal steps earn step_reward")
+    mode: str = _choice(
+        "single_trial", "'single_trial' (goal terminal, fixed start) or 'time_fixed' (starts cycle)", _MODES
+    )
+    start_cells: list[int] | None = _field(None, "free-cell indices used as starts (None: the layout's 'S')")
+    goal_cells: list[int] | None = _field(None, "free-cell indices of goals (None: the layout's 'G' cells)")
+    max_steps: int = _field(1000, "truncation limit per trial (steps)", lo=1)
+    seed: int = _field(0, "texture seed of the world (rendering is a pure function of the pose)", lo=0)
+    noise: SensorNoise | dict = _field(doc="SensorNoise or a dict of its fields", default_factory=SensorNoise)
+    render_cache: int = _field(
+        4096,
+        "rendered panoramas kept, keyed by pose (a maze revisits the same few hundred poses, so steps "
+        "mostly skip rendering; image noise is added afterwards); 0 disables",
+        lo=0,
+    )
 
     def __post_init__(self) -> None:
         if isinstance(self.noise, Mapping):
             self.noise = SensorNoise(**dict(self.noise))
         if not isinstance(self.noise, SensorNoise):
-            raise ValueError(f"noise must be a SensorNoise or dict, got {type(self.noise).__name__}")
+            raise ValueError(
+                f"MazeConfig.noise: expected a SensorNoise or dict, got {type(self.noise).__name__}"
+            )
         if not isinstance(self.layout, str):
-            raise ValueError(f"layout must be a layout name {sorted(LAYOUTS)} or an ASCII layout string")
-        if not (isinstance(self.render_cache, (int, np.integer)) and self.render_cache >= 0):
-            raise ValueError(f"render_cache must be an int >= 0, got {self.render_cache!r}")
-        for key in ("frames_per_step", "height", "width", "max_steps"):
-            v = getattr(self, key)
-            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1):
-                raise ValueError(f"{key} must be an int >= 1, got {v!r}")
-        for key in ("cell_size", "frame_dt"):
-            v = getattr(self, key)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{key} must be a positive number, got {v!r}")
-        if self.max_range is not None and not self.max_range > 0:
-            raise ValueError(f"max_range must be > 0, got {self.max_range!r}")
-        if self.mode not in _MODES:
-            raise ValueError(f"mode must be one of {_MODES}, got {self.mode!r}")
+            raise ValueError(
+                f"MazeConfig.layout = {self.layout!r}: expected a layout name {sorted(LAYOUTS)} or an ASCII "
+                "layout string"
+            )
+        for f in fields(self):
+            _check_field(f, getattr(self, f.name))
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> MazeConfig:
@@ -119,12 +153,38 @@ class MazeConfig:
         return cls(**kwargs)
 
 
+def _check_field(f, v) -> None:
+    """Type and range of one :class:`MazeConfig` field declared with :func:`_field` / :func:`_choice`."""
+    meta, where = f.metadata, f"MazeConfig.{f.name} = {v!r}"
+    if "choices" in meta:
+        if v not in meta["choices"]:
+            raise ValueError(f"{where}: expected one of {list(meta['choices'])} ({meta['doc']})")
+        return
+    kind = f.type.split(" | ")[0]  # "int", "float | None", ... (the annotations are strings)
+    if kind not in ("int", "float", "bool") or (v is None and meta["none_ok"]):
+        return  # layout, cells and noise are checked by __post_init__ and MazeCore
+    if kind == "bool":
+        if not isinstance(v, (bool, np.bool_)):
+            raise ValueError(f"{where}: expected a bool ({meta['doc']})")
+        return
+    lo, hi, lo_open = meta["lo"], meta["hi"], meta["lo_open"]
+    ok = _is_int(v) if kind == "int" else (_is_number(v) and bool(np.isfinite(v)))
+    ok = ok and (lo is None or v > lo or (v == lo and not lo_open)) and (hi is None or v <= hi)
+    if not ok:
+        bounds = [f"{'>' if lo_open else '>='} {lo}"] if lo is not None else []
+        bounds += [f"<= {hi}"] if hi is not None else []
+        what = " ".join(["an integer" if kind == "int" else "a finite number", " and ".join(bounds)]).strip()
+        none = " or None" if meta["none_ok"] else ""
+        raise ValueError(f"{where}: expected {what}{none} ({meta['doc']})")
+
+
 class MazeCore:
     """B independent maze streams advanced together (see module docstring).
 
     Attributes:
-        layout, world, renderer; free_cells (n, 2); centers (n, 2) metres; next_cell / passable (n, 4);
-        range_table (n, 4); state arrays cell (B,), heading (B,) index 0..3, steps (B,), start_ptr (B,).
+        layout, world, renderer; free_cells (n, 2); centers (n, 2) metres (the envs' ``cell_centres``);
+        next_cell / passable (n, 4); range_table (n, 4); state arrays cell (B,), heading (B,) index 0..3,
+        steps (B,), start_ptr (B,).
     """
 
     def __init__(self, config: MazeConfig, batch_size: int = 1, rng_seed: int | None = None) -> None:
@@ -160,12 +220,13 @@ class MazeCore:
     # ------------------------------------------------------------------ static maze facts
     @staticmethod
     def _cells_arg(name, value, default, n) -> np.ndarray:
+        """``MazeConfig.start_cells`` / ``goal_cells`` checked against the ``n`` free cells."""
         if value is None:
             return np.asarray(default, dtype=np.int64)
         arr = np.asarray(list(value), dtype=np.int64)
         if arr.ndim != 1 or arr.size == 0 or np.any(arr < 0) or np.any(arr >= n):
             raise ValueError(
-                f"{name} must be a non-empty list of free-cell indices in [0, {n}), got {value!r}"
+                f"MazeConfig.{name} = {value!r}: expected a non-empty list of free-cell indices in [0, {n})"
             )
         return arr
 
@@ -279,6 +340,11 @@ class MazeCore:
             "ranges": rng_.astype(np.float32),
         }
 
+    @property
+    def cached_renders(self) -> int:
+        """How many noise-free panoramas the render cache holds (at most ``MazeConfig.render_cache``)."""
+        return len(self._render_cache)
+
     def render(self, poses: np.ndarray) -> np.ndarray:
         """Noise-free panoramas ``(N, H, W)`` for ``poses (N, 3)``, through the pose-keyed LRU cache."""
         size = self.cfg.render_cache
@@ -368,6 +434,8 @@ class MazeFacts:
         >>> env = MazeEnv(layout="blodgett")
         >>> env.num_free_cells, env.exploration_order()[19] == int(env.goal_cells[0])
         (20, True)
+        >>> env.start_pose().tolist(), env.cell_centres[int(env.start_cells[0])].tolist()
+        ([1.5, 2.5, 0.0], [1.5, 2.5])
     """
 
     core: MazeCore
@@ -393,6 +461,17 @@ class MazeFacts:
     def world(self):
         """The :class:`~torchrl_ratslam.envs.World` (walls, textures) the env renders."""
         return self.core.world
+
+    @property
+    def cell_centres(self) -> np.ndarray:
+        """``(n, 2)`` world (x, y) in metres of the free cells' centres, in ``free_cells`` order."""
+        return self.core.centers
+
+    def start_pose(self) -> np.ndarray:
+        """``(3,)`` world pose (x, y, th) of the first start cell's centre, heading 0 (right): where a
+        trial starts (``mode='single_trial'``; the first start of the ``'time_fixed'`` cycle). Map poses
+        of RatSLAM are relative to it."""
+        return self.core.pose_of(self.core.starts[:1], np.zeros(1, dtype=np.int64))[0]
 
     def cell_index(self, row: int, col: int) -> int:
         return self.core.cell_index(row, col)

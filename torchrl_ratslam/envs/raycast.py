@@ -76,7 +76,7 @@ def _cast_lines(g0, g1, d0, d1, n_lines, hi_other, wall_flat, stride_other, stri
 
 
 def _padded_grid(world: World):
-    cache = getattr(world, "_cast_cache", None)
+    cache = world.derived.get("cast_grid")
     if cache is None:
         r, c = world.grid_wall.shape
         m = max(r, c) + 3  # padding so that every candidate index stays inside the padded grid
@@ -86,7 +86,7 @@ def _padded_grid(world: World):
             m,
             pad[::-1].reshape(-1).copy(),
         )  # y-up rows: index = (floor(gy) + m) * stride + floor(gx) + m
-        world._cast_cache = cache
+        world.derived["cast_grid"] = cache
     return cache
 
 

@@ -50,6 +50,8 @@ class World:
         seg_tex: (n_cols, TV2) uint8 texture columns of all segments; seg_offset: (S,) first column;
             seg_ncols: (S,) number of columns; seg_cols_per_m: columns per metre.
         layout: the GridLayout for grid worlds (None for rooms).
+        derived: lookup tables derived from the geometry, built on first use by the module that needs them
+            and kept with the world (``raycast.cast_grid``: ``"cast_grid"``, the padded wall grid).
     """
 
     camera_height: float
@@ -66,6 +68,7 @@ class World:
     face_lookup: np.ndarray | None = None
     layout: GridLayout | None = None
     polygons: list[np.ndarray] = field(default_factory=list)
+    derived: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     # ------------------------------------------------------------------ constructors
     @staticmethod

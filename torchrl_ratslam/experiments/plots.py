@@ -1,14 +1,14 @@
 """Figures people would rather look at than read: learning curves, SR matrices, experience maps.
 
-Every function returns a matplotlib ``Figure`` (headless ``Agg`` backend is fine) and takes plain tensors
-or the objects that hold them.
+Every ``plot_*`` takes plain tensors or the objects that hold them and ``ax=None`` (a new figure when None),
+and returns ``(fig, ax)`` (headless ``Agg`` backend is fine); see :mod:`torchrl_ratslam.plotting`.
 
 Example:
     >>> import torch
     >>> from torchrl_ratslam.experiments.plots import plot_learning_curve
-    >>> fig = plot_learning_curve(torch.tensor([[50, 40], [30, 20], [10, 12]]))  # (trials, simulations)
-    >>> fig.axes[0].get_ylabel()
-    'escape latency (steps)'
+    >>> fig, ax = plot_learning_curve(torch.tensor([[50, 40], [30, 20], [10, 12]]))  # (trials, simulations)
+    >>> ax.get_ylabel(), len(ax.lines[0].get_xdata())
+    ('escape latency (steps)', 3)
 """
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ import math
 
 import numpy as np
 import torch
+
+from torchrl_ratslam.plotting import FigAx, draw_experience_map, figure_and_axes
 
 __all__ = ["plot_learning_curve", "plot_sr_matrix", "plot_experience_map", "mean_sem"]
 
@@ -33,14 +35,11 @@ def mean_sem(values: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
     return mean, sem
 
 
-def plot_learning_curve(escape_latency: torch.Tensor, label: str = "", ax=None, title: str | None = None):
+def plot_learning_curve(
+    escape_latency: torch.Tensor, label: str = "", ax=None, title: str | None = None
+) -> FigAx:
     """Escape latency per trial, mean +- SEM over simulations (``(trials, simulations)``)."""
-    import matplotlib.pyplot as plt
-
-    if ax is None:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-    else:
-        fig = ax.figure
+    fig, ax = figure_and_axes(ax, figsize=(6, 3.5))
     mean, sem = mean_sem(escape_latency)
     trials = np.arange(1, len(mean) + 1)
     ax.plot(trials, mean, label=label or None)
@@ -52,31 +51,29 @@ def plot_learning_curve(escape_latency: torch.Tensor, label: str = "", ax=None, 
     if label:
         ax.legend()
     fig.tight_layout()
-    return fig
+    return FigAx(fig, ax)
 
 
-def plot_sr_matrix(sr: torch.Tensor, n_nodes: int | None = None, title: str = "successor representation"):
+def plot_sr_matrix(
+    sr: torch.Tensor, n_nodes: int | None = None, title: str = "successor representation", ax=None
+) -> FigAx:
     """The SR matrix ``(n, n)`` (rows: from state, columns: expected discounted future visits)."""
-    import matplotlib.pyplot as plt
-
+    fig, ax = figure_and_axes(ax, figsize=(5, 4.4))
     m = sr.detach().cpu().double()
     if n_nodes is not None:
         m = m[:n_nodes, :n_nodes]
-    fig, ax = plt.subplots(figsize=(5, 4.4))
     im = ax.imshow(m.numpy(), cmap="magma", interpolation="nearest")
     fig.colorbar(im, ax=ax, fraction=0.046)
     ax.set_xlabel("successor state")
     ax.set_ylabel("state")
     ax.set_title(title)
     fig.tight_layout()
-    return fig
+    return FigAx(fig, ax)
 
 
-def plot_experience_map(transform, stream: int = 0, world=None, origin=(0.0, 0.0), ax=None):
+def plot_experience_map(transform, stream: int = 0, world=None, origin=(0.0, 0.0), ax=None) -> FigAx:
     """Experience-map nodes and links of a :class:`~torchrl_ratslam.transforms.RatSLAMTransform` stream,
     drawn over the top-down world when ``world`` is given (``origin``: world position of map (0, 0))."""
-    import matplotlib.pyplot as plt
-
     em = transform.slam.experience_map
     poses = em.poses(stream).cpu().double().numpy()
     links = em.links(stream).cpu().numpy()
@@ -84,20 +81,20 @@ def plot_experience_map(transform, stream: int = 0, world=None, origin=(0.0, 0.0
     if world is not None:
         from torchrl_ratslam.envs import plot_world
 
-        ax = plot_world(world, exp_nodes=xy, exp_edges=links, ax=ax)
-        fig = ax.figure
+        fig, ax = plot_world(world, exp_nodes=xy, exp_edges=links, ax=ax)
     else:
-        if ax is None:
-            fig, ax = plt.subplots(figsize=(5, 5))
-        else:
-            fig = ax.figure
-        for s, d in links:
-            ax.plot(xy[[s, d], 0], xy[[s, d], 1], color="0.5", lw=0.8)
-        ax.scatter(xy[:, 0], xy[:, 1], s=14, c=np.arange(len(xy)), cmap="viridis", zorder=3)
+        fig, ax = figure_and_axes(ax, figsize=(5, 5))
+        draw_experience_map(
+            ax,
+            xy,
+            links,
+            node_kw={"s": 14, "c": np.arange(len(xy)), "cmap": "viridis", "zorder": 3, "label": None},
+            link_kw={"colors": "0.5", "zorder": 2},
+        )
         ax.set_aspect("equal")
     n_t = int(transform.slam.local_view.num_templates[stream])
     ax.set_title(f"experience map: {len(xy)} experiences, {len(links)} links, {n_t} templates")
     if not math.isfinite(float(np.sum(xy))):
         ax.text(0.5, 0.5, "no experiences", transform=ax.transAxes, ha="center")
     fig.tight_layout()
-    return fig
+    return FigAx(fig, ax)

@@ -10,7 +10,7 @@ Example:
 """
 
 from torchrl_ratslam.ratslam.config import OPENRATSLAM_SEMANTICS, PRESETS, RatSLAMConfig
-from torchrl_ratslam.ratslam.experience_map import ExperienceMap
+from torchrl_ratslam.ratslam.experience_map import ExperienceMap, MapAction
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
 from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
 from torchrl_ratslam.ratslam.slam import RatSLAM
@@ -20,6 +20,7 @@ __all__ = [
     "OPENRATSLAM_SEMANTICS",
     "PRESETS",
     "ExperienceMap",
+    "MapAction",
     "LocalViewCells",
     "PoseCellNetwork",
     "RatSLAM",

@@ -18,36 +18,59 @@ from scipy.sparse.csgraph import dijkstra
 from torchrl_ratslam.angles import wrap_angle
 from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.cpu_kernels.experience_map import MapAction
+from torchrl_ratslam.state import Field, StateSpec, state_fields
 
-__all__ = ["ExperienceMap", "wrap_angle"]
+__all__ = ["ExperienceMap", "MapAction", "STATE_SPEC", "wrap_angle"]
 
 _TWO_PI = 2.0 * math.pi
-_LOAD = "ExperienceMap.load_state_dict: "
 
 
-# name -> (kind, trailing shape kind). kind: "float" | "int"; shape: "B", "BN", "BN3", "BL"
-_STATE_SPEC: dict[str, tuple[str, str]] = {
-    "exp_pc": ("float", "BN3"),
-    "exp_vt": ("int", "BN"),
-    "exp_pose": ("float", "BN3"),
-    "num_exps": ("int", "B"),
-    "link_src": ("int", "BL"),
-    "link_dst": ("int", "BL"),
-    "link_d": ("float", "BL"),
-    "link_heading": ("float", "BL"),
-    "link_facing": ("float", "BL"),
-    "link_dt": ("float", "BL"),
-    "num_links": ("int", "B"),
-    "current": ("int", "B"),
-    "prev_vt": ("int", "B"),
-    "last_current": ("int", "B"),
-    "accum_x": ("float", "B"),
-    "accum_y": ("float", "B"),
-    "accum_facing": ("float", "B"),
-    "accum_time": ("float", "B"),
-}
+_F = Field
+#: The experience map's state: every field has a leading stream dimension ``B``; experiences fill the
+#: slots ``N`` (count ``num_exps``) and links the slots ``L`` (count ``num_links``), both padded to a
+#: capacity shared by the streams that doubles when any stream fills it.
+STATE_SPEC = StateSpec(
+    "ExperienceMap",
+    {
+        "exp_pc": _F(("B", "N", 3), doc="pose-cell centre of each experience (x, y, th in cells)"),
+        "exp_vt": _F(("B", "N"), "int64", fill=-1, minimum=0, doc="view template of each experience"),
+        "exp_pose": _F(("B", "N", 3), doc="map pose (x, y in metres, th in (-pi, pi])"),
+        "num_exps": _F(("B",), "int64", count_of="N", doc="experiences per stream"),
+        "link_src": _F(("B", "L"), "int64", minimum=0, index_of="num_exps", doc="link source"),
+        "link_dst": _F(("B", "L"), "int64", minimum=0, index_of="num_exps", doc="link destination"),
+        "link_d": _F(("B", "L"), doc="link length (m)"),
+        "link_heading": _F(("B", "L"), doc="direction of travel relative to the source's th (rad)"),
+        "link_facing": _F(("B", "L"), doc="change of facing relative to the source's th (rad)"),
+        "link_dt": _F(("B", "L"), doc="time the link took (s)"),
+        "num_links": _F(("B",), "int64", count_of="L", doc="links per stream"),
+        "current": _F(
+            ("B",), "int64", fill=-1, minimum=-1, index_of="num_exps", doc="current experience (-1: none)"
+        ),
+        "prev_vt": _F(("B",), "int64", fill=-1, doc="template of the previous active frame (-1: none)"),
+        "last_current": _F(
+            ("B",),
+            "int64",
+            fill=-1,
+            minimum=-1,
+            index_of="num_exps",
+            doc="the experience current before the last teleport (-1: none)",
+        ),  # fmt: skip
+        "accum_x": _F(("B",), doc="odometry since the last map event: x (world metres)"),
+        "accum_y": _F(("B",), doc="odometry since the last map event: y (world metres)"),
+        "accum_facing": _F(("B",), doc="absolute facing (rad); reset to exp_initial_em_deg on clear"),
+        "accum_time": _F(("B",), doc="time since the last map event (s)"),
+        "last_action": _F(("B",), "int64", saved=False, doc="the MapAction of the last update"),
+    },
+    slots={"N": "num_exps", "L": "num_links"},
+)
+_KERNEL_FIELDS = cpu_kernels.ExperienceArrays._fields
+_LINK_FIELDS = ("link_src", "link_dst", "link_d", "link_heading", "link_facing")
+_CREATED = (int(MapAction.CREATE), int(MapAction.CREATE_LINKED))
+_LOOPS = (int(MapAction.CLOSE_LOOP), int(MapAction.REVISIT))
 
 
+@state_fields(STATE_SPEC)
 class ExperienceMap:
     """Experience maps of ``B`` independent RatSLAM streams (OpenRatSLAM semantics, batched).
 
@@ -124,25 +147,8 @@ class ExperienceMap:
     # ------------------------------------------------------------------------------------------------
     # storage
     def _allocate(self, n: int, l: int) -> None:
-        B, dev, f, i64 = self.batch_size, self.device, self.dtype, torch.int64
-        self.exp_pc = torch.zeros(B, n, 3, dtype=f, device=dev)
-        self.exp_vt = torch.full((B, n), -1, dtype=i64, device=dev)
-        self.exp_pose = torch.zeros(B, n, 3, dtype=f, device=dev)
-        self.num_exps = torch.zeros(B, dtype=i64, device=dev)
-        self.link_src = torch.zeros(B, l, dtype=i64, device=dev)
-        self.link_dst = torch.zeros(B, l, dtype=i64, device=dev)
-        self.link_d = torch.zeros(B, l, dtype=f, device=dev)
-        self.link_heading = torch.zeros(B, l, dtype=f, device=dev)
-        self.link_facing = torch.zeros(B, l, dtype=f, device=dev)
-        self.link_dt = torch.zeros(B, l, dtype=f, device=dev)
-        self.num_links = torch.zeros(B, dtype=i64, device=dev)
-        self.current = torch.full((B,), -1, dtype=i64, device=dev)
-        self.prev_vt = torch.full((B,), -1, dtype=i64, device=dev)
-        self.last_current = torch.full((B,), -1, dtype=i64, device=dev)
-        self.accum_x = torch.zeros(B, dtype=f, device=dev)
-        self.accum_y = torch.zeros(B, dtype=f, device=dev)
-        self.accum_facing = torch.full((B,), self._initial_th(), dtype=f, device=dev)
-        self.accum_time = torch.zeros(B, dtype=f, device=dev)
+        self.state = STATE_SPEC.allocate(self.batch_size, {"N": n, "L": l}, self.dtype, self.device)
+        self.accum_facing = torch.full_like(self.accum_facing, self._initial_th())
 
     def _initial_th(self) -> float:
         return float(
@@ -152,32 +158,17 @@ class ExperienceMap:
     @property
     def capacity(self) -> int:
         """Allocated experience slots per stream (``N``)."""
-        return self.exp_pc.shape[1]
+        return self.state.size("N")
 
     @property
     def link_capacity(self) -> int:
         """Allocated link slots per stream (``L``)."""
-        return self.link_src.shape[1]
+        return self.state.size("L")
 
     def _grow(self, need_n: int, need_l: int) -> None:
         """Double the shared capacities until ``need_n`` experiences / ``need_l`` links fit."""
-        n, l = self.capacity, self.link_capacity
-        if need_n > n:
-            new = n
-            while new < need_n:
-                new *= 2
-            pad = new - n
-            self.exp_pc = torch.cat([self.exp_pc, self.exp_pc.new_zeros(self.batch_size, pad, 3)], 1)
-            self.exp_pose = torch.cat([self.exp_pose, self.exp_pose.new_zeros(self.batch_size, pad, 3)], 1)
-            self.exp_vt = torch.cat([self.exp_vt, self.exp_vt.new_full((self.batch_size, pad), -1)], 1)
-        if need_l > l:
-            new = l
-            while new < need_l:
-                new *= 2
-            pad = new - l
-            for name in ("link_src", "link_dst", "link_d", "link_heading", "link_facing", "link_dt"):
-                t = getattr(self, name)
-                setattr(self, name, torch.cat([t, t.new_zeros(self.batch_size, pad)], 1))
+        self.state.grow("N", need_n)
+        self.state.grow("L", need_l)
 
     # ------------------------------------------------------------------------------------------------
     # input checks
@@ -326,10 +317,18 @@ class ExperienceMap:
         ``vt_rad``) of this map's dtype, ``vt (B,)`` int64 >= 0, ``allow`` / ``act`` (B,) bool, all on this
         map's device."""
         B, dev = self.batch_size, self.device
-        self._apply_rule(pc, vt, vt_rad, allow, act, vt_rad if pc_rad is None else pc_rad)
+        pc_rad = vt_rad if pc_rad is None else pc_rad
+        if self.backend == "numba":
+            action = self._rule_numba(pc, vt, vt_rad, pc_rad, allow, act)
+        else:
+            action, target = self._decide(pc, vt, pc_rad, allow, act)
+            self._apply(action, target, pc, vt, vt_rad, pc_rad)
+        self.last_action = action
+        new_exp = (action == _CREATED[0]) | (action == _CREATED[1])
+        closed_loop = (action == _LOOPS[0]) | (action == _LOOPS[1])
         relax = allow & act
         if self.config.exp_relaxation == "gauss_seidel":  # OpenRatSLAM relaxes after a map event only
-            relax = relax & (self._last_new | self._last_loop)
+            relax = relax & (new_exp | closed_loop)
         self._relax(relax)
         self.prev_vt = torch.where(act, vt, self.prev_vt)
         cur = self.current
@@ -338,174 +337,214 @@ class ExperienceMap:
         pose = torch.where(has[:, None], pose, torch.full_like(pose, float("nan")))
         return {
             "exp_id": cur.clone(),
-            "new_exp": self._last_new.clone(),
-            "closed_loop": self._last_loop.clone(),
+            "new_exp": new_exp,
+            "closed_loop": closed_loop,
+            "action": action.clone(),
             "pose": pose,
         }
 
-    def _apply_rule(
+    # ------------------------------------------------------------------------------------------------
+    # the rule, decided then applied (tensor path; the numba kernels make the same split per stream)
+    def _nearest_of_template(self, pc: torch.Tensor, vt: torch.Tensor, pc_rad: torch.Tensor):
+        """Per stream: whether the map holds experiences of template ``vt``, the closest of them, the
+        closest other than the current one and its distance, and the current one's distance (toroidal
+        cell distances to the packet centre whose theta ``pc_rad`` corrects)."""
+        N = max(int(self.num_exps.max()), 1)  # only the used slots matter
+        ar_n = torch.arange(N, device=self.device)
+        cur = self.current
+        valid = ar_n[None, :] < self.num_exps[:, None]  # (B, N)
+        same = valid & (self.exp_vt[:, :N] == vt[:, None])  # experiences of this template
+        delta = self._delta_pc(pc, pc_rad, self.exp_pc[:, :N])  # (B, N)
+        inf = torch.full_like(delta, float("inf"))
+        _, best_any = torch.where(same, delta, inf).min(1)
+        other = same & (ar_n[None, :] != cur[:, None])
+        best_other_d, best_other = torch.where(other, delta, inf).min(1)
+        delta_cur = delta[torch.arange(self.batch_size, device=self.device), cur.clamp(min=0)]
+        return same.any(1), best_any, best_other, best_other_d, delta_cur
+
+    def _linked(self, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` bool: each stream's map has a link between experiences ``i`` and ``j`` (either way)."""
+        valid = torch.arange(self.link_capacity, device=self.device)[None, :] < self.num_links[:, None]
+        s, d = self.link_src, self.link_dst
+        i, j = i[:, None], j[:, None]
+        return (valid & (((s == i) & (d == j)) | ((s == j) & (d == i)))).any(1)
+
+    def _decide(
+        self, pc: torch.Tensor, vt: torch.Tensor, pc_rad: torch.Tensor, allow: torch.Tensor, act: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(action, target)`` per stream: the :class:`MapAction` and the experience current afterwards
+        (``num_exps`` for a new one); the tensor form of the kernels' ``decide``."""
+        thr = float(self.config.exp_delta_pc_threshold)
+        cur, n_exps = self.current, self.num_exps
+        has_cur = cur >= 0
+        has_tpl, best_any, best_other, best_other_d, delta_cur = self._nearest_of_template(pc, vt, pc_rad)
+        moved = has_cur & has_tpl & ((delta_cur > thr) | (vt != self.prev_vt))
+        loop = moved & (best_other_d < thr)
+        moved_on = moved & ~loop
+        new_link = allow & ~self._linked(cur, best_other)
+        A = MapAction
+        rules = [  # (condition, action, target); later rules never overlap earlier ones
+            (~has_cur & has_tpl, A.JUMP, best_any),
+            (~has_cur & ~has_tpl & allow, A.CREATE, n_exps),
+            (has_cur & ~has_tpl & allow, A.CREATE_LINKED, n_exps),
+            (loop & new_link, A.CLOSE_LOOP, best_other),
+            (loop & ~new_link, A.REVISIT, best_other),
+            (moved_on & allow, A.CREATE_LINKED, n_exps),
+            (moved_on & ~allow & (best_any != cur), A.JUMP, best_any),
+        ]
+        action = torch.full_like(cur, int(A.NOTHING))
+        target = cur
+        for cond, code, tgt in rules:
+            cond = cond & act
+            action = torch.where(cond, int(code), action)
+            target = torch.where(cond, tgt, target)
+        return action, target
+
+    def _apply(
         self,
+        action: torch.Tensor,
+        target: torch.Tensor,
         pc: torch.Tensor,
         vt: torch.Tensor,
         vt_rad: torch.Tensor,
-        allow: torch.Tensor,
-        act: torch.Tensor,
         pc_rad: torch.Tensor,
     ) -> None:
-        """The create / link / jump rule for all streams at once (tensor masks, no loop over streams).
-        ``vt_rad`` places new experiences and links, ``pc_rad`` corrects the packet's theta."""
-        cfg, B, dev = self.config, self.batch_size, self.device
-        if self.backend == "numba":
-            self._apply_rule_numba(pc, vt, vt_rad, allow, act, pc_rad)
-            return
-        N = max(int(self.num_exps.max()), 1)  # only the used slots matter
-        thr = float(cfg.exp_delta_pc_threshold)
-        ar_b = torch.arange(B, device=dev)
-        ar_n = torch.arange(N, device=dev)
-        cur, n_exps = self.current, self.num_exps
-        has_cur = cur >= 0
-        empty = n_exps == 0
-        cur_c = cur.clamp(min=0)
+        """Carry out the decided actions of all streams at once: new experiences, new links, the new
+        current experience and the restarted odometry accumulators (the kernels' ``apply``)."""
+        create = (action == _CREATED[0]) | (action == _CREATED[1])
+        link_new = action == int(MapAction.CREATE_LINKED)
+        add_link = link_new | (action == int(MapAction.CLOSE_LOOP))
+        first = (action == int(MapAction.CREATE)) & (self.current < 0) & (self.num_exps == 0)
+        new_pose = self._new_experience_pose(first, vt_rad)
+        link = self._new_link_geometry(link_new, vt_rad, pc_rad)
+        self._grow(int((self.num_exps + create.long()).max()), int((self.num_links + add_link.long()).max()))
+        self._write_experiences(create, pc, vt, new_pose)
+        self._write_links(add_link, target, *link)
+        self._restart_accumulators(action != int(MapAction.NOTHING), first, create, target, vt_rad, pc_rad)
+        self.current = target
 
-        valid = ar_n[None, :] < n_exps[:, None]  # (B, N)
-        same = valid & (self.exp_vt[:, :N] == vt[:, None])  # experiences of this template
-        has_tpl = same.any(1)
-        delta = self._delta_pc(pc, pc_rad, self.exp_pc[:, :N])  # (B, N)
-        inf = torch.full_like(delta, float("inf"))
-        best_any_d, best_any = torch.where(same, delta, inf).min(1)
-        other = same & (ar_n[None, :] != cur[:, None])
-        best_o_d, best_o = torch.where(other, delta, inf).min(1)
-        delta_cur = delta[ar_b, cur_c]
-
-        first = ~has_cur & empty
-        tele_jump = ~has_cur & ~empty & has_tpl
-        tele_create = ~has_cur & ~empty & ~has_tpl
-        new_tpl = has_cur & ~has_tpl
-        moved = has_cur & has_tpl & ((delta_cur > thr) | (vt != self.prev_vt))
-        loop = moved & (best_o_d < thr)
-        moved_create = moved & ~loop
-        # inactive streams take no branch at all
-        first, tele_jump, tele_create, new_tpl = (
-            first & act,
-            tele_jump & act,
-            tele_create & act,
-            new_tpl & act,
-        )
-        loop, moved_create = loop & act, moved_create & act
-        wants_create = first | tele_create | new_tpl | moved_create
-
-        create = allow & wants_create
-        link_new = allow & (new_tpl | moved_create)
-        # an existing link in either direction between current and the loop target is reused
-        l_valid = torch.arange(self.link_capacity, device=dev)[None, :] < self.num_links[:, None]
-        s, d = self.link_src, self.link_dst
-        exists = (
-            l_valid
-            & (
-                ((s == cur[:, None]) & (d == best_o[:, None]))
-                | ((s == best_o[:, None]) & (d == cur[:, None]))
-            )
-        ).any(1)
-        link_loop = allow & loop & ~exists
-        add_link = link_new | link_loop
-
-        new_cur = torch.where(create, n_exps, cur)
-        new_cur = torch.where(tele_jump | (~allow & moved_create), best_any, new_cur)
-        new_cur = torch.where(loop, best_o, new_cur)
-        event = create | (new_cur != cur)
-
-        # --- geometry of new experiences and links, from the accumulators ---------------------------
-        pose_cur = self.exp_pose[ar_b, cur_c]  # (B, 3)
-        base_idx = torch.where(has_cur, cur, self.last_current)
+    def _new_experience_pose(self, first: torch.Tensor, vt_rad: torch.Tensor) -> torch.Tensor:
+        """``(B, 3)`` map pose of a new experience: the current experience (or, after a teleport, the
+        last current one) plus the accumulated odometry; the very first one at the origin unless
+        ``exp_first_experience="odometry"``."""
+        cfg, ar_b = self.config, torch.arange(self.batch_size, device=self.device)
+        base_idx = torch.where(self.current >= 0, self.current, self.last_current)
         base = self.exp_pose[ar_b, base_idx.clamp(min=0)]
         base_xy = torch.where((base_idx >= 0)[:, None], base[:, :2], torch.zeros_like(base[:, :2]))
-        th_cur = pose_cur[:, 2]
-        injection = cfg.exp_view_angle == "injection"
-        if injection:  # OpenRatSLAM: new experiences face the accumulated facing; loop links add pc_rad
+        if cfg.exp_view_angle == "injection":  # OpenRatSLAM: new experiences face the accumulated facing
             new_th = wrap_angle(self.accum_facing)
-            l_facing = wrap_angle(self.accum_facing + torch.where(link_new, 0.0, pc_rad) - th_cur)
         else:  # an experience's th is the facing its view was stored at: the robot faces th + vt_rad there
             new_th = wrap_angle(self.accum_facing - vt_rad)
-            l_facing = wrap_angle(self.accum_facing - vt_rad - th_cur)
         new_pose = torch.stack([base_xy[:, 0] + self.accum_x, base_xy[:, 1] + self.accum_y, new_th], 1)
-        keep_accum = first & (cfg.exp_first_experience == "odometry")  # OpenRatSLAM: placed by odometry
         if cfg.exp_first_experience == "origin":
-            init = torch.tensor([0.0, 0.0, self._initial_th()], dtype=self.dtype, device=dev).expand(B, 3)
-            new_pose = torch.where(first[:, None], init, new_pose)
-        l_d = torch.hypot(self.accum_x, self.accum_y)
-        l_heading = wrap_angle(torch.atan2(self.accum_y, self.accum_x) - th_cur)
-        l_dst = torch.where(link_new, n_exps, best_o)
+            init = torch.tensor([0.0, 0.0, self._initial_th()], dtype=self.dtype, device=self.device)
+            new_pose = torch.where(first[:, None], init.expand(self.batch_size, 3), new_pose)
+        return new_pose
 
-        # --- write (grow first) ----------------------------------------------------------------------
-        need_n = int((n_exps + create.long()).max())
-        need_l = int((self.num_links + add_link.long()).max())
-        self._grow(need_n, need_l)
+    def _new_link_geometry(
+        self, link_new: torch.Tensor, vt_rad: torch.Tensor, pc_rad: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(d, heading, facing)`` of a link from the current experience made by the accumulated
+        odometry; OpenRatSLAM's loop-closure links (``exp_view_angle="injection"``) add ``pc_rad``."""
+        th_cur = self.exp_pose[
+            torch.arange(self.batch_size, device=self.device), self.current.clamp(min=0), 2
+        ]
+        if self.config.exp_view_angle == "injection":
+            facing = wrap_angle(self.accum_facing + torch.where(link_new, 0.0, pc_rad) - th_cur)
+        else:
+            facing = wrap_angle(self.accum_facing - vt_rad - th_cur)
+        d = torch.hypot(self.accum_x, self.accum_y)
+        heading = wrap_angle(torch.atan2(self.accum_y, self.accum_x) - th_cur)
+        return d, heading, facing
+
+    def _write_experiences(
+        self, create: torch.Tensor, pc: torch.Tensor, vt: torch.Tensor, pose: torch.Tensor
+    ) -> None:
         ci = create.nonzero().squeeze(1)
-        if ci.numel():
-            slot = n_exps[ci]
-            dims = pc.new_tensor([self.config.pc_dim_xy, self.config.pc_dim_xy, self.config.pc_dim_th])
-            self.exp_pc[ci, slot] = torch.remainder(pc[ci], dims)
-            self.exp_vt[ci, slot] = vt[ci]
-            self.exp_pose[ci, slot] = new_pose[ci]
-            self.num_exps = n_exps + create.long()
-        li = add_link.nonzero().squeeze(1)
-        if li.numel():
-            slot = self.num_links[li]
-            self.link_src[li, slot] = cur[li]
-            self.link_dst[li, slot] = l_dst[li]
-            self.link_d[li, slot] = l_d[li]
-            self.link_heading[li, slot] = l_heading[li]
-            self.link_facing[li, slot] = l_facing[li]
-            self.link_dt[li, slot] = self.accum_time[li]
-            self.num_links = self.num_links + add_link.long()
+        if not ci.numel():
+            return
+        slot = self.num_exps[ci]
+        c = self.config
+        self.exp_pc[ci, slot] = torch.remainder(
+            pc[ci], pc.new_tensor([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th])
+        )
+        self.exp_vt[ci, slot] = vt[ci]
+        self.exp_pose[ci, slot] = pose[ci]
+        self.num_exps = self.num_exps + create.long()
 
-        self.current = new_cur
-        th_new = self.exp_pose[ar_b, new_cur.clamp(min=0), 2]
+    def _write_links(
+        self,
+        add: torch.Tensor,
+        target: torch.Tensor,
+        d: torch.Tensor,
+        heading: torch.Tensor,
+        facing: torch.Tensor,
+    ) -> None:
+        li = add.nonzero().squeeze(1)
+        if not li.numel():
+            return
+        slot = self.num_links[li]
+        self.link_src[li, slot] = self.current[li]
+        self.link_dst[li, slot] = target[li]
+        self.link_d[li, slot] = d[li]
+        self.link_heading[li, slot] = heading[li]
+        self.link_facing[li, slot] = facing[li]
+        self.link_dt[li, slot] = self.accum_time[li]
+        self.num_links = self.num_links + add.long()
+
+    def _restart_accumulators(
+        self,
+        event: torch.Tensor,
+        first: torch.Tensor,
+        create: torch.Tensor,
+        target: torch.Tensor,
+        vt_rad: torch.Tensor,
+        pc_rad: torch.Tensor,
+    ) -> None:
+        """After a map event the odometry restarts at the new current experience, facing its th plus the
+        view's angle (OpenRatSLAM: plus the injection's angle after a jump). The first experience keeps
+        the odometry when it was placed by it."""
+        keep = first & (self.config.exp_first_experience == "odometry")
+        reset = event & ~keep
+        th_new = self.exp_pose[torch.arange(self.batch_size, device=self.device), target.clamp(min=0), 2]
         zero = torch.zeros_like(self.accum_x)
-        reset = event & ~keep_accum
         self.accum_x = torch.where(reset, zero, self.accum_x)
         self.accum_y = torch.where(reset, zero, self.accum_y)
         self.accum_time = torch.where(reset, zero, self.accum_time)
+        injection = self.config.exp_view_angle == "injection"
         facing = wrap_angle(th_new + (torch.where(create, 0.0, pc_rad) if injection else vt_rad))
-        self.accum_facing = torch.where(reset & (new_cur >= 0), facing, self.accum_facing)
-        self._last_new = create
-        self._last_loop = loop
+        self.accum_facing = torch.where(reset & (target >= 0), facing, self.accum_facing)
 
-    def _apply_rule_numba(
+    def _rule_numba(
         self,
         pc: torch.Tensor,
         vt: torch.Tensor,
         vt_rad: torch.Tensor,
+        pc_rad: torch.Tensor,
         allow: torch.Tensor,
         act: torch.Tensor,
-        pc_rad: torch.Tensor,
-    ) -> None:
-        """:meth:`_apply_rule` through :func:`~torchrl_ratslam.ratslam.cpu_kernels.experience_rule`.
-        Storage is grown first so one more experience and link fit; the per-stream scalars are fresh
-        copies (callers may hold the old tensors)."""
+    ) -> torch.Tensor:
+        """The rule through :func:`~torchrl_ratslam.ratslam.cpu_kernels.experience_rule`; returns the
+        ``(B,)`` actions. Storage is grown first so one more experience and link fit; the per-stream
+        scalars are fresh copies (callers may hold the old tensors)."""
         self._grow(int(self.num_exps.max()) + 1, int(self.num_links.max()) + 1)
         for name in ("num_exps", "num_links", "current", "accum_x", "accum_y", "accum_facing", "accum_time"):
-            setattr(self, name, getattr(self, name).clone())
-        self._last_new = torch.zeros(self.batch_size, dtype=torch.bool)
-        self._last_loop = torch.zeros(self.batch_size, dtype=torch.bool)
+            self.state[name] = self.state[name].clone()
         c = self.config
-        arrays = [
-            pc.contiguous(), vt.contiguous(), vt_rad.contiguous(), pc_rad.contiguous(), allow.contiguous(),
-            act.contiguous(),
-            self.exp_pc, self.exp_vt, self.exp_pose, self.num_exps,
-            self.link_src, self.link_dst, self.link_d, self.link_heading, self.link_facing, self.link_dt,
-            self.num_links, self.current, self.prev_vt, self.last_current,
-            self.accum_x, self.accum_y, self.accum_facing, self.accum_time, self._last_new, self._last_loop,
-        ]  # fmt: skip
-        dims = np.array([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th], dtype=np.float64)
-        cpu_kernels.experience_rule(
-            *(a.numpy() for a in arrays),
-            dims,
+        frame = cpu_kernels.FrameArrays(
+            *(t.contiguous().numpy() for t in (pc, vt, vt_rad, pc_rad, allow, act))
+        )
+        arrays = cpu_kernels.ExperienceArrays(*(self.state[k].numpy() for k in _KERNEL_FIELDS))
+        const = cpu_kernels.RuleConstants(
+            np.array([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th], dtype=np.float64),
             float(c.exp_delta_pc_threshold),
             self._initial_th(),
             c.exp_view_angle == "injection",
             c.exp_first_experience == "odometry",
         )
+        action = torch.empty(self.batch_size, dtype=torch.int64)
+        cpu_kernels.experience_rule(frame, arrays, const, action.numpy())
+        return action
 
     # ------------------------------------------------------------------------------------------------
     def relax(self, loops: int | None = None, mask: torch.Tensor | None = None) -> None:
@@ -528,32 +567,34 @@ class ExperienceMap:
         """Relaxation (Eq. 2.13) over all links of all active streams: degree-normalised Jacobi, or
         OpenRatSLAM's in-place Gauss-Seidel sweeps (``exp_relaxation``)."""
         loops = self.config.exp_loops if loops is None else loops
-        B, dev = self.batch_size, self.device
         n_links = torch.where(active, self.num_links, torch.zeros_like(self.num_links))
         Lm = int(n_links.max())
         if loops == 0 or Lm == 0:
             return
         sequential = self.config.exp_relaxation == "gauss_seidel"
-        if sequential and self.backend != "numba":
-            self._relax_sequential(n_links, Lm, loops)
-            return
         if self.backend == "numba":
-            pose = self.exp_pose.contiguous().clone()
-            kernel = cpu_kernels.relax_links_sequential if sequential else cpu_kernels.relax_links
-            kernel(
-                pose.numpy(),
-                self.link_src.contiguous().numpy(),
-                self.link_dst.contiguous().numpy(),
-                self.link_d.contiguous().numpy(),
-                self.link_heading.contiguous().numpy(),
-                self.link_facing.contiguous().numpy(),
-                n_links.numpy(),
-                active.contiguous().numpy(),
-                float(self.config.exp_correction),
-                int(loops),
-            )
-            self.exp_pose = pose
-            return
+            self._relax_numba(sequential, n_links, active, loops)
+        elif sequential:
+            self._relax_sequential(n_links, Lm, loops)
+        else:
+            self._relax_jacobi(active, n_links, Lm, loops)
+
+    def _relax_numba(self, sequential: bool, n_links: torch.Tensor, active: torch.Tensor, loops: int) -> None:
+        """The relaxation kernels, on a copy of the poses (callers may hold the old tensor)."""
+        pose = self.exp_pose.contiguous().clone()
+        links = cpu_kernels.LinkArrays(
+            *(self.state[k].contiguous().numpy() for k in _LINK_FIELDS), n_links.numpy()
+        )
+        kernel = cpu_kernels.relax_links_sequential if sequential else cpu_kernels.relax_links
+        kernel(
+            pose.numpy(), links, active.contiguous().numpy(), float(self.config.exp_correction), int(loops)
+        )
+        self.exp_pose = pose
+
+    def _relax_jacobi(self, active: torch.Tensor, n_links: torch.Tensor, Lm: int, loops: int) -> None:
+        """The degree-normalised Jacobi passes as tensor operations over the flattened nodes of all
+        streams (see the class docstring)."""
+        B, dev = self.batch_size, self.device
         Nm = int(self.num_exps.max())
         M = B * Nm  # flattened nodes; index M is a dummy node that absorbs padding links
         valid = torch.arange(Lm, device=dev)[None, :] < n_links[:, None]  # (B, Lm)
@@ -643,17 +684,12 @@ class ExperienceMap:
         m = torch.as_tensor(mask, device=self.device)
         if tuple(m.shape) != (self.batch_size,) or m.dtype != torch.bool:
             raise ValueError(f"ExperienceMap.clear: mask: expected a ({self.batch_size},) bool tensor")
-        zero_i = torch.zeros_like(self.num_exps)
-        neg = torch.full_like(self.current, -1)
-        self.num_exps = torch.where(m, zero_i, self.num_exps)
-        self.num_links = torch.where(m, zero_i, self.num_links)
-        self.exp_vt = torch.where(m[:, None], torch.full_like(self.exp_vt, -1), self.exp_vt)
-        for name in ("current", "prev_vt", "last_current"):
-            setattr(self, name, torch.where(m, neg, getattr(self, name)))
-        zero = torch.zeros_like(self.accum_x)
-        for name in ("accum_x", "accum_y", "accum_time"):
-            setattr(self, name, torch.where(m, zero, getattr(self, name)))
-        self.accum_facing = torch.where(m, torch.full_like(zero, self._initial_th()), self.accum_facing)
+        kept = ("exp_pc", "exp_pose", "link_src", "link_dst", "link_d", "link_heading", "link_facing")
+        kept += ("link_dt", "last_action")  # unused slots keep stale values; counts say what is valid
+        self.state.reset_streams(m, tuple(k for k in STATE_SPEC.fields if k not in kept))
+        self.accum_facing = torch.where(
+            m, torch.full_like(self.accum_facing, self._initial_th()), self.accum_facing
+        )
 
     def teleport(self, mask: Any) -> None:
         """For streams in ``mask (B,)`` bool: forget the current experience and zero the accumulators.
@@ -752,129 +788,45 @@ class ExperienceMap:
         return path[::-1]
 
     def plot(self, stream: int = 0, ax: Any = None) -> Any:
-        """Draw stream ``stream``'s experiences (dots, current one ringed) and links; returns the figure."""
-        import matplotlib.pyplot as plt
-        from matplotlib.collections import LineCollection
+        """Draw stream ``stream``'s experiences (dots, current one ringed) and links: ``(fig, ax)``."""
+        from torchrl_ratslam.plotting import FigAx, draw_experience_map, figure_and_axes
 
         s = self._check_stream(stream)
-        if ax is None:
-            fig, ax = plt.subplots(figsize=(5, 5))
-        else:
-            fig = ax.figure
+        fig, ax = figure_and_axes(ax, figsize=(5, 5))
         p = self.poses(s).to(torch.float64).cpu().numpy()
         e = self.links(s).cpu().numpy()
-        if e.shape[0]:
-            segs = np.stack([p[e[:, 0], :2], p[e[:, 1], :2]], 1)
-            ax.add_collection(LineCollection(segs, colors="0.6", linewidths=0.8, zorder=1))
-        if p.shape[0]:
-            ax.scatter(p[:, 0], p[:, 1], s=10, c="tab:blue", zorder=2, label="experiences")
-            c = int(self.current[s])
-            if c >= 0:
-                ax.scatter(
-                    p[c, 0], p[c, 1], s=80, facecolors="none", edgecolors="tab:red", zorder=3, label="current"
-                )
+        draw_experience_map(ax, p, e, current=int(self.current[s]))
         ax.set_aspect("equal", adjustable="datalim")
         ax.autoscale_view()
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_title(f"experience map, stream {s}: {p.shape[0]} experiences, {e.shape[0]} links")
-        return fig
+        return FigAx(fig, ax)
 
     # ------------------------------------------------------------------------------------------------
     # persistence
     def state_dict(self) -> dict[str, torch.Tensor]:
         """All state as tensors only, trimmed to the largest per-stream counts (copies)."""
-        n = int(self.num_exps.max())
-        m = int(self.num_links.max())
-        out: dict[str, torch.Tensor] = {}
-        for name, (_, shape) in _STATE_SPEC.items():
-            t = getattr(self, name)
-            if shape in ("BN", "BN3"):
-                t = t[:, :n]
-            elif shape == "BL":
-                t = t[:, :m]
-            out[name] = t.clone()
-        return out
+        return self.state.state_dict()
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Replace the state by ``state`` (from :meth:`state_dict`); validates everything first.
 
         Raises ``ValueError`` naming the offending key on a missing key, a wrong shape or dtype, or
-        an out-of-range count or index; the map is unchanged then. Float tensors are cast to ``dtype``.
+        an out-of-range count or index (checked against :data:`STATE_SPEC`); the map is unchanged then.
+        Float tensors are cast to ``dtype``; stored cells are wrapped onto the grid.
         """
-        if not isinstance(state, dict):
-            raise ValueError(f"{_LOAD}expected a dict of tensors")
-        missing = [k for k in _STATE_SPEC if k not in state]
-        if missing:
-            raise ValueError(f"{_LOAD}missing key {missing[0]!r}")
-        extra = [k for k in state if k not in _STATE_SPEC]
-        if extra:
-            raise ValueError(f"{_LOAD}unknown key {extra[0]!r}")
-        B = self.batch_size
-        N = L = None
-        for k, (kind, shape) in _STATE_SPEC.items():
-            t = state[k]
-            if not isinstance(t, torch.Tensor):
-                raise ValueError(f"{_LOAD}{k!r} is a {type(t).__name__}: expected a tensor")
-            if kind == "float" and not t.dtype.is_floating_point:
-                raise ValueError(f"{_LOAD}{k!r} has dtype {t.dtype}: expected floating")
-            if kind == "int" and t.dtype != torch.int64:
-                raise ValueError(f"{_LOAD}{k!r} has dtype {t.dtype}: expected torch.int64")
-            dims = {"B": 1, "BN": 2, "BN3": 3, "BL": 2}[shape]
-            if t.dim() != dims or t.shape[0] != B or (shape == "BN3" and t.shape[2] != 3):
-                want = {"B": f"({B},)", "BN": f"({B}, N)", "BN3": f"({B}, N, 3)", "BL": f"({B}, L)"}[shape]
-                raise ValueError(f"{_LOAD}{k!r} has shape {tuple(t.shape)}: expected {want}")
-            if shape in ("BN", "BN3"):
-                if N is None:
-                    N = t.shape[1]
-                elif t.shape[1] != N:
-                    raise ValueError(f"{_LOAD}{k!r} has N = {t.shape[1]}: expected {N}")
-            if shape == "BL":
-                if L is None:
-                    L = t.shape[1]
-                elif t.shape[1] != L:
-                    raise ValueError(f"{_LOAD}{k!r} has L = {t.shape[1]}: expected {L}")
-            if kind == "float" and not bool(torch.isfinite(t).all()):
-                raise ValueError(f"{_LOAD}{k!r} contains non-finite values")
-        ne, nl = state["num_exps"].to(self.device), state["num_links"].to(self.device)
-        if bool((ne < 0).any()) or int(ne.max()) > N:
-            raise ValueError(f"{_LOAD}'num_exps' must lie in [0, {N}]")
-        if bool((nl < 0).any()) or int(nl.max()) > L:
-            raise ValueError(f"{_LOAD}'num_links' must lie in [0, {L}]")
-        lv = torch.arange(L, device=self.device)[None, :] < nl[:, None]
-        for k in ("link_src", "link_dst"):
-            t = state[k].to(self.device)
-            if bool((lv & ((t < 0) | (t >= ne[:, None]))).any()):
-                raise ValueError(f"{_LOAD}{k!r} refers to experiences that do not exist")
-        for k in ("current", "last_current"):
-            t = state[k].to(self.device)
-            if bool(((t < -1) | (t >= ne)).any()):
-                raise ValueError(f"{_LOAD}{k!r} must be -1 or an existing experience id")
-        ev = torch.arange(N, device=self.device)[None, :] < ne[:, None]
-        if bool((ev & (state["exp_vt"].to(self.device) < 0)).any()):
-            raise ValueError(f"{_LOAD}'exp_vt' has negative template ids")
-        # all checks passed: install
-        self._allocate(max(N, self._init_capacity), max(L, self._init_link_capacity))
-        for k, (kind, shape) in _STATE_SPEC.items():
-            t = state[k].to(self.device)
-            t = t.to(self.dtype) if kind == "float" else t
-            if k == "exp_pc":
-                c = self.config
-                t = torch.remainder(t, t.new_tensor([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th]))
-            if shape in ("BN", "BN3", "BL"):
-                getattr(self, k)[:, : t.shape[1]] = t
-            else:
-                setattr(self, k, t.clone())
+        self.state.load_state_dict(state, where="ExperienceMap.load_state_dict")
+        c = self.config
+        self.exp_pc = torch.remainder(
+            self.exp_pc, self.exp_pc.new_tensor([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th])
+        )
 
     def clone(self) -> ExperienceMap:
         """An independent deep copy (same config, device, dtype and capacities)."""
         other = ExperienceMap.__new__(ExperienceMap)
         other.__dict__.update(self.__dict__)
-        for k in _STATE_SPEC:
-            setattr(other, k, getattr(self, k).clone())
-        for k in ("_last_new", "_last_loop"):
-            if hasattr(self, k):
-                setattr(other, k, getattr(self, k).clone())
+        other.state = self.state.clone()
         return other
 
     def __repr__(self) -> str:

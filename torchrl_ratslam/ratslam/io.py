@@ -3,6 +3,11 @@
 Layout: every state tensor (``local_view.templates``, ``pose_cells.activity``, ``experience_map.*``,
 ...) is a safetensors entry; the header's ``__metadata__`` holds ``format = "torchrl_ratslam.map"``,
 ``format_version``, the package version, the config (JSON), batch size, dtype and the frame shape.
+
+Versions: **2** (written now) adds ``fields`` to the metadata, a JSON object that describes every state
+tensor of the file (symbolic shape, dtype and meaning, from the modules' state declarations), and
+requires every declared state field to be present. **1** (read, never written) lacks ``fields``; fields
+declared after it (``pose_cells.vt_delta_rad``) load at their default values.
 Writes go to a temporary file in the same folder, are flushed to disk, then renamed over the target,
 so a crash or a bad state never leaves a partial or half-updated map behind.
 
@@ -35,6 +40,7 @@ from torchrl_ratslam.ratslam.config import RatSLAMConfig
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
+    "READABLE_VERSIONS",
     "atomic_save_tensors",
     "read_map_file",
     "read_metadata",
@@ -42,7 +48,9 @@ __all__ = [
 ]
 
 FORMAT = "torchrl_ratslam.map"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this package reads.
+READABLE_VERSIONS = (1, 2)
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
@@ -90,6 +98,7 @@ def save_ratslam(
         "pose_cell_method": slam.pose_cell_method,
         "image_shape": json.dumps(list(slam.image_shape) if slam.image_shape is not None else None),
         "extra": json.dumps(extra_metadata or {}, sort_keys=True),
+        "fields": json.dumps(slam.state_fields(), sort_keys=True),
     }
     return atomic_save_tensors({**slam.state_dict(), **extra_tensors}, path, meta)
 
@@ -130,7 +139,7 @@ def read_metadata(path: str | Path) -> dict[str, str]:
             f"map file {str(path)!r} has format_version {version}, newer than this package supports "
             f"({FORMAT_VERSION}); upgrade torchrl-ratslam"
         )
-    if version < 1:
+    if version not in READABLE_VERSIONS:
         raise ValueError(f"map file {str(path)!r} has an invalid format_version {version}")
     ends = [v["data_offsets"][1] for k, v in header.items() if k != "__metadata__" and isinstance(v, dict)]
     if ends and 8 + n + max(ends) > size:
@@ -161,7 +170,20 @@ def read_map_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, 
             "image_shape": tuple(image_shape) if image_shape is not None else None,
             "pose_cell_method": meta.get("pose_cell_method", "auto"),
             "extra": json.loads(meta.get("extra", "{}")),
+            "format_version": int(meta["format_version"]),
+            "fields": json.loads(meta["fields"]) if "fields" in meta else None,
         }
     except (KeyError, json.JSONDecodeError, TypeError) as e:
         raise ValueError(f"map file {str(path)!r} has incomplete metadata: {e!r}") from None
-    return load_tensors(path), fields
+    tensors = load_tensors(path)
+    if fields["format_version"] >= 2:
+        described = fields["fields"]
+        if not isinstance(described, dict):
+            raise ValueError(f"map file {str(path)!r}: format_version 2 needs the 'fields' metadata")
+        state = {k for k in tensors if not k.startswith("extra.")}
+        if set(described) != state:
+            odd = sorted(set(described) ^ state)[0]
+            raise ValueError(
+                f"map file {str(path)!r}: its 'fields' metadata and its tensors disagree on {odd!r}"
+            )
+    return tensors, fields

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -61,8 +62,9 @@ import torch.nn.functional as F
 from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 from torchrl_ratslam.ratslam.cpu_kernels import local_view as lv_kernels
+from torchrl_ratslam.state import Field, StateSpec, state_fields
 
-__all__ = ["LocalViewCells", "image_to_grey"]
+__all__ = ["STATE_SPEC", "LocalViewCells", "image_to_grey"]
 
 _LB_SLACK = 1e-5  # float rounding allowance between the lower bound and the exact error
 _DENSE_PAIRS = 4  # tensor path, panoramic: all pairs by cdist once 1 / _DENSE_PAIRS are candidates
@@ -80,6 +82,45 @@ def image_to_grey(images: torch.Tensor, dtype: torch.dtype = torch.float32) -> t
     return x
 
 
+class _Bounds(NamedTuple):
+    """The lower bounds of one match and what refining them needs."""
+
+    lb: torch.Tensor  # (B, T, n_off): lower bound of each pair's error, inf where pre-filtered out
+    ok: torch.Tensor  # (B, T) bool: templates that pass the mean pre-filter
+    q: torch.Tensor  # compared current columns: (B, n_off, tx) panoramic, (B, 1, tx - 2S) otherwise
+    prof: torch.Tensor  # column means (B, T, tx) (panoramic) or compared windows (B, T, n_off, tx - 2S)
+    coarse: bool  # lb is the coarse block bound (panoramic with _block_size(tx) > 1)
+
+
+STATE_SPEC = StateSpec(
+    "LocalViewCells",
+    {
+        "templates": Field(
+            ("B", "T", "ty", "tx"), cast=False, doc="stored view templates, slots [0, num_templates) in use"
+        ),
+        "means": Field(
+            ("B", "T"), saved=False, doc="mean of each template (mean pre-filter); rebuilt on load"
+        ),
+        "profiles": Field(
+            ("B", "T", "R", "w"),
+            saved=False,
+            doc="lower-bound bank of each template (see LocalViewCells._profiles); rebuilt on load",
+        ),
+        "num_templates": Field(("B",), "int64", count_of="T", doc="templates stored per stream"),
+        "current_id": Field(
+            ("B",),
+            "int64",
+            fill=-1,
+            minimum=-1,
+            index_of="num_templates",
+            doc="template of the last frame that matched or created one (-1: none yet)",
+        ),
+    },
+    slots={"T": "num_templates"},
+)
+
+
+@state_fields(STATE_SPEC)
 class LocalViewCells:
     """Batched view-template store and matcher (see the module docstring for the exact semantics).
 
@@ -89,9 +130,10 @@ class LocalViewCells:
         device, dtype: storage device and precision.
         capacity: initial template capacity per stream (doubles when full).
 
-    State: ``templates (B, T, ty, tx)``, ``means (B, T)``, ``profiles`` (column means of each template:
-    ``(B, T, tx)`` panoramic, or the ``(B, T, n_offsets, tx - 2S)`` compared windows of them otherwise),
-    ``num_templates (B,)``, ``current_id (B,)``.
+    State (:data:`STATE_SPEC`, in :attr:`state`, each field also an attribute): ``templates (B, T,
+    ty, tx)``, ``num_templates (B,)``, ``current_id (B,)`` and, rebuilt from the templates rather than
+    saved, ``means (B, T)`` and ``profiles (B, T, R, w)`` (column means of each template: ``R = 1``,
+    ``w = tx`` panoramic, or the ``R = n_offsets`` compared windows of them, ``w = tx - 2S``, otherwise).
 
     Example:
         >>> import torch
@@ -120,41 +162,51 @@ class LocalViewCells:
         self.dtype = dtype
         self.backend = cpu_kernels.resolve_backend(backend, self.device, "LocalViewCells")
         ty, tx = config.template_y_size, config.template_x_size
-        cap = max(1, int(capacity))
-        self.templates = torch.zeros(self.B, cap, ty, tx, device=self.device, dtype=dtype)
-        self.means = torch.zeros(self.B, cap, device=self.device, dtype=dtype)
-        self.num_templates = torch.zeros(self.B, dtype=torch.long, device=self.device)
-        self.current_id = torch.full((self.B,), -1, dtype=torch.long, device=self.device)
         self.shift = config.vt_shift_match
         if config.vt_panoramic:
-            self.offsets = torch.arange(0, tx, config.vt_step_match, device=self.device)
-            # The compared current columns at offset number i are ext[start_i + c] for c < tx, ext the
-            # current columns twice: start o ("cw": current[(c + o) mod X] against template[c]) or X - o
-            # ("ccw": current[c] against template[(c + o) mod X], i.e. current[(c - o) mod X] against
-            # template[c]). A slice keeps "cw" windows a strided view.
-            if config.vt_panoramic_column_order == "cw":
-                self._starts = self.offsets
-                self._start_sel: slice | torch.Tensor = slice(0, tx, config.vt_step_match)
-            else:
-                self._starts = tx - self.offsets
-                self._start_sel = self._starts
+            self._panoramic_offsets()
         else:
-            if 2 * self.shift >= tx:
-                # only reachable with template_x_size == 1 (OpenRatSLAM's code default; RatSLAMConfig
-                # refuses it for wider templates): a one-column template has no shift to compare
-                self.shift = (tx - 1) // 2
-            self.offsets = torch.arange(0, 2 * self.shift + 1, config.vt_step_match, device=self.device)
-            if self.shift % config.vt_step_match:
-                warnings.warn(
-                    f"LocalViewCells: vt_shift_match={self.shift} is not a multiple of "
-                    f"vt_step_match={config.vt_step_match}, so the unshifted comparison is skipped "
-                    "(OpenRatSLAM behaves the same); an identical image then matches with a non-zero error",
-                    stacklevel=2,
-                )
-        self.profiles = self._profiles(self.templates)
+            self._shifted_offsets()
+        n_off = self.offsets.numel()
+        R, w = (1, tx) if config.vt_panoramic else (n_off, tx - 2 * self.shift)
+        sizes = {"T": max(1, int(capacity)), "ty": ty, "tx": tx, "R": R, "w": w}
+        self.state = STATE_SPEC.allocate(self.B, sizes, dtype, self.device)
         # per-stream bounds of the numba exact-error kernel (float64, CPU): the threshold, or none
         self._thr_bound = torch.full((self.B,), config.vt_match_threshold + _LB_SLACK, dtype=torch.float64)
         self._no_bound = torch.full((self.B,), math.inf, dtype=torch.float64)
+
+    def _panoramic_offsets(self) -> None:
+        """Panoramic offsets ``0, step, ..`` below ``tx`` and where each one's compared current columns
+        start. The compared current columns at offset number i are ext[start_i + c] for c < tx, ext the
+        current columns twice: start o ("cw": current[(c + o) mod X] against template[c]) or X - o
+        ("ccw": current[c] against template[(c + o) mod X], i.e. current[(c - o) mod X] against
+        template[c]). A slice keeps "cw" windows a strided view."""
+        c = self.config
+        tx = c.template_x_size
+        self.offsets = torch.arange(0, tx, c.vt_step_match, device=self.device)
+        if c.vt_panoramic_column_order == "cw":
+            self._starts = self.offsets
+            self._start_sel: slice | torch.Tensor = slice(0, tx, c.vt_step_match)
+        else:
+            self._starts = tx - self.offsets
+            self._start_sel = self._starts
+
+    def _shifted_offsets(self) -> None:
+        """Non-panoramic offsets ``0, step, .. <= 2S`` (template column of the first compared column)."""
+        c = self.config
+        tx = c.template_x_size
+        if 2 * self.shift >= tx:
+            # only reachable with template_x_size == 1 (OpenRatSLAM's code default; RatSLAMConfig
+            # refuses it for wider templates): a one-column template has no shift to compare
+            self.shift = (tx - 1) // 2
+        self.offsets = torch.arange(0, 2 * self.shift + 1, c.vt_step_match, device=self.device)
+        if self.shift % c.vt_step_match:
+            warnings.warn(
+                f"LocalViewCells: vt_shift_match={self.shift} is not a multiple of "
+                f"vt_step_match={c.vt_step_match}, so the unshifted comparison is skipped "
+                "(OpenRatSLAM behaves the same); an identical image then matches with a non-zero error",
+                stacklevel=3,
+            )
 
     # ------------------------------------------------------------------------------ preprocessing
     def crop_bounds(self, height: int, width: int) -> tuple[int, int, int, int]:
@@ -217,97 +269,139 @@ class LocalViewCells:
         Returns ``(best_id, best_error, vt_rad)``, each (B,). ``best_id`` is -1 where no template is
         within ``vt_match_threshold``; ``best_error`` is then a lower bound of the true best error
         (``inf`` when no template passes the mean pre-filter), otherwise the exact error.
+
+        Stages (module docstring, steps 2-4): :meth:`_prefilter` (the mean pre-filter),
+        :meth:`_lower_bounds` (column or coarse block bounds of every pair), :meth:`_candidates` (the
+        pairs whose bound can still match or win) and :meth:`_exact_best` (their exact errors and the
+        best pair of each stream).
         """
-        c = self.config
-        B = self.B
         T = int(self.num_templates.max())
-        thr = c.vt_match_threshold
-        none = torch.full((B,), -1, dtype=torch.long, device=self.device)
-        inf = torch.full((B,), math.inf, dtype=self.dtype, device=self.device)
-        zero = torch.zeros(B, dtype=self.dtype, device=self.device)
-        if T == 0:
-            return none, inf, zero
-        tx = c.template_x_size
-        offs = self.offsets
-        n_off = offs.numel()
+        ok = self._prefilter(view, T) if T else None
+        if ok is None:
+            return self._no_match()
+        bounds = self._lower_bounds(view, ok)
+        pairs, err_bound = self._candidates(view, bounds)
+        return self._exact_best(view, bounds.lb, pairs, err_bound)
+
+    def _no_match(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The result of a match without any candidate: id -1, error ``inf``, angle 0."""
+        B, dev = self.B, self.device
+        none = torch.full((B,), -1, dtype=torch.long, device=dev)
+        inf = torch.full((B,), math.inf, dtype=self.dtype, device=dev)
+        return none, inf, torch.zeros(B, dtype=self.dtype, device=dev)
+
+    def _prefilter(self, view: torch.Tensor, T: int) -> torch.Tensor | None:
+        """Templates ``(B, T)`` whose mean is within ``vt_match_threshold + 0.005`` of the view's
+        (OpenRatSLAM's pre-filter); ``None`` when no stream has one."""
         valid = torch.arange(T, device=self.device)[None, :] < self.num_templates[:, None]  # (B, T)
         cur_mean = view.mean(dim=(1, 2))
-        ok = valid & ((self.means[:, :T] - cur_mean[:, None]).abs() <= thr + 0.005)
-        if not bool(ok.any()):
-            return none, inf, zero
-        prof = self.profiles[:, :T]
+        ok = valid & ((self.means[:, :T] - cur_mean[:, None]).abs() <= self.config.vt_match_threshold + 0.005)
+        return ok if bool(ok.any()) else None
+
+    def _lower_bounds(self, view: torch.Tensor, ok: torch.Tensor) -> _Bounds:
+        """Lower bounds ``(B, T, n_off)`` of every pair's error from the column profiles, ``inf`` where
+        ``ok`` is False: the coarse block bound (panoramic, :func:`_block_size` > 1), else the column
+        bound (by the numba kernel :func:`cpu_kernels.l1_bounds` or ``cdist``)."""
+        c = self.config
+        B, T = ok.shape
+        tx = c.template_x_size
+        n_off = self.offsets.numel()
+        prof = self.profiles[:, :T]  # (B, T, R, w)
         cur_prof = view.mean(dim=1)  # (B, tx)
-        k = _block_size(tx) if c.vt_panoramic else 1
         numba = self.backend == "numba"
-        masked = False
+        coarse = False
         if c.vt_panoramic:
             # the compared current columns at each offset: windows of the column profile repeated twice
             ext = torch.cat([cur_prof, cur_prof], dim=1)  # (B, 2 tx)
             q = ext.unfold(1, tx, 1)[:, self._start_sel]  # (B, n_off, tx)
-            if k > 1:
-                lb = _block_l1(ext, prof, k, self._start_sel)
+            k = _block_size(tx)
+            coarse = k > 1
+            if coarse:
+                lb = _block_l1(ext, prof[:, :, 0], k, self._start_sel)
             elif numba:
-                lb, masked = self._column_l1_numba(q, prof[:, :, None], ok, n_off), True
+                lb = self._column_l1_numba(q, prof, ok, n_off)
             else:
-                lb = _column_l1(q, prof)
+                lb = _column_l1(q, prof[:, :, 0])
+            prof = prof[:, :, 0]
         else:
             S = self.shift
             w = tx - 2 * S
             q = cur_prof[:, None, S : tx - S]  # (B, 1, w)
             if numba:
-                lb, masked = self._column_l1_numba(q, prof, ok, n_off), True
+                lb = self._column_l1_numba(q, prof, ok, n_off)
             else:
                 lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
-        # (B, T, n_off), inf where pre-filtered out (the numba kernel writes the inf itself)
-        lb_ok = lb if masked else lb.masked_fill_(~ok[:, :, None], math.inf)
-        if k > 1:
-            # Coarse bound: the pair of least bound of each stream gives an exact error e1, an upper bound
-            # of that stream's best error; a pair whose lower bound exceeds it (plus slack) can neither
-            # win nor tie. Streams whose best error may exceed the threshold (they then report the column
-            # bound), or whose coarse bound leaves more exact errors to compute than a column bound costs,
-            # get the column bound.
-            e1 = self._least_bound_error(view, lb_ok)
-            bnd = (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)[:, None, None]  # (B, 1, 1)
-            err_bound = bnd[:, 0, 0]
-            cand = lb_ok <= bnd  # (B, T, n_off)
-            pairs = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
-            n_c = torch.bincount(pairs[0], minlength=B)
-            hard = ok.any(dim=1) & ((e1 > thr) | (n_c * c.template_y_size > T * n_off))
-            hard = hard.nonzero(as_tuple=True)[0]
-            if hard.numel():
-                lbf = _column_l1(q[hard], prof[hard]).masked_fill_(~ok[hard][:, :, None], math.inf)
-                lb_ok[hard] = lbf
-                cand[hard] = lbf <= bnd[hard]
-                pairs = cand.nonzero(as_tuple=True)
-        else:
-            cand = lb_ok <= thr + _LB_SLACK  # (B, T, n_off)
-            err_bound = self._thr_bound
-            pairs = cand.nonzero(as_tuple=True) if bool(cand.any()) else None
+        if coarse or not numba:  # the numba kernel writes the inf itself
+            lb = lb.masked_fill_(~ok[:, :, None], math.inf)
+        return _Bounds(lb, ok, q, prof, coarse)
+
+    def _candidates(self, view: torch.Tensor, bounds: _Bounds):
+        """The pairs ``(b_idx, t_idx, o_idx)`` (lexicographic: stream, template, offset; ``None`` for
+        none) whose lower bound is within the threshold, and the per-stream bound ``(B,)`` above which
+        an exact error may stop early (:meth:`_errors`)."""
+        if bounds.coarse:
+            return self._coarse_candidates(view, bounds)
+        cand = bounds.lb <= self.config.vt_match_threshold + _LB_SLACK  # (B, T, n_off)
+        pairs = cand.nonzero(as_tuple=True) if bool(cand.any()) else None
+        return pairs, self._thr_bound
+
+    def _coarse_candidates(self, view: torch.Tensor, bounds: _Bounds):
+        """:meth:`_candidates` from the coarse bound. The pair of least bound of each stream gives an
+        exact error e1, an upper bound of that stream's best error; a pair whose lower bound exceeds it
+        (plus slack) can neither win nor tie. Streams whose best error may exceed the threshold (they
+        then report the column bound), or whose coarse bound leaves more exact errors to compute than a
+        column bound costs, get the column bound (written into ``bounds.lb``)."""
+        thr = self.config.vt_match_threshold
+        lb, ok = bounds.lb, bounds.ok
+        _, T, n_off = lb.shape
+        e1 = self._least_bound_error(view, lb)
+        bnd = (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)[:, None, None]  # (B, 1, 1)
+        cand = lb <= bnd  # (B, T, n_off)
+        pairs = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
+        n_c = torch.bincount(pairs[0], minlength=self.B)
+        hard = ok.any(dim=1) & ((e1 > thr) | (n_c * self.config.template_y_size > T * n_off))
+        hard = hard.nonzero(as_tuple=True)[0]
+        if hard.numel():
+            lbf = _column_l1(bounds.q[hard], bounds.prof[hard]).masked_fill_(~ok[hard][:, :, None], math.inf)
+            lb[hard] = lbf
+            cand[hard] = lbf <= bnd[hard]
+            pairs = cand.nonzero(as_tuple=True)
+        return pairs, bnd[:, 0, 0]
+
+    def _exact_best(self, view: torch.Tensor, lb: torch.Tensor, pairs, err_bound: torch.Tensor):
+        """The exact errors of the candidate ``pairs`` and each stream's best one (ties: the first pair,
+        i.e. lowest template id, then lowest offset) as ``(best_id, best_error, vt_rad)``; streams with
+        no pair within the threshold report id -1, angle 0 and their least lower bound in ``lb``."""
+        thr = self.config.vt_match_threshold
         if pairs is not None and pairs[0].numel():
             b_idx, t_idx, o_idx = pairs
             err = self._errors(view, b_idx, t_idx, o_idx, err_bound)
-            best = torch.full((B,), math.inf, dtype=err.dtype, device=self.device)
+            best = torch.full((self.B,), math.inf, dtype=err.dtype, device=self.device)
             best = best.scatter_reduce(0, b_idx, err, reduce="amin")
             K = err.numel()
             pos = torch.arange(K, device=self.device)
-            first = torch.full((B,), K, dtype=torch.long, device=self.device)
+            first = torch.full((self.B,), K, dtype=torch.long, device=self.device)
             first = first.scatter_reduce(0, b_idx, torch.where(err == best[b_idx], pos, K), reduce="amin")
             matched = (best <= thr) & (first < K)
             sel = first.clamp(max=K - 1)
-            best_id = torch.where(matched, t_idx[sel], none)
-            if c.vt_panoramic:
-                # float64 in OpenRatSLAM's order of operations (bit-equal), then the storage dtype
-                rad = offs[o_idx[sel]].to(torch.float64) / tx * 2.0 * math.pi
-                rad = torch.where(rad > math.pi, rad - 2.0 * math.pi, rad)
-                rad = torch.where(matched, rad.to(self.dtype), zero)
+            best_id = torch.where(matched, t_idx[sel], -1)
+            if self.config.vt_panoramic:
+                rad = self._relative_rad(o_idx[sel], matched)
             else:
-                rad = zero
+                rad = torch.zeros(self.B, dtype=self.dtype, device=self.device)
         else:
-            best_id, best, rad = none, inf, zero
-            matched = torch.zeros(B, dtype=torch.bool, device=self.device)
+            best_id, best, rad = self._no_match()
+            matched = torch.zeros(self.B, dtype=torch.bool, device=self.device)
         # unmatched streams report the least column bound (coarse-only streams matched their e1 pair)
-        lb_best = lb_ok.flatten(1).amin(dim=1)
+        lb_best = lb.flatten(1).amin(dim=1)
         return best_id, torch.where(matched, best, lb_best), rad
+
+    def _relative_rad(self, o_idx: torch.Tensor, matched: torch.Tensor) -> torch.Tensor:
+        """``vt_relative_rad (B,)`` of panoramic offset numbers ``o_idx (B,)`` (0 where not ``matched``):
+        float64 in OpenRatSLAM's order of operations (bit-equal), then the storage dtype."""
+        rad = self.offsets[o_idx].to(torch.float64) / self.config.template_x_size * 2.0 * math.pi
+        rad = torch.where(rad > math.pi, rad - 2.0 * math.pi, rad)
+        return torch.where(matched, rad.to(self.dtype), torch.zeros_like(rad, dtype=self.dtype))
 
     def _column_l1_numba(self, q: torch.Tensor, prof: torch.Tensor, ok: torch.Tensor, n_off: int):
         """The column bound (``inf`` where ``ok`` is False) by :func:`cpu_kernels.l1_bounds`; ``q (B, Q, w)``,
@@ -335,50 +429,49 @@ class LocalViewCells:
 
         ``bound (B,)`` float64: the numba kernel may stop a pair once its partial error exceeds its stream's
         bound (OpenRatSLAM's fast break) and report that partial error: still above the bound, so such a
-        pair can neither win nor tie a pair within it. The tensor path gives every error in full; it
-        scores all pairs of a panoramic match by one batched ``cdist`` when at least a quarter of them are
-        candidates."""
-        tx = self.config.template_x_size
+        pair can neither win nor tie a pair within it. The tensor path gives every error in full."""
         if self.backend == "numba":
-            if self.config.vt_panoramic:
-                cur_start, tmpl_start, w = self._starts[o_idx], torch.zeros_like(o_idx), tx
-            else:
-                cur_start, tmpl_start = torch.full_like(o_idx, self.shift), self.offsets[o_idx]
-                w = tx - 2 * self.shift
-            bound = self._no_bound if bound is None else bound.to(torch.float64)
-            out = torch.empty(b_idx.shape[0], dtype=self.dtype)
-            lv_kernels.exact_errors(
-                view.numpy(),
-                self.templates.numpy(),
-                b_idx.numpy(),
-                t_idx.numpy(),
-                cur_start.numpy(),
-                tmpl_start.numpy(),
-                w,
-                bound.numpy(),
-                out.numpy(),
-            )
-            return out
+            return self._errors_numba(view, b_idx, t_idx, o_idx, bound)
         if self.config.vt_panoramic:
-            ty = self.config.template_y_size
-            T = int(self.num_templates.max())
-            n_off = self.offsets.numel()
-            ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx): compared columns [start, start + tx)
-            if _DENSE_PAIRS * b_idx.numel() >= self.B * T * n_off:
-                # many candidates: every (offset, template) error of every stream by one batched cdist
-                # (far cheaper per pair than gathering each pair's columns)
-                q = ext.unfold(2, tx, 1)[:, :, self._start_sel]  # (B, ty, n_off, tx)
-                q = q.permute(0, 2, 1, 3).reshape(self.B, n_off, ty * tx)
-                tm = self.templates[:, :T].reshape(self.B, T, ty * tx)
-                return torch.cdist(q, tm, p=1)[b_idx, o_idx, t_idx] / (ty * tx)
-            shifted = ext.unfold(2, tx, 1)[b_idx, :, self._starts[o_idx]]  # (K, ty, tx)
-            return (shifted - self.templates[b_idx, t_idx]).abs().mean(dim=(1, 2))
+            return self._panoramic_errors(view, b_idx, t_idx, o_idx)
+        tx = self.config.template_x_size
         tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
         o = self.offsets[o_idx]
         S = self.shift
         w = tx - 2 * S
         part = tmpl.unfold(2, w, 1)[torch.arange(o.numel(), device=self.device), :, o]  # (K, ty, w)
         return (view[b_idx, :, S : tx - S] - part).abs().mean(dim=(1, 2))
+
+    def _errors_numba(self, view, b_idx, t_idx, o_idx, bound) -> torch.Tensor:
+        """:meth:`_errors` by the kernel :func:`cpu_kernels.local_view.exact_errors`."""
+        tx = self.config.template_x_size
+        if self.config.vt_panoramic:
+            cur_start, tmpl_start, w = self._starts[o_idx], torch.zeros_like(o_idx), tx
+        else:
+            cur_start, tmpl_start = torch.full_like(o_idx, self.shift), self.offsets[o_idx]
+            w = tx - 2 * self.shift
+        pairs = (b_idx.numpy(), t_idx.numpy(), cur_start.numpy(), tmpl_start.numpy())  # MatchPairs
+        bound = self._no_bound if bound is None else bound.to(torch.float64)
+        out = torch.empty(b_idx.shape[0], dtype=self.dtype)
+        lv_kernels.exact_errors(view.numpy(), self.templates.numpy(), pairs, w, bound.numpy(), out.numpy())
+        return out
+
+    def _panoramic_errors(self, view, b_idx, t_idx, o_idx) -> torch.Tensor:
+        """:meth:`_errors` of a panoramic match as tensor operations: all pairs by one batched ``cdist``
+        when at least ``1 / _DENSE_PAIRS`` of them are candidates, else the gathered pairs."""
+        ty, tx = self.config.template_y_size, self.config.template_x_size
+        T = int(self.num_templates.max())
+        n_off = self.offsets.numel()
+        ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx): compared columns [start, start + tx)
+        if _DENSE_PAIRS * b_idx.numel() >= self.B * T * n_off:
+            # many candidates: every (offset, template) error of every stream by one batched cdist
+            # (far cheaper per pair than gathering each pair's columns)
+            q = ext.unfold(2, tx, 1)[:, :, self._start_sel]  # (B, ty, n_off, tx)
+            q = q.permute(0, 2, 1, 3).reshape(self.B, n_off, ty * tx)
+            tm = self.templates[:, :T].reshape(self.B, T, ty * tx)
+            return torch.cdist(q, tm, p=1)[b_idx, o_idx, t_idx] / (ty * tx)
+        shifted = ext.unfold(2, tx, 1)[b_idx, :, self._starts[o_idx]]  # (K, ty, tx)
+        return (shifted - self.templates[b_idx, t_idx]).abs().mean(dim=(1, 2))
 
     # -------------------------------------------------------------------------------------- step
     def step(
@@ -419,27 +512,21 @@ class LocalViewCells:
         return {"template_id": tid, "new_template": create, "vt_rad": rad, "vt_error": err}
 
     def _profiles(self, templates: torch.Tensor) -> torch.Tensor:
-        """Lower-bound bank of ``templates (n, T, ty, tx)``: column means (panoramic) or their compared
-        windows ``(n, T, n_offsets, tx - 2S)`` (stored contiguous so matching never copies them)."""
+        """Lower-bound bank ``(n, T, R, w)`` of ``templates (n, T, ty, tx)``: column means (panoramic,
+        ``R = 1``) or their ``R = n_offsets`` compared windows (``w = tx - 2S``), stored contiguous so
+        matching never copies them."""
         prof = templates.mean(dim=2)
         if self.config.vt_panoramic:
-            return prof
+            return prof[:, :, None]
         S = self.shift
         w = self.config.template_x_size - 2 * S
         return prof.unfold(2, w, 1)[:, :, self.offsets].contiguous()
 
     def _add(self, view: torch.Tensor, mask: torch.Tensor) -> None:
+        """Store ``view (B, ty, tx)`` as the next template of each stream in ``mask (B,)``."""
         if not bool(mask.any()):
             return
-        need = int((self.num_templates + mask.long()).max())
-        cap = self.templates.shape[1]
-        if need > cap:
-            new_cap = max(need, 2 * cap)
-            for name in ("templates", "means", "profiles"):
-                old = getattr(self, name)
-                grown = torch.zeros((self.B, new_cap, *old.shape[2:]), device=self.device, dtype=self.dtype)
-                grown[:, :cap] = old
-                setattr(self, name, grown)
+        self.state.grow("T", int((self.num_templates + mask.long()).max()))
         b = mask.nonzero(as_tuple=True)[0]
         slot = self.num_templates[b]
         self.templates[b, slot] = view[b]
@@ -449,53 +536,19 @@ class LocalViewCells:
 
     def clear(self, mask: torch.Tensor) -> None:
         """Forget every template of the masked streams (B,)."""
-        self.num_templates = torch.where(mask, torch.zeros_like(self.num_templates), self.num_templates)
-        self.current_id = torch.where(mask, torch.full_like(self.current_id, -1), self.current_id)
+        self.state.reset_streams(mask, ("num_templates", "current_id"))
 
     # ------------------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Templates (trimmed to the largest count), counts and current ids."""
-        t = int(self.num_templates.max())
-        return {
-            "templates": self.templates[:, :t].clone(),
-            "num_templates": self.num_templates.clone(),
-            "current_id": self.current_id.clone(),
-        }
+        return self.state.state_dict()
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore from :meth:`state_dict` (validated before anything changes)."""
-        c = self.config
-        for key in ("templates", "num_templates", "current_id"):
-            if key not in state:
-                raise ValueError(f"LocalViewCells: state is missing {key!r}")
-        tm = state["templates"]
-        if (
-            tm.dim() != 4
-            or tm.shape[0] != self.B
-            or tuple(tm.shape[2:]) != (c.template_y_size, c.template_x_size)
-        ):
-            raise ValueError(
-                f"LocalViewCells: state['templates'] has shape {tuple(tm.shape)}, expected "
-                f"({self.B}, T, {c.template_y_size}, {c.template_x_size})"
-            )
-        if tm.dtype != self.dtype:
-            raise ValueError(
-                f"LocalViewCells: state['templates'] has dtype {tm.dtype}, expected {self.dtype}"
-            )
-        for key in ("num_templates", "current_id"):
-            v = state[key]
-            if v.dtype != torch.long or tuple(v.shape) != (self.B,):
-                raise ValueError(f"LocalViewCells: state[{key!r}] must be int64 of shape ({self.B},)")
-        if int(state["num_templates"].max()) > tm.shape[1] or int(state["num_templates"].min()) < 0:
-            raise ValueError("LocalViewCells: state['num_templates'] does not fit the stored templates")
-        t = tm.shape[1]
-        cap = max(1, t)
-        self.templates = torch.zeros(self.B, cap, *tm.shape[2:], device=self.device, dtype=self.dtype)
-        self.templates[:, :t] = tm.to(self.device)
+        """Restore from :meth:`state_dict` (validated before anything changes); the means and the
+        lower-bound bank are rebuilt from the templates."""
+        self.state.load_state_dict(state, where="LocalViewCells.load_state_dict")
         self.means = self.templates.mean(dim=(2, 3))
         self.profiles = self._profiles(self.templates)
-        self.num_templates = state["num_templates"].to(self.device).clone()
-        self.current_id = state["current_id"].to(self.device).clone()
 
 
 def _block_size(tx: int) -> int:

@@ -46,8 +46,10 @@ import torch
 
 from torchrl_ratslam.ratslam import cpu_kernels
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.cpu_kernels import pose_cells as pc_kernels
+from torchrl_ratslam.state import Field, StateSpec, state_fields
 
-__all__ = ["PoseCellNetwork", "gaussian_kernel_1d", "circulant"]
+__all__ = ["STATE_SPEC", "PoseCellNetwork", "gaussian_kernel_1d", "circulant"]
 
 _SPARSE_MIN_CELLS = 40_000
 _ROLL_MAX_CELLS = 40_000  # up to this many cells a rolled copy is cheaper than shifted-slice updates
@@ -72,6 +74,33 @@ def circulant(kernel: torch.Tensor, n: int) -> torch.Tensor:
     return C
 
 
+STATE_SPEC = StateSpec(
+    "PoseCellNetwork",
+    {
+        "activity": Field(("B", "X", "Y", "TH"), cast=False, doc="pose-cell activity, sums to 1 per stream"),
+        "centre": Field(("B", 3), cast=False, doc="packet centre (x, y, th) in cells after the last step"),
+        "vt_cell": Field(
+            ("B", "T", 3), cast=False, doc="packet centre stored when each view template was new"
+        ),
+        "vt_decay": Field(("B", "T"), cast=False, doc="decay of each view template's injection"),
+        "num_vt": Field(("B",), "int64", count_of="T", doc="view templates registered per stream"),
+        "current_vt": Field(
+            ("B",), "int64", fill=-1, minimum=-1, index_of="num_vt", doc="the last template seen (-1: none)"
+        ),
+        "vt_delta_rad": Field(
+            ("B",),
+            "float64",
+            optional=True,
+            cast=False,
+            doc="relative angle (rad) of the last view injection (absent from map files written before it)",
+        ),
+        "injected": Field(("B",), saved=False, doc="energy injected by the last view template (per frame)"),
+    },
+    slots={"T": "num_vt"},
+)
+
+
+@state_fields(STATE_SPEC)
 class PoseCellNetwork:
     """Batched 3-D pose cell attractor network with view-cell injection.
 
@@ -82,11 +111,13 @@ class PoseCellNetwork:
         method: ``"full"`` (full grid every step), or ``"auto"`` (sub-torus around the packet on large grids).
         backend: ``"auto"`` (compiled numba kernels on the CPU, tensor operations elsewhere), ``"numba"``
             or ``"torch"``; see :mod:`torchrl_ratslam.ratslam.cpu_kernels`. Both give the same results up
-            to float rounding.
+            to float rounding. The choice is one engine object (:class:`_NumbaEngine` or
+            :class:`_TensorEngine`) that runs the frames, the packet read-out and the view-cell injection.
 
-    State: ``activity (B, X, Y, TH)``, ``centre (B, 3)`` (x, y, th in cells), view-template associations
-    ``vt_cell (B, T, 3)`` (cell stored at template creation), ``vt_decay (B, T)``, ``num_vt (B,)``,
-    ``current_vt (B,)``.
+    State (:data:`STATE_SPEC`, in :attr:`state`, each field also an attribute): ``activity (B, X, Y,
+    TH)``, ``centre (B, 3)`` (x, y, th in cells), view-template associations ``vt_cell (B, T, 3)`` (cell
+    stored at template creation), ``vt_decay (B, T)``, ``num_vt (B,)``, ``current_vt (B,)``,
+    ``vt_delta_rad (B,)`` and, not saved, ``injected (B,)``.
 
     Example:
         >>> import torch
@@ -126,17 +157,10 @@ class PoseCellNetwork:
         self._consts: dict | None = None
         self._centre_stale = False  # only inside step_many: the centre is read out after its last frame
         self._translate_first = config.pc_path_integration_order == "translate_rotate"
-        self.activity = torch.zeros(self.B, X, X, TH, device=self.device, dtype=dtype)
-        self.centre = torch.zeros(self.B, 3, device=self.device, dtype=dtype)
-        cap = max(1, int(capacity))
-        self.vt_cell = torch.zeros(self.B, cap, 3, device=self.device, dtype=dtype)
-        self.vt_decay = torch.zeros(self.B, cap, device=self.device, dtype=dtype)
-        self.num_vt = torch.zeros(self.B, dtype=torch.long, device=self.device)
-        self.current_vt = torch.full((self.B,), -1, dtype=torch.long, device=self.device)
-        # relative angle (rad) of the last view injection and the energy injected this frame
-        self.vt_delta_rad = torch.zeros(self.B, dtype=torch.float64, device=self.device)
-        self.injected = torch.zeros(self.B, device=self.device, dtype=dtype)
+        sizes = {"X": X, "Y": X, "TH": TH, "T": max(1, int(capacity))}
+        self.state = STATE_SPEC.allocate(self.B, sizes, dtype, self.device)
         self.reset()
+        self._engine = _NumbaEngine(self) if self.backend == "numba" else _TensorEngine(self)
 
     # ------------------------------------------------------------------------------------------ state
     def reset(self, mask: torch.Tensor | None = None, cell: torch.Tensor | None = None) -> None:
@@ -156,70 +180,22 @@ class PoseCellNetwork:
     def clear(self, mask: torch.Tensor) -> None:
         """Masked streams (B,) forget their view-template associations and restart at the grid centre."""
         self.reset(mask)
-        self.num_vt = torch.where(mask, torch.zeros_like(self.num_vt), self.num_vt)
-        self.current_vt = torch.where(mask, torch.full_like(self.current_vt, -1), self.current_vt)
-        self.vt_delta_rad = torch.where(mask, torch.zeros_like(self.vt_delta_rad), self.vt_delta_rad)
-        self.injected = torch.where(mask, torch.zeros_like(self.injected), self.injected)
+        self.state.reset_streams(mask, ("num_vt", "current_vt", "vt_delta_rad", "injected"))
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """All state as tensors (view-template tables trimmed to the largest count)."""
-        t = int(self.num_vt.max()) if self.B else 0
-        return {
-            "activity": self.activity.clone(),
-            "centre": self.centre.clone(),
-            "vt_cell": self.vt_cell[:, :t].clone(),
-            "vt_decay": self.vt_decay[:, :t].clone(),
-            "num_vt": self.num_vt.clone(),
-            "current_vt": self.current_vt.clone(),
-            "vt_delta_rad": self.vt_delta_rad.clone(),
-        }
+        return self.state.state_dict()
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore from :meth:`state_dict`; validates every key before changing anything."""
-        X, Y, TH = self.shape
-        expect = {
-            "activity": ((self.B, X, Y, TH), self.dtype),
-            "centre": ((self.B, 3), self.dtype),
-            "num_vt": ((self.B,), torch.long),
-            "current_vt": ((self.B,), torch.long),
-        }
-        for key, (shape, dtype) in expect.items():
-            _check_tensor(state, key, shape, dtype, "PoseCellNetwork")
-        t = state["vt_decay"].shape[1] if "vt_decay" in state and state["vt_decay"].dim() == 2 else -1
-        _check_tensor(state, "vt_decay", (self.B, t), self.dtype, "PoseCellNetwork")
-        _check_tensor(state, "vt_cell", (self.B, t, 3), self.dtype, "PoseCellNetwork")
-        if int(state["num_vt"].max()) > t:
-            raise ValueError(f"PoseCellNetwork: num_vt exceeds the stored vt tables ({t})")
-        has_delta = "vt_delta_rad" in state  # absent from map files written before it existed
-        if has_delta:
-            _check_tensor(state, "vt_delta_rad", (self.B,), torch.float64, "PoseCellNetwork")
-        cap = max(t, 1)
-        self.vt_delta_rad = (
-            state["vt_delta_rad"].to(self.device).clone()
-            if has_delta
-            else torch.zeros(self.B, dtype=torch.float64, device=self.device)
-        )
-        self.injected = torch.zeros(self.B, device=self.device, dtype=self.dtype)
-        self.activity = state["activity"].to(self.device).clone()
-        self.centre = state["centre"].to(self.device).clone()
-        self.vt_cell = torch.zeros(self.B, cap, 3, device=self.device, dtype=self.dtype)
-        self.vt_decay = torch.zeros(self.B, cap, device=self.device, dtype=self.dtype)
-        self.vt_cell[:, :t] = state["vt_cell"].to(self.device)
-        self.vt_decay[:, :t] = state["vt_decay"].to(self.device)
-        self.num_vt = state["num_vt"].to(self.device).clone()
-        self.current_vt = state["current_vt"].to(self.device).clone()
+        """Restore from :meth:`state_dict`; validates every key before changing anything. ``vt_delta_rad``
+        may be absent (map files written before it existed): it is then 0."""
+        self.state.load_state_dict(state, where="PoseCellNetwork.load_state_dict")
 
     # ---------------------------------------------------------------------------------- view cells
     def _grow_vt(self, needed: int) -> None:
-        cap = self.vt_cell.shape[1]
-        if needed <= cap:
-            return
-        new_cap = max(needed, 2 * cap)
-        cell = torch.zeros(self.B, new_cap, 3, device=self.device, dtype=self.dtype)
-        decay = torch.zeros(self.B, new_cap, device=self.device, dtype=self.dtype)
-        cell[:, :cap] = self.vt_cell
-        decay[:, :cap] = self.vt_decay
-        self.vt_cell, self.vt_decay = cell, decay
+        """Room for ``needed`` view templates per stream (the tables double until they fit)."""
+        if needed > self.vt_decay.shape[1]:
+            self.state.grow("T", needed)
 
     def on_view_template(
         self, vt_id: torch.Tensor, vt_rad: torch.Tensor, active: torch.Tensor | None = None
@@ -243,52 +219,42 @@ class PoseCellNetwork:
         Streams with ``active`` False are left untouched. An active stream's id must be a known
         template or the next new one (``0 <= vt_id <= num_vt``), else ``ValueError`` and nothing changes.
         """
-        cfg = self.config
-        B = self.B
-        active = torch.ones(B, dtype=torch.bool, device=self.device) if active is None else active
+        active = torch.ones(self.B, dtype=torch.bool, device=self.device) if active is None else active
         active = active.to(self.device)
         vt_id = vt_id.to(self.device).long()
-        bad = active & ((vt_id < 0) | (vt_id > self.num_vt))
+        num_vt = self.num_vt
+        self._check_view_template(vt_id, active, num_vt)
+        is_new = active & (vt_id == num_vt)
+        self._grow_vt(int((num_vt + is_new.long()).max()))
+        self._engine.view_template(vt_id, vt_rad, active, is_new)
+
+    @staticmethod
+    def _check_view_template(vt_id: torch.Tensor, active: torch.Tensor, num_vt: torch.Tensor) -> None:
+        """``ValueError`` unless every active stream's ``vt_id`` is in ``[0, num_vt]``."""
+        bad = active & ((vt_id < 0) | (vt_id > num_vt))
         if bool(bad.any()):
             b = int(bad.nonzero()[0, 0])
             raise ValueError(
                 f"PoseCellNetwork.on_view_template: vt_id[{b}] = {int(vt_id[b])}: expected a known template "
-                f"id or the next new one, in [0, {int(self.num_vt[b])}]"
+                f"id or the next new one, in [0, {int(num_vt[b])}]"
             )
-        is_new = active & (vt_id == self.num_vt)
-        self._grow_vt(int((self.num_vt + is_new.long()).max()))
-        if self.backend == "numba":
-            self.vt_delta_rad = self.vt_delta_rad.clone()  # callers may hold the old tensors
-            self.injected = self.injected.clone()
-            cpu_kernels.view_template_injection(
-                self.activity.numpy(),
-                self.centre.numpy(),
-                self.vt_cell.numpy(),
-                self.vt_decay.numpy(),
-                self.num_vt.numpy(),
-                self.current_vt.numpy(),
-                self.vt_delta_rad.numpy(),
-                self.injected.numpy(),
-                vt_id.contiguous().numpy(),
-                vt_rad.to(self.device, torch.float64).contiguous().numpy(),
-                active.contiguous().numpy(),
-                float(cfg.vt_active_decay),
-                float(cfg.pc_vt_restore),
-                float(cfg.pc_vt_inject_energy),
-                int(cfg.pc_vt_recent_exclusion),
-            )
-            return
-        ar = torch.arange(B, device=self.device)
-        known = active & ~is_new
-        # new template: remember where the packet is
-        safe = vt_id.clamp(min=0, max=self.vt_cell.shape[1] - 1)
+
+    def _vt_store(self, ar: torch.Tensor, safe: torch.Tensor, is_new: torch.Tensor) -> None:
+        """Tensor path of :meth:`on_view_template`, step 1: a new template (``is_new``, table row
+        ``safe``) remembers where the packet is and starts at decay ``vt_active_decay``."""
         cell_now = self.vt_cell[ar, safe]
         self.vt_cell[ar, safe] = torch.where(is_new[:, None], self.centre, cell_now)
         self.vt_decay[ar, safe] = torch.where(
-            is_new, torch.full_like(self.vt_decay[ar, safe], cfg.vt_active_decay), self.vt_decay[ar, safe]
+            is_new,
+            torch.full_like(self.vt_decay[ar, safe], self.config.vt_active_decay),
+            self.vt_decay[ar, safe],
         )
         self.num_vt = self.num_vt + is_new.long()
-        # known template outside the recent window: decay bookkeeping then injection
+
+    def _vt_inject(self, vt_id, vt_rad, ar, safe, known, active) -> None:
+        """Step 2: a ``known`` template outside the recent window: decay bookkeeping, then the energy
+        injection at its stored cell (theta shifted by ``vt_rad``)."""
+        cfg = self.config
         excl = cfg.pc_vt_recent_exclusion
         old_enough = known & ((self.num_vt < excl) | (vt_id < self.num_vt - excl))
         repeat = old_enough & (vt_id == self.current_vt)
@@ -307,7 +273,11 @@ class PoseCellNetwork:
         self.activity.index_put_((ar, ix, iy, ith), add, accumulate=True)
         self.vt_delta_rad = torch.where(inject, vt_rad.to(self.device, torch.float64), self.vt_delta_rad)
         self.injected = torch.where(active, add, self.injected)
-        # restore all decays of active streams
+
+    def _vt_restore(self, vt_id: torch.Tensor, active: torch.Tensor) -> None:
+        """Step 3: every decay of an active stream drops by ``pc_vt_restore`` (floor
+        ``vt_active_decay``); ``vt_id`` becomes the current template."""
+        cfg = self.config
         n = self.vt_decay.shape[1]
         valid = torch.arange(n, device=self.device)[None, :] < self.num_vt[:, None]
         restored = torch.clamp(self.vt_decay - cfg.pc_vt_restore, min=cfg.vt_active_decay)
@@ -321,14 +291,15 @@ class PoseCellNetwork:
         """Attractor dynamics then path integration for speeds ``vtrans`` (m/s), ``vrot`` (rad/s)
         over ``dt`` (s), each (B,). Streams with ``active`` (B,) False keep their state.
         Returns the packet centre ``(B, 3)`` in cells."""
+        trans, rot = self._cells(vtrans, vrot, dt)
         if active is not None and not bool(active.all()):
             old_a, old_c = self.activity, self.centre
-            self._step_all(vtrans, vrot, dt)
+            self._run(trans[:, None], rot[:, None])
             act = active.to(self.device)
             self.activity = torch.where(act[:, None, None, None], self.activity, old_a)
             self.centre = torch.where(act[:, None], self.centre, old_c)
             return self.centre
-        return self._step_all(vtrans, vrot, dt)
+        return self._run(trans[:, None], rot[:, None])
 
     def step_many(
         self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, active: torch.Tensor | None = None
@@ -338,50 +309,36 @@ class PoseCellNetwork:
         Gives exactly the state of ``F`` calls of :meth:`step`; the packet centre is read out only after
         the last frame (a frame whose activity dies re-seeds at the centre of its input, as :meth:`step`
         does). Returns the final centre ``(B, 3)``."""
-        F = vtrans.shape[1]
         if active is not None and not bool(active.all()):
-            for f in range(F):
+            for f in range(vtrans.shape[1]):
                 self.step(vtrans[:, f], vrot[:, f], dt[:, f], active=active)
             return self.centre
-        if self.backend == "numba" and not self._use_sparse():
-            trans, rot = self._cells(vtrans, vrot, dt)
-            return self._frames_numba(trans, rot)
-        for f in range(F):
-            self._step_all(vtrans[:, f], vrot[:, f], dt[:, f], read_centre=f == F - 1)
+        trans, rot = self._cells(vtrans, vrot, dt)
+        return self._run(trans, rot)
+
+    def _run(self, trans: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+        """The frames of ``trans``, ``rot (B, F)`` (float64 cells), then the packet read-out."""
+        if trans.shape[1] == 0:
+            return self.centre
+        centre = self._engine.advance(trans, rot)
+        self.centre = self._engine.centre(self.activity) if centre is None else centre
+        self._centre_stale = False
         return self.centre
 
-    def _step_all(
-        self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, read_centre: bool = True
-    ) -> torch.Tensor:
-        trans, rot = self._cells(vtrans, vrot, dt)
-        numba = self.backend == "numba"
-        if numba and not self._use_sparse():
-            return self._frames_numba(trans[:, None], rot[:, None], read_centre)
-        P = None
+    def _frame(self, trans: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+        """The activity after one frame (``trans``, ``rot (B,)`` float64 cells): on large grids on the
+        sub-torus around the packet (:meth:`_packet_region`, stepped by the engine's ``block``), else,
+        or when a stream's activity died there, on the full grid (re-seeding dead streams)."""
         if self._use_sparse():
             region = self._packet_region(trans, rot)
             if region is not None:
                 flat, th_index = region
-                block = torch.take(self.activity, flat)
-                if numba and block[0].numel() <= _SPARSE_MIN_CELLS:
-                    sub = self._block_numba(block, trans, rot, th_index)
-                else:
-                    sub = self._advance(block, trans, rot, th_index, allow_reseed=False)
+                sub = self._engine.block(torch.take(self.activity, flat), trans, rot, th_index)
                 if sub is not None:
                     P = torch.zeros_like(self.activity)
                     P.view(-1).index_copy_(0, flat.reshape(-1), sub.reshape(-1))
-        if P is None:
-            P = self._advance(self.activity, trans, rot, self._tables()["th_index"], allow_reseed=True)
-        self.activity = P
-        if read_centre:
-            if numba:
-                centre = self.centre.clone()
-                cpu_kernels.pose_cell_centres(P.numpy(), self.config.pc_cells_to_avg, centre.numpy())
-                self.centre = centre
-            else:
-                self.centre = self._find_centre(P)
-        self._centre_stale = not read_centre
-        return self.centre
+                    return P
+        return self._advance(self.activity, trans, rot, self._tables()["th_index"], allow_reseed=True)
 
     def _cells(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor):
         """Translation and rotation in cells (float64, same shape as the inputs)."""
@@ -391,65 +348,6 @@ class PoseCellNetwork:
         trans = vtrans.to(self.device, torch.float64) * dt64 / cfg.pc_cell_x_size
         rot = vrot.to(self.device, torch.float64) * dt64 / cfg.pc_c_size_th
         return trans, rot
-
-    def _kernel_consts(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The 1-D kernels in the activity dtype and the (2, 3, 2, TH) heading weights, as numpy."""
-        t = self._tables()
-        if "np" not in t:
-            dt = self.activity.numpy().dtype
-            ke = self._ke.numpy().astype(dt)
-            ki = self._ki.numpy().astype(dt)
-            t["np"] = (ke, ki, np.ascontiguousarray(t["heading_w"].numpy()))
-        return t["np"]
-
-    def _frames_numba(self, trans: torch.Tensor, rot: torch.Tensor, read_centre: bool = True) -> torch.Tensor:
-        """``F`` full-grid frames (``trans``, ``rot`` (B, F) float64 cells) in one compiled call."""
-        ke, ki, heading_w = self._kernel_consts()
-        P = self.activity.contiguous().clone()
-        centre = self.centre.clone()
-        cpu_kernels.run_pose_cell_frames(
-            cpu_kernels.threads_for(self.B),
-            P.numpy(),
-            centre.numpy(),
-            ke,
-            ki,
-            float(self.config.pc_global_inhib),
-            trans.contiguous().numpy(),
-            rot.contiguous().numpy(),
-            heading_w,
-            int(self.config.pc_cells_to_avg),
-            bool(self._centre_stale),
-            self._translate_first,
-        )
-        self.activity = P
-        if read_centre:
-            self.centre = centre
-        self._centre_stale = not read_centre
-        return self.centre
-
-    def _block_numba(
-        self, block: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor, th_index: torch.Tensor
-    ) -> torch.Tensor | None:
-        """:meth:`_advance` of a sub-torus ``block (B, x, y, th)`` with the compiled kernel; ``None`` if
-        the activity of any stream died there."""
-        ke, ki, _ = self._kernel_consts()
-        heading = th_index.to(torch.float64) * (2 * math.pi / self.shape[2])  # (B, th)
-        ang = heading[:, None, :] + torch.tensor([0.0, math.pi], dtype=torch.float64)[None, :, None]
-        # (B, 2, 3, 2, th)
-        heading_w = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=2), dim=2)
-        totals = np.empty(self.B)
-        cpu_kernels.pose_cell_block(
-            block.numpy(),
-            ke,
-            ki,
-            float(self.config.pc_global_inhib),
-            trans.contiguous().numpy(),
-            rot.contiguous().numpy(),
-            heading_w.contiguous().numpy(),
-            totals,
-            self._translate_first,
-        )
-        return None if float(totals.min()) <= 0 else block
 
     def _use_sparse(self) -> bool:
         X, Y, TH = self.shape
@@ -704,8 +602,11 @@ class PoseCellNetwork:
         return len({find(i) for i in range(1, n + 1)})
 
     def plot(self, stream: int = 0, ax=None):
-        """Three max-projections of the activity (x-y, x-th, y-th) as a matplotlib figure."""
+        """Three max-projections of the activity (x-y, x-th, y-th), drawn into ``ax`` (three axes) or a new
+        figure; returns ``(fig, axes)`` (:class:`~torchrl_ratslam.plotting.FigAx`)."""
         import matplotlib.pyplot as plt
+
+        from torchrl_ratslam.plotting import FigAx
 
         a = self.activity[stream].detach().cpu().float()
         if ax is None:
@@ -722,7 +623,127 @@ class PoseCellNetwork:
             axi.set_ylabel(lab[1])
         axes[0].set_title("pose-cell activity (max projections)")
         fig.tight_layout()
-        return fig
+        return FigAx(fig, axes)
+
+
+class _TensorEngine:
+    """The tensor-operation backend of a :class:`PoseCellNetwork` (any device; the reference): the
+    frames by :meth:`PoseCellNetwork._advance`, the read-out by :meth:`PoseCellNetwork._find_centre`
+    and the view-cell injection by the network's ``_vt_*`` steps."""
+
+    def __init__(self, net: PoseCellNetwork) -> None:
+        self.net = net
+
+    def advance(self, trans: torch.Tensor, rot: torch.Tensor) -> torch.Tensor | None:
+        """Run the frames of ``trans``, ``rot (B, F)`` (float64 cells) on ``net.activity``. Returns the
+        packet centre after the last frame where it was read out on the way, else ``None``."""
+        net = self.net
+        for f in range(trans.shape[1]):
+            net.activity = net._frame(trans[:, f], rot[:, f])
+            net._centre_stale = True  # a re-seed in the next frame reads the centre of its input
+        return None
+
+    def block(
+        self, block: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor, th_index: torch.Tensor
+    ) -> torch.Tensor | None:
+        """One frame on a sub-torus ``block (B, x, y, th)``; ``None`` if any stream's activity died."""
+        return self.net._advance(block, trans, rot, th_index, allow_reseed=False)
+
+    def centre(self, P: torch.Tensor) -> torch.Tensor:
+        """Packet centre ``(B, 3)`` of the full grids ``P (B, X, Y, TH)``."""
+        return self.net._find_centre(P)
+
+    def view_template(self, vt_id, vt_rad, active, is_new) -> None:
+        """:meth:`PoseCellNetwork.on_view_template` after its checks (the tables have room)."""
+        net = self.net
+        ar = torch.arange(net.B, device=net.device)
+        safe = vt_id.clamp(min=0, max=net.vt_cell.shape[1] - 1)
+        net._vt_store(ar, safe, is_new)
+        net._vt_inject(vt_id, vt_rad, ar, safe, active & ~is_new, active)
+        net._vt_restore(vt_id, active)
+
+
+class _NumbaEngine(_TensorEngine):
+    """The compiled CPU kernels of :mod:`~torchrl_ratslam.ratslam.cpu_kernels.pose_cells`: full-grid frames
+    and their read-out in one :func:`~cpu_kernels.pose_cell_frames` call, sub-torus blocks (large grids)
+    by :func:`~cpu_kernels.pose_cell_block`, the read-out by :func:`~cpu_kernels.pose_cell_centres` and
+    the injection by :func:`~cpu_kernels.view_template_injection`. Blocks larger than
+    ``_SPARSE_MIN_CELLS`` and the full-grid fall-back of a large grid take the tensor path."""
+
+    def __init__(self, net: PoseCellNetwork) -> None:
+        super().__init__(net)
+        cfg = net.config
+        dt = torch.empty(0, dtype=net.dtype).numpy().dtype
+        self.params = pc_kernels.AttractorParams(
+            ke=net._ke.numpy().astype(dt),
+            ki=net._ki.numpy().astype(dt),
+            g=float(cfg.pc_global_inhib),
+            heading_w=np.ascontiguousarray(net._tables()["heading_w"].numpy()),
+            r=int(cfg.pc_cells_to_avg),
+            translate_first=net._translate_first,
+        )
+        self.injection = pc_kernels.InjectionParams(
+            decay0=float(cfg.vt_active_decay),
+            restore=float(cfg.pc_vt_restore),
+            energy0=float(cfg.pc_vt_inject_energy),
+            excl=int(cfg.pc_vt_recent_exclusion),
+        )
+        # the kernels take the named tuples' fields as plain tuples: dispatched faster (cpu_kernels docs)
+        self._params, self._injection = tuple(self.params), tuple(self.injection)
+
+    def advance(self, trans: torch.Tensor, rot: torch.Tensor) -> torch.Tensor | None:
+        net = self.net
+        if net._use_sparse():
+            return super().advance(trans, rot)
+        P = net.activity.contiguous().clone()
+        centre = net.centre.clone()
+        cpu_kernels.run_pose_cell_frames(
+            cpu_kernels.threads_for(net.B),
+            P.numpy(),
+            centre.numpy(),
+            trans.contiguous().numpy(),
+            rot.contiguous().numpy(),
+            self._params,
+            bool(net._centre_stale),
+        )
+        net.activity = P
+        return centre
+
+    def block(self, block, trans, rot, th_index):
+        if block[0].numel() > _SPARSE_MIN_CELLS:
+            return super().block(block, trans, rot, th_index)
+        heading = th_index.to(torch.float64) * (2 * math.pi / self.net.shape[2])  # (B, th)
+        ang = heading[:, None, :] + torch.tensor([0.0, math.pi], dtype=torch.float64)[None, :, None]
+        # (B, 2, 3, 2, th)
+        heading_w = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=2), dim=2)
+        totals = np.empty(self.net.B)
+        cpu_kernels.pose_cell_block(
+            block.numpy(),
+            trans.contiguous().numpy(),
+            rot.contiguous().numpy(),
+            tuple(self.params._replace(heading_w=heading_w.contiguous().numpy())),
+            totals,
+        )
+        return None if float(totals.min()) <= 0 else block
+
+    def centre(self, P: torch.Tensor) -> torch.Tensor:
+        centre = self.net.centre.clone()
+        cpu_kernels.pose_cell_centres(P.numpy(), self.params.r, centre.numpy())
+        return centre
+
+    def view_template(self, vt_id, vt_rad, active, is_new) -> None:
+        net = self.net
+        net.vt_delta_rad = net.vt_delta_rad.clone()  # callers may hold the old tensors
+        net.injected = net.injected.clone()
+        tensors = net.state.tensors
+        cells = tuple([tensors[k].numpy() for k in pc_kernels.ViewCells._fields])
+        cpu_kernels.view_template_injection(
+            cells,
+            vt_id.contiguous().numpy(),
+            vt_rad.to(net.device, torch.float64).contiguous().numpy(),
+            active.contiguous().numpy(),
+            self._injection,
+        )
 
 
 def _heading_weights(cs: torch.Tensor, dim: int) -> torch.Tensor:
@@ -748,17 +769,3 @@ def _shift_axis(
     out.narrow(dim, 0, n - 1).addcmul_(P.narrow(dim, 1, n - 1), neg)
     out.narrow(dim, n - 1, 1).addcmul_(P.narrow(dim, 0, 1), neg)
     return out
-
-
-def _check_tensor(state: dict, key: str, shape: tuple, dtype: torch.dtype, owner: str) -> None:
-    if key not in state:
-        raise ValueError(f"{owner}: state is missing {key!r}")
-    t = state[key]
-    if not isinstance(t, torch.Tensor):
-        raise ValueError(f"{owner}: state[{key!r}] is {type(t).__name__}, expected a tensor")
-    if t.dtype != dtype:
-        raise ValueError(f"{owner}: state[{key!r}] has dtype {t.dtype}, expected {dtype}")
-    if tuple(t.shape) != tuple(s if s != -1 else t.shape[i] for i, s in enumerate(shape)) or t.dim() != len(
-        shape
-    ):
-        raise ValueError(f"{owner}: state[{key!r}] has shape {tuple(t.shape)}, expected {shape}")

@@ -34,12 +34,25 @@ from torchrl_ratslam.ratslam.io import read_map_file, save_ratslam
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
 from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
 from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
+from torchrl_ratslam.state import Field, StateSpec, state_fields
 
-__all__ = ["RatSLAM"]
+__all__ = ["RatSLAM", "STATE_SPEC"]
+
+#: RatSLAM's own per-stream state (its modules declare theirs); saved as ``slam.<field>``.
+STATE_SPEC = StateSpec(
+    "RatSLAM",
+    {
+        "frame": Field(("B",), "int64", minimum=0, doc="frames processed per stream"),
+        "relocalise": Field(
+            ("B",), "bool", doc="teleported: the next recognised view re-localises the pose-cell packet"
+        ),
+    },
+)
 
 _FLOAT_IMAGE_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
+@state_fields(STATE_SPEC)
 class RatSLAM:
     """Batched RatSLAM (local view cells, pose cells, experience map, visual odometry).
 
@@ -113,8 +126,7 @@ class RatSLAM:
         self.experience_map = ExperienceMap(config, self.B, self.device, dtype, backend=backend)
         self.visual_odometry = VisualOdometry(config, self.B, self.device, dtype)
         self.image_shape: tuple[int, ...] | None = None
-        self.frame = torch.zeros(self.B, dtype=torch.long, device=self.device)
-        self._relocalise = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+        self.state = STATE_SPEC.allocate(self.B, device=self.device)
 
     # ----------------------------------------------------------------------------------- checks
     def _flat_image(self, image: Any) -> torch.Tensor:
@@ -249,14 +261,14 @@ class RatSLAM:
         lv = self.local_view.step(img, allow_create=~frozen_mask, active=act)
         tid, rad = lv["template_id"], lv["vt_rad"]
         seen = tid >= 0  # frozen streams that matched nothing have no template this frame
-        reloc = self._relocalise & seen & ~lv["new_template"]
+        reloc = self.relocalise & seen & ~lv["new_template"]
         if bool(reloc.any()):  # after a teleport: put the packet where the recognised view was stored
             cell = self.pose_cells.vt_cell[torch.arange(self.B, device=self.device), tid.clamp(min=0)].clone()
             cell[:, 2] = torch.remainder(
                 cell[:, 2] + rad / (2 * math.pi) * self.config.pc_dim_th, self.config.pc_dim_th
             )
             self.pose_cells.reset(reloc, cell.round())
-        self._relocalise = self._relocalise & ~seen
+        self.relocalise = self.relocalise & ~seen
         self.pose_cells.on_view_template(tid, rad, active=seen)
         centre = self.pose_cells.step(vtrans_t, vrot_t, dt_t, active=act)
         em = self.experience_map
@@ -399,7 +411,7 @@ class RatSLAM:
         self.pose_cells.clear(m)
         self.experience_map.clear(m)
         self.visual_odometry.reset(m)
-        self._relocalise = self._relocalise & ~m
+        self.relocalise = self.relocalise & ~m
         self.frame = torch.where(m, torch.zeros_like(self.frame), self.frame)
 
     def teleport(self, mask: Any = True) -> None:
@@ -409,7 +421,7 @@ class RatSLAM:
         m = self._flat_mask("mask", mask)
         self.experience_map.teleport(m)
         self.visual_odometry.reset(m)
-        self._relocalise = self._relocalise | m
+        self.relocalise = self.relocalise | m
 
     # --------------------------------------------------------------------------------- read-out
     @property
@@ -421,43 +433,62 @@ class RatSLAM:
         return self.experience_map.num_exps.reshape(self.batch_size)
 
     def plot_map(self, stream: int = 0, ax=None):
-        """Experience map (nodes and links) of one stream as a matplotlib figure."""
+        """Experience map (nodes and links) of one stream: ``(fig, ax)``."""
         return self.experience_map.plot(stream, ax=ax)
 
     def plot_pose_cells(self, stream: int = 0, ax=None):
-        """Max projections of one stream's pose-cell activity as a matplotlib figure (``ax``: three axes
-        to draw into, as :meth:`PoseCellNetwork.plot`)."""
+        """Max projections of one stream's pose-cell activity: ``(fig, axes)`` (``ax``: three axes to draw
+        into, as :meth:`PoseCellNetwork.plot`)."""
         return self.pose_cells.plot(stream, ax=ax)
 
     # ------------------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Every tensor of the state, prefixed by module (``local_view.``, ``pose_cells.``, ...)."""
-        out: dict[str, torch.Tensor] = {}
-        for prefix, mod in self._modules().items():
-            for k, v in mod.state_dict().items():
-                out[f"{prefix}.{k}"] = v
-        out["slam.frame"] = self.frame.clone()
-        out["slam.relocalise"] = self._relocalise.clone()
+        """Every tensor of the state, prefixed by module (``local_view.``, ``pose_cells.``, ...; RatSLAM's
+        own fields ``slam.``)."""
+        return {
+            f"{prefix}.{k}": v
+            for prefix, state in self._states().items()
+            for k, v in state.state_dict().items()
+        }
+
+    def state_fields(self) -> dict[str, str]:
+        """What every tensor of :meth:`state_dict` holds: ``{key: "(B, N, 3) float: map pose ..."}``, from
+        the modules' state declarations (written into map files as the ``fields`` metadata)."""
+        out = {}
+        for prefix, state in self._states().items():
+            for k, f in state.spec.fields.items():
+                if f.saved:
+                    shape = "(" + ", ".join(str(d) for d in f.shape) + (",)" if len(f.shape) == 1 else ")")
+                    out[f"{prefix}.{k}"] = f"{shape} {f.dtype}: {f.doc}"
         return out
 
     def load_state_dict(
         self, state: dict[str, torch.Tensor], image_shape: tuple[int, ...] | None = None
     ) -> None:
         """Restore from :meth:`state_dict`. Everything is validated on scratch modules first, so a bad
-        state raises ``ValueError`` and leaves this instance unchanged."""
+        state raises ``ValueError`` naming the key and leaves this instance unchanged."""
+        if not isinstance(state, dict):
+            raise ValueError(
+                f"RatSLAM.load_state_dict: expected a dict of tensors, got {type(state).__name__}"
+            )
         scratch = RatSLAM(
             self.config, self.batch_size, self.device, self.dtype, self.pose_cell_method, self.backend
         )
+        states = scratch._states()
+        unknown = [k for k in state if k.split(".", 1)[0] not in states]
+        if unknown:
+            raise ValueError(
+                f"RatSLAM.load_state_dict: unknown key {unknown[0]!r} (expected {sorted(states)}.*)"
+            )
         for prefix, mod in scratch._modules().items():
-            sub = {k[len(prefix) + 1 :]: v for k, v in state.items() if k.startswith(prefix + ".")}
-            mod.load_state_dict(sub)
-        for key in ("slam.frame", "slam.relocalise"):
-            if key not in state or tuple(state[key].shape) != (self.B,):
-                raise ValueError(f"RatSLAM: state is missing {key!r} or it has the wrong shape")
+            mod.load_state_dict(
+                {k[len(prefix) + 1 :]: v for k, v in state.items() if k.startswith(prefix + ".")}
+            )
+        own = {k[len("slam.") :]: v for k, v in state.items() if k.startswith("slam.")}
+        scratch.state.load_state_dict(own, where="RatSLAM.load_state_dict: 'slam.*'")
         self.local_view, self.pose_cells = scratch.local_view, scratch.pose_cells
         self.experience_map, self.visual_odometry = scratch.experience_map, scratch.visual_odometry
-        self.frame = state["slam.frame"].to(self.device).long().clone()
-        self._relocalise = state["slam.relocalise"].to(self.device).bool().clone()
+        self.state = scratch.state
         self.image_shape = image_shape
 
     def _modules(self) -> dict[str, Any]:
@@ -467,6 +498,10 @@ class RatSLAM:
             "experience_map": self.experience_map,
             "visual_odometry": self.visual_odometry,
         }
+
+    def _states(self) -> dict[str, Any]:
+        """Every state container by key prefix: the modules' and RatSLAM's own (``slam``)."""
+        return {**{k: m.state for k, m in self._modules().items()}, "slam": self.state}
 
     def save(self, path: str | Path) -> Path:
         """Write the whole state to a safetensors map file (atomic: temporary file, then rename)."""
@@ -490,7 +525,12 @@ class RatSLAM:
             f["config"], batch_size=f["batch_size"], device=device, dtype=f["dtype"],
             pose_cell_method=f["pose_cell_method"],
         )  # fmt: skip
-        slam.load_state_dict(tensors, image_shape=f["image_shape"])
+        if f["format_version"] >= 2:  # every declared field is present (version 1 predates some)
+            missing = sorted(set(slam.state_fields()) - set(tensors))
+            if missing:
+                raise ValueError(f"map file {str(path)!r} (format_version 2) is missing {missing[0]!r}")
+        state = {k: v for k, v in tensors.items() if not k.startswith("extra.")}
+        slam.load_state_dict(state, image_shape=f["image_shape"])
         extra = {k: v for k, v in tensors.items() if k.startswith("extra.")}
         return slam, extra, f["extra"]
 

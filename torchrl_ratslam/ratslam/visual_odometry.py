@@ -24,17 +24,35 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import torch
 
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 from torchrl_ratslam.ratslam.local_view import image_to_grey
+from torchrl_ratslam.state import Field, StateSpec, StreamState, state_fields
 
-__all__ = ["VisualOdometry"]
+__all__ = ["STATE_SPEC", "VisualOdometry"]
 
 
+STATE_SPEC = StateSpec(
+    "VisualOdometry",
+    {
+        "prev_trans": Field(("B", "Wt"), doc="previous frame's translation-crop profile ((B, 0) before one)"),
+        "prev_rot": Field(("B", "Wr"), doc="previous frame's rotation-crop profile ((B, 0) before one)"),
+        "has_prev": Field(("B",), "bool", fill=False, doc="the stream has a previous frame to compare with"),
+    },
+)
+
+
+@state_fields(STATE_SPEC)
 class VisualOdometry:
     """Batched visual odometry; state is the previous frame's two profiles per stream.
+
+    State (:data:`STATE_SPEC`, in :attr:`state`, each field also an attribute): ``prev_trans
+    (B, Wt)``, ``prev_rot (B, Wr)`` and ``has_prev (B,)``. The profile widths ``Wt``, ``Wr`` are those of
+    the crops, known from the first frame: 0 (empty profiles) until then; a frame of other widths
+    starts afresh (zero odometry).
 
     Example:
         >>> import torch
@@ -56,16 +74,18 @@ class VisualOdometry:
         self.B = int(batch_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
-        self.prev_trans: torch.Tensor | None = None  # (B, w_trans)
-        self.prev_rot: torch.Tensor | None = None  # (B, w_rot)
-        self.has_prev = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+        self.state = self._allocate(0, 0)
+
+    def _allocate(self, w_trans: int, w_rot: int) -> StreamState:
+        """Fresh state (no previous frame) for profiles of widths ``w_trans``, ``w_rot``."""
+        return STATE_SPEC.allocate(self.B, {"Wt": w_trans, "Wr": w_rot}, self.dtype, self.device)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Forget the previous frame for masked streams (their next step gives zero odometry)."""
         if mask is None:
             self.has_prev = torch.zeros_like(self.has_prev)
         else:
-            self.has_prev = self.has_prev & ~mask.to(self.device)
+            self.state.reset_streams(mask.to(self.device), ("has_prev",))
 
     def _bounds(self, prefix: str, H: int, W: int) -> tuple[int, int, int, int]:
         c = self.config
@@ -125,7 +145,9 @@ class VisualOdometry:
             if active is None
             else active.to(self.device)
         )
-        if self.prev_trans is None or self.prev_trans.shape != pt.shape or self.prev_rot.shape != pr.shape:
+        if self.prev_trans.shape != pt.shape or self.prev_rot.shape != pr.shape:
+            # the first frame (or one of other crop widths): the widths become known, nothing to compare
+            self.state = self._allocate(pt.shape[1], pr.shape[1])
             self.prev_trans, self.prev_rot = pt, pr
             self.has_prev = act.clone()
             return zero, zero.clone()
@@ -141,24 +163,20 @@ class VisualOdometry:
         return vtrans, vrot
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Previous profiles (empty tensors before the first frame) and the per-stream flag."""
-        empty = torch.zeros(self.B, 0, dtype=self.dtype, device=self.device)
-        return {
-            "prev_trans": (self.prev_trans if self.prev_trans is not None else empty).clone(),
-            "prev_rot": (self.prev_rot if self.prev_rot is not None else empty).clone(),
-            "has_prev": self.has_prev.clone(),
-        }
+        """Previous profiles (empty ``(B, 0)`` tensors before the first frame) and the per-stream flag."""
+        return self.state.state_dict()
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore from :meth:`state_dict` (validated first)."""
-        for key in ("prev_trans", "prev_rot", "has_prev"):
-            if key not in state:
-                raise ValueError(f"VisualOdometry: state is missing {key!r}")
-            if state[key].shape[0] != self.B:
-                raise ValueError(
-                    f"VisualOdometry: state[{key!r}] has batch {state[key].shape[0]}, expected {self.B}"
-                )
-        pt, pr = state["prev_trans"], state["prev_rot"]
-        self.prev_trans = None if pt.shape[1] == 0 else pt.to(self.device, self.dtype).clone()
-        self.prev_rot = None if pr.shape[1] == 0 else pr.to(self.device, self.dtype).clone()
-        self.has_prev = state["has_prev"].to(self.device).bool().clone()
+        """Restore from :meth:`state_dict` (validated first). The profile widths are the saved ones (0:
+        no previous frame yet)."""
+        widths = [_width(state, key) for key in ("prev_trans", "prev_rot")]
+        fresh = self._allocate(*widths)
+        fresh.load_state_dict(state, where="VisualOdometry.load_state_dict")
+        self.state = fresh
+
+
+def _width(state, key: str) -> int:
+    """Width of the saved profile ``state[key]`` (0 when it is absent or not ``(B, w)``: the checks of
+    :meth:`StreamState.load_state_dict` then name the problem)."""
+    t = state.get(key) if isinstance(state, Mapping) else None
+    return int(t.shape[1]) if isinstance(t, torch.Tensor) and t.dim() == 2 else 0

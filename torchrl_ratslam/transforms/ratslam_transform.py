@@ -397,7 +397,8 @@ class RatSLAMTransform(Transform):
         return self.slam.experience_map.poses(stream)
 
     def plot_graph(self, stream: int = 0, ax=None):
-        """The topology graph of one stream at the nodes' map poses, with the current node's masks."""
+        """The topology graph of one stream at the nodes' map poses, with the current node's masks;
+        returns ``(fig, ax)``."""
         n = int(self.graph.num_nodes[stream])
         masks = {}
         if self._last:

@@ -28,13 +28,36 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["TopologyGraph", "MaxNodesExceeded"]
+from torchrl_ratslam.state import Field, StateSpec, state_fields
+
+__all__ = ["TopologyGraph", "MaxNodesExceeded", "STATE_SPEC"]
+
+#: The graph's state: nodes fill the slots ``N`` (count ``num_nodes``), ``A`` actions per node.
+STATE_SPEC = StateSpec(
+    "TopologyGraph",
+    {
+        "neighbours": Field(
+            ("B", "N", "A"),
+            "int64",
+            fill=-1,
+            minimum=-1,
+            index_of="num_nodes",
+            doc="the node each action leads to (-1: unknown)",
+        ),  # fmt: skip
+        "blocked": Field(
+            ("B", "N", "A"), "bool", doc="actions tried at the node that did not move the robot"
+        ),
+        "num_nodes": Field(("B",), "int64", count_of="N", doc="nodes per stream"),
+    },
+    slots={"N": "num_nodes"},
+)
 
 
 class MaxNodesExceeded(RuntimeError):
     """The map has more nodes than ``max_nodes`` and the graph was not allowed to grow."""
 
 
+@state_fields(STATE_SPEC)
 class TopologyGraph:
     """Batched action-labelled topology graph (see the module docstring).
 
@@ -68,14 +91,11 @@ class TopologyGraph:
         self.A = int(num_actions)
         self.grow = bool(grow)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
-        cap = int(capacity)
-        self.neighbours = torch.full((self.B, cap, self.A), -1, dtype=torch.long, device=self.device)
-        self.blocked = torch.zeros((self.B, cap, self.A), dtype=torch.bool, device=self.device)
-        self.num_nodes = torch.zeros(self.B, dtype=torch.long, device=self.device)
+        self.state = STATE_SPEC.allocate(self.B, {"N": int(capacity), "A": self.A}, device=self.device)
 
     @property
     def capacity(self) -> int:
-        return self.neighbours.shape[1]
+        return self.state.size("N")
 
     def ensure_nodes(self, count: torch.Tensor) -> None:
         """Make sure each stream has at least ``count (B,)`` nodes (new nodes have no edges)."""
@@ -87,12 +107,7 @@ class TopologyGraph:
                     f"the map has {need} nodes but max_nodes={self.capacity}; "
                     "raise max_nodes or pass grow=True"
                 )
-            new_cap = max(need, 2 * self.capacity)
-            nb = torch.full((self.B, new_cap, self.A), -1, dtype=torch.long, device=self.device)
-            bl = torch.zeros((self.B, new_cap, self.A), dtype=torch.bool, device=self.device)
-            nb[:, : self.capacity] = self.neighbours
-            bl[:, : self.capacity] = self.blocked
-            self.neighbours, self.blocked = nb, bl
+            self.state.grow("N", need)
         self.num_nodes = torch.maximum(self.num_nodes, count)
 
     def check_capacity(self, count: torch.Tensor) -> None:
@@ -142,10 +157,7 @@ class TopologyGraph:
 
     def clear(self, mask: torch.Tensor) -> None:
         """Forget the graphs of the masked streams."""
-        m = mask.to(self.device)
-        self.neighbours = torch.where(m[:, None, None], torch.full_like(self.neighbours, -1), self.neighbours)
-        self.blocked = torch.where(m[:, None, None], torch.zeros_like(self.blocked), self.blocked)
-        self.num_nodes = torch.where(m, torch.zeros_like(self.num_nodes), self.num_nodes)
+        self.state.reset_streams(mask.to(self.device))
 
     # --------------------------------------------------------------------------------- export
     def to_networkx(self, stream: int = 0, poses: torch.Tensor | None = None):
@@ -206,12 +218,13 @@ class TopologyGraph:
         ax=None,
         current: int | None = None,
     ):
-        """Nodes at their map poses (or on a circle), action edges as arrows, blocked actions as red
-        ticks; optional ``masks`` {name: (n, A) bool} are listed next to the current node."""
-        import matplotlib.pyplot as plt
+        """Nodes at their map poses (or on a circle) drawn by
+        :func:`~torchrl_ratslam.plotting.draw_experience_map`, action edges as arrows, blocked actions as
+        red ticks; optional ``masks`` {name: (n, A) bool} are listed next to the current node. Returns
+        ``(fig, ax)``."""
+        from torchrl_ratslam.plotting import FigAx, draw_experience_map, figure_and_axes
 
-        if ax is None:
-            _, ax = plt.subplots(figsize=(6, 6))
+        fig, ax = figure_and_axes(ax, figsize=(6, 6))
         n = int(self.num_nodes[stream])
         if poses is None:
             ang = np.linspace(0, 2 * np.pi, max(n, 1), endpoint=False)
@@ -220,55 +233,40 @@ class TopologyGraph:
             xy = poses[:n, :2].detach().cpu().numpy()
         nb = self.neighbours[stream, :n].cpu().numpy()
         bl = self.blocked[stream, :n].cpu().numpy()
-        dirs = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=float)[: self.A]
-        for i, a in zip(*np.nonzero(nb >= 0), strict=True):
+        for i, a in zip(*np.nonzero(nb >= 0), strict=True):  # action arrows
             j = nb[i, a]
             ax.annotate("", xy=xy[j], xytext=xy[i], arrowprops=dict(arrowstyle="->", color="0.4", lw=0.8))
+        dirs = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=float)[: self.A]
         scale = 0.15 * (np.ptp(xy, axis=0).max() if n > 1 else 1.0)
-        for i, a in zip(*np.nonzero(bl), strict=True):
+        for i, a in zip(*np.nonzero(bl), strict=True):  # blocked ticks
             p = xy[i] + dirs[a % len(dirs)] * scale
             ax.plot([xy[i, 0], p[0]], [xy[i, 1], p[1]], color="tab:red", lw=1.2)
-        ax.scatter(xy[:, 0], xy[:, 1], s=30, c="tab:blue", zorder=3)
-        for i in range(n):
-            ax.text(xy[i, 0], xy[i, 1], str(i), fontsize=7, ha="left", va="bottom")
-        if current is not None and 0 <= current < n:
-            ax.scatter(
-                xy[current, 0], xy[current, 1], s=120, facecolors="none", edgecolors="tab:orange", lw=2
-            )
-            if masks:
-                txt = "\n".join(f"{k}: {v[current].int().tolist()}" for k, v in masks.items())
-                ax.text(0.02, 0.98, f"node {current}\n{txt}", transform=ax.transAxes, va="top", fontsize=8)
+        draw_experience_map(
+            ax,
+            xy[:n],
+            current=current,
+            labels=True,
+            node_kw={"s": 30, "zorder": 3, "label": None},
+            current_kw={"s": 120, "edgecolors": "tab:orange", "lw": 2, "zorder": None, "label": None},
+        )
+        if current is not None and 0 <= current < n and masks:
+            txt = "\n".join(f"{k}: {v[current].int().tolist()}" for k, v in masks.items())
+            ax.text(0.02, 0.98, f"node {current}\n{txt}", transform=ax.transAxes, va="top", fontsize=8)
         ax.set_aspect("equal")
         ax.set_title("topology graph (arrows: known actions, red: blocked)")
-        return ax
+        return FigAx(fig, ax)
 
     # ---------------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, torch.Tensor]:
-        n = max(int(self.num_nodes.max()), 1)
-        return {
-            "neighbours": self.neighbours[:, :n].clone(),
-            "blocked": self.blocked[:, :n].clone(),
-            "num_nodes": self.num_nodes.clone(),
-        }
+        """Copies of the tables, trimmed to the largest node count."""
+        return self.state.state_dict()
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        for key in ("neighbours", "blocked", "num_nodes"):
-            if key not in state:
-                raise ValueError(f"TopologyGraph: state is missing {key!r}")
-        nb, bl, nn_ = state["neighbours"], state["blocked"], state["num_nodes"]
-        if nb.dim() != 3 or nb.shape[0] != self.B or nb.shape[2] != self.A or nb.dtype != torch.long:
-            raise ValueError(f"TopologyGraph: state['neighbours'] must be int64 ({self.B}, n, {self.A})")
-        if tuple(bl.shape) != tuple(nb.shape) or bl.dtype != torch.bool:
-            raise ValueError("TopologyGraph: state['blocked'] must be bool with the shape of 'neighbours'")
-        if tuple(nn_.shape) != (self.B,) or int(nn_.max()) > nb.shape[1]:
-            raise ValueError("TopologyGraph: state['num_nodes'] does not fit the tables")
-        if nb.shape[1] > self.capacity and not self.grow:
-            raise MaxNodesExceeded(
-                f"saved graph has {nb.shape[1]} nodes, more than max_nodes={self.capacity}"
-            )
-        cap = max(self.capacity, nb.shape[1])
-        self.neighbours = torch.full((self.B, cap, self.A), -1, dtype=torch.long, device=self.device)
-        self.blocked = torch.zeros((self.B, cap, self.A), dtype=torch.bool, device=self.device)
-        self.neighbours[:, : nb.shape[1]] = nb.to(self.device)
-        self.blocked[:, : nb.shape[1]] = bl.to(self.device)
-        self.num_nodes = nn_.to(self.device).long().clone()
+        """Restore from :meth:`state_dict`, checked against :data:`STATE_SPEC` first (errors name the key;
+        nothing changes on an error). A graph larger than ``capacity`` raises :class:`MaxNodesExceeded`
+        unless the graph may grow."""
+        where = "TopologyGraph.load_state_dict"
+        found = STATE_SPEC.validate(state, self.B, {"A": self.A}, torch.float32, where)
+        if found.get("N", 0) > self.capacity and not self.grow:
+            raise MaxNodesExceeded(f"saved graph has {found['N']} nodes, more than max_nodes={self.capacity}")
+        self.state.load_state_dict(state, where)

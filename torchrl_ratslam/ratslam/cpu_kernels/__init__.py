@@ -13,7 +13,8 @@ call, on the numpy views of the (contiguous, CPU) tensors, without copies:
 * :func:`pose_cell_block`: the same attractor + path integration step on one sub-torus block per stream
   (large grids), without the read-out.
 * :func:`view_template_injection`: the view-cell decay bookkeeping and energy injection.
-* :func:`experience_rule` and :func:`relax_links`: the create / link / jump rule and ``loops``
+* :func:`experience_rule` and :func:`relax_links`: the create / link / jump rule (decided as a
+  :class:`MapAction` per stream, then applied) and ``loops``
   degree-normalised Jacobi relaxation passes over every link of every active stream
   (:class:`~torchrl_ratslam.ratslam.ExperienceMap`); :func:`relax_links_sequential`: OpenRatSLAM's
   in-place Gauss-Seidel passes (``exp_relaxation="gauss_seidel"``).
@@ -51,9 +52,14 @@ import threading
 import torch
 
 from torchrl_ratslam.backends import resolve_backend
-from torchrl_ratslam.ratslam.cpu_kernels._jit import HAVE_NUMBA as _HAVE_NUMBA
-from torchrl_ratslam.ratslam.cpu_kernels._jit import numba
+from torchrl_ratslam.jit import HAVE_NUMBA as _HAVE_NUMBA
+from torchrl_ratslam.jit import numba
 from torchrl_ratslam.ratslam.cpu_kernels.experience_map import (
+    ExperienceArrays,
+    FrameArrays,
+    LinkArrays,
+    MapAction,
+    RuleConstants,
     experience_rule,
     relax_links,
     relax_links_sequential,
@@ -86,6 +92,11 @@ __all__ = [
     "l1_bounds",
     "patch_normalise",
     "exact_errors",
+    "ExperienceArrays",
+    "FrameArrays",
+    "LinkArrays",
+    "MapAction",
+    "RuleConstants",
     "experience_rule",
     "relax_links",
     "relax_links_sequential",

@@ -4,10 +4,11 @@ and the exact errors of matching."""
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-from torchrl_ratslam.ratslam.cpu_kernels._jit import jit
+from torchrl_ratslam.jit import jit
 
 
 @jit
@@ -104,22 +105,35 @@ def patch_normalise(view, p, min_std, out):
                     out[b, y, x] = min(1.0, max(0.0, (-m / sigma + 3.0) / 6.0))
 
 
-@jit
-def exact_errors(view, templates, b_idx, t_idx, cur_start, tmpl_start, w, bound, out):
-    """Mean absolute errors of the local-view match for ``K`` (stream, template, offset) pairs:
-    ``out[k] = sum_{y, c < w} |view[b, y, (cur_start[k] + c) mod tx] - templates[b, t, y, tmpl_start[k] +
-    c]| / (ty * w)`` with ``b = b_idx[k]``, ``t = t_idx[k]``, accumulated in float64.
+class MatchPairs(NamedTuple):
+    """The ``K`` (stream, template, offset) pairs whose exact errors :func:`exact_errors` computes, each
+    ``(K,)`` int64: the pair compares ``view[stream]``'s columns from ``cur_start`` on (wrapping round the
+    view) with ``templates[stream, template]``'s columns from ``tmpl_start`` on."""
 
-    ``view (B, ty, tx)``, ``templates (B, T, ty, tx)`` (any strides), index arrays ``(K,)`` int64,
-    ``bound (B,)`` float64 and ``out (K,)``. Like OpenRatSLAM's fast break, a pair stops after the row
-    where its partial error exceeds ``bound[b]``; ``out`` is then that partial error (above the bound, a
-    lower bound of the exact one). ``bound = inf`` gives every error in full."""
+    stream: np.ndarray
+    template: np.ndarray
+    cur_start: np.ndarray
+    tmpl_start: np.ndarray
+
+
+@jit
+def exact_errors(view, templates, pairs, w, bound, out):
+    """Mean absolute errors of the local-view match for the ``K`` pairs of ``pairs`` (:class:`MatchPairs`):
+    ``out[k] = sum_{y, c < w} |view[b, y, (cur_start[k] + c) mod tx] - templates[b, t, y, tmpl_start[k] +
+    c]| / (ty * w)`` with ``b = stream[k]``, ``t = template[k]``, accumulated in float64.
+
+    ``view (B, ty, tx)``, ``templates (B, T, ty, tx)`` (any strides), ``bound (B,)`` float64 and
+    ``out (K,)``. Like OpenRatSLAM's fast break, a pair stops after the row where its partial error
+    exceeds ``bound[b]``; ``out`` is then that partial error (above the bound, a lower bound of the exact
+    one). ``bound = inf`` gives every error in full. ``pairs`` may also be a plain tuple in the field
+    order of :class:`MatchPairs` (numba dispatches it faster than the named tuple)."""
+    pairs = MatchPairs(*pairs)
     K = out.shape[0]
     ty, tx = view.shape[1], view.shape[2]
     size = float(ty * w)
     for k in range(K):
-        b, t = b_idx[k], t_idx[k]
-        cs, ts = cur_start[k], tmpl_start[k]
+        b, t = pairs.stream[k], pairs.template[k]
+        cs, ts = pairs.cur_start[k], pairs.tmpl_start[k]
         lim = bound[b] * size
         acc = 0.0
         n1 = min(w, tx - cs)  # columns before the current view wraps round

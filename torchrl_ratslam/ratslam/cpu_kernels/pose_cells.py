@@ -3,15 +3,72 @@
 A block (nx, ny, nt) is processed as nx * ny theta rows with a row flag each: a row whose
 flag is False is zero, whatever its memory holds, and is never read; only the final write-back
 materialises the zeros. Work is therefore proportional to the rows the packet occupies.
+
+The entry points take their state and constants as tuples of arrays and numbers in the field order of
+the named tuples :class:`AttractorParams`, :class:`ViewCells` and :class:`InjectionParams`, and name them
+on entry: callers may pass the named tuples or, a microsecond faster per call (numba dispatches a plain
+tuple as fast as separate arguments, a named one through a slower path), plain ``tuple(...)`` copies.
+The internal steps share their work arrays as one :class:`Scratch`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-from torchrl_ratslam.ratslam.cpu_kernels._jit import jit, jit_inline, jit_parallel, prange, wrap_index
+from torchrl_ratslam.jit import jit, jit_inline, jit_parallel, prange, wrap_index
+
+
+class AttractorParams(NamedTuple):
+    """The constants of the attractor and path-integration step (``PoseCellNetwork``'s config)."""
+
+    ke: np.ndarray  # excitation 1-D kernel (activity dtype)
+    ki: np.ndarray  # inhibition 1-D kernel (activity dtype)
+    g: float  # global inhibition
+    heading_w: np.ndarray  # float64 heading weights (2, 3, 2, TH), or (B, 2, 3, 2, st) per block slot
+    r: int  # packet read-out radius (pc_cells_to_avg)
+    translate_first: bool  # OpenRatSLAM's path-integration order (translate, then rotate)
+
+
+class Scratch(NamedTuple):
+    """Work arrays for blocks shaped ``(nx, ny, nt)`` (built by :func:`_scratch`)."""
+
+    out: np.ndarray  # (nx, ny, nt) block
+    s1: np.ndarray  # (nx, ny, nt) block
+    s2: np.ndarray  # (nx, ny, nt) block
+    f_in: np.ndarray  # (nx, ny) row flags
+    f_out: np.ndarray  # (nx, ny) row flags
+    f1: np.ndarray  # (nx, ny) row flags
+    f3: np.ndarray  # (nx, ny) row flags
+    buf: np.ndarray  # (2 nt + width,) row buffer
+    pad: np.ndarray  # (ny + width - 1, nt) plane pad
+    plane: np.ndarray  # (nx,) plane flags
+    w3: np.ndarray  # (3, nt) shift weights
+
+
+class ViewCells(NamedTuple):
+    """The per-stream state :func:`view_template_injection` reads and updates in place (the fields of
+    ``PoseCellNetwork.state`` of the same names)."""
+
+    activity: np.ndarray  # (B, X, Y, TH)
+    centre: np.ndarray  # (B, 3)
+    vt_cell: np.ndarray  # (B, T, 3)
+    vt_decay: np.ndarray  # (B, T)
+    num_vt: np.ndarray  # (B,) int64
+    current_vt: np.ndarray  # (B,) int64
+    vt_delta_rad: np.ndarray  # (B,) float64
+    injected: np.ndarray  # (B,)
+
+
+class InjectionParams(NamedTuple):
+    """The view-cell constants of :func:`view_template_injection`."""
+
+    decay0: float  # vt_active_decay
+    restore: float  # pc_vt_restore
+    energy0: float  # pc_vt_inject_energy
+    excl: int  # pc_vt_recent_exclusion
 
 
 @jit
@@ -141,11 +198,13 @@ def _conv_x(src, flag_in, w, dst, flag_out, plane):
 
 
 @jit
-def _attract(P, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane):
-    """``out = max(E - K_i * E - g, 0)`` with ``E = K_e * P`` (rows of ``P`` flagged in ``f_in``); returns
-    the total (float64) and the rows of ``out`` in ``f_out``. ``P`` may be ``out`` itself (it is read
-    before ``out`` is written). ``s1``, ``s2``: scratch blocks; ``f1``, ``f3``: scratch flags; ``buf``:
-    row scratch; ``pad``: (ny + width - 1, nt) scratch; ``plane``: (nx,) bool scratch."""
+def _attract(P, f_in, out, f_out, net, sc):
+    """``out = max(E - K_i * E - g, 0)`` with ``E = K_e * P`` (rows of ``P`` flagged in ``f_in``; ``net``:
+    :class:`AttractorParams`); returns the total (float64) and the rows of ``out`` in ``f_out``. ``P`` may
+    be ``out`` itself (it is read before ``out`` is written). Uses ``sc.s1``, ``s2``, ``f1``, ``f3``,
+    ``buf``, ``pad`` and ``plane`` of :class:`Scratch` ``sc``."""
+    ke, ki, g = net.ke, net.ki, net.g
+    s1, s2, f1, f3, buf, pad, plane = sc.s1, sc.s2, sc.f1, sc.f3, sc.buf, sc.pad, sc.plane
     nx, ny, nt = P.shape
     _conv_t(P, f_in, ke, s1, buf)
     _conv_y(s1, f_in, ke, s2, f1, pad)
@@ -367,46 +426,62 @@ def _write_back(src, flag, dst):
 
 @jit
 def _scratch(P, width):
-    """Work arrays for blocks shaped like ``P (nx, ny, nt)`` and kernels up to ``width`` taps: three
+    """:class:`Scratch` for blocks shaped like ``P (nx, ny, nt)`` and kernels up to ``width`` taps: three
     blocks, four row-flag arrays, a row buffer, a plane pad, a plane-flag array and weight rows."""
     nx, ny, nt = P.shape
     dt = P.dtype
-    blocks = (np.empty((nx, ny, nt), dt), np.empty((nx, ny, nt), dt), np.empty((nx, ny, nt), dt))
-    flags = (
+    return Scratch(
+        np.empty((nx, ny, nt), dt),
+        np.empty((nx, ny, nt), dt),
+        np.empty((nx, ny, nt), dt),
         np.empty((nx, ny), np.bool_),
         np.empty((nx, ny), np.bool_),
         np.empty((nx, ny), np.bool_),
         np.empty((nx, ny), np.bool_),
+        np.empty(2 * nt + width, dt),
+        np.empty((max(ny + width - 1, 1), nt), dt),
+        np.empty(nx, np.bool_),
+        np.empty((3, nt), dt),
     )
-    buf = np.empty(2 * nt + width, dt)
-    pad = np.empty((max(ny + width - 1, 1), nt), dt)
-    return (*blocks, *flags, buf, pad, np.empty(nx, np.bool_), np.empty((3, nt), dt))
 
 
 @jit
-def _path_integrate(P, flag, total, trans, rot, heading_w, tmp, f_tmp, w3, buf, translate_first):
+def _path_integrate(P, flag, total, trans, rot, heading_w, translate_first, sc):
     """Normalise by ``total`` and path-integrate one frame: rotation then translation (the normalisation
     folded into the rotation weights), or with ``translate_first`` OpenRatSLAM's order (normalise,
-    translate, rotate)."""
+    translate, rotate). Uses ``sc.s1``, ``f1``, ``w3`` and ``buf`` of :class:`Scratch` ``sc``."""
     if translate_first:
-        _normalise_rotate(P, flag, total, 0.0, buf)
-        _translate(P, flag, trans, heading_w, tmp, f_tmp, w3)
+        _normalise_rotate(P, flag, total, 0.0, sc.buf)
+        _translate(P, flag, trans, heading_w, sc.s1, sc.f1, sc.w3)
         if rot != 0.0:
-            _normalise_rotate(P, flag, 1.0, rot, buf)
+            _normalise_rotate(P, flag, 1.0, rot, sc.buf)
     else:
-        _normalise_rotate(P, flag, total, rot, buf)
-        _translate(P, flag, trans, heading_w, tmp, f_tmp, w3)
+        _normalise_rotate(P, flag, total, rot, sc.buf)
+        _translate(P, flag, trans, heading_w, sc.s1, sc.f1, sc.w3)
 
 
 @jit
-def _stream_frames(P, centre, ke, ki, g, trans, rot, heading_w, r, stale, translate_first):
+def _reseed(out, f_out, centre):
+    """``out`` (rows in ``f_out``) becomes one unit at the rounded ``centre (3,)``."""
+    nx, ny, nt = out.shape
+    f_out[:, :] = False
+    ix = int(np.rint(centre[0])) % nx
+    iy = int(np.rint(centre[1])) % ny
+    it = int(np.rint(centre[2])) % nt
+    out[ix, iy, :] = 0.0
+    out[ix, iy, it] = 1.0
+    f_out[ix, iy] = True
+
+
+@jit
+def _stream_frames(P, centre, trans, rot, net, stale):
     """``F`` frames of one stream, in place on ``P (X, Y, TH)`` and ``centre (3,)``; ``trans``,
     ``rot (F,)`` (see :func:`pose_cell_frames`)."""
-    nx, ny, nt = P.shape
     F = trans.shape[0]
     if F == 0:
         return
-    out, s1, s2, f_in, f_out, f1, f3, buf, pad, plane, w3 = _scratch(P, max(ke.shape[0], ki.shape[0]))
+    sc = _scratch(P, max(net.ke.shape[0], net.ki.shape[0]))
+    out, f_in, f_out = sc.out, sc.f_in, sc.f_out
     prev = np.empty_like(out)
     _row_flags(P, f_in)
     src = P  # the activity before this frame (with rows f_in); frames alternate between out and prev
@@ -414,73 +489,62 @@ def _stream_frames(P, centre, ke, ki, g, trans, rot, heading_w, r, stale, transl
         if f > 0:
             src, out = out, prev if f == 1 else src
             f_in[:, :] = f_out
-        total = _attract(src, f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane)
+        total = _attract(src, f_in, out, f_out, net, sc)
         if total <= 0.0:
             if f > 0 or stale:  # re-seed at the centre of the activity before this frame
-                _centre(src, f_in, r, centre)
-            f_out[:, :] = False
-            ix = int(np.rint(centre[0])) % nx
-            iy = int(np.rint(centre[1])) % ny
-            it = int(np.rint(centre[2])) % nt
-            out[ix, iy, :] = 0.0
-            out[ix, iy, it] = 1.0
-            f_out[ix, iy] = True
+                _centre(src, f_in, net.r, centre)
+            _reseed(out, f_out, centre)
             total = 1.0
-        _path_integrate(out, f_out, total, trans[f], rot[f], heading_w, s1, f1, w3, buf, translate_first)
+        _path_integrate(out, f_out, total, trans[f], rot[f], net.heading_w, net.translate_first, sc)
     _write_back(out, f_out, P)
-    _centre(P, f_out, r, centre)
+    _centre(P, f_out, net.r, centre)
 
 
 @jit
-def pose_cell_frames(activity, centre, ke, ki, g, trans, rot, heading_w, r, stale, translate_first):
+def pose_cell_frames(activity, centre, trans, rot, net, stale):
     """``F`` full-grid pose-cell frames for ``B`` streams, in place.
 
     Args:
         activity: ``(B, X, Y, TH)`` float32/float64 C-contiguous; replaced by the new activity.
         centre: ``(B, 3)`` packet centres (cells); replaced by the centre after the last frame.
-        ke, ki: excitation / inhibition 1-D kernels (activity dtype).
-        g: global inhibition. trans, rot: ``(B, F)`` float64 translation / rotation in cells per frame.
-        heading_w: ``(2, 3, 2, TH)`` float64 heading weights (see :func:`_translate`). r: read-out radius.
+        trans, rot: ``(B, F)`` float64 translation / rotation in cells per frame.
+        net: :class:`AttractorParams` with ``heading_w (2, 3, 2, TH)`` (see :func:`_translate`).
         stale: the stored centre is out of date (recompute it before it is needed for a re-seed).
-        translate_first: OpenRatSLAM's path-integration order (translate, then rotate) instead of
-            rotate-then-translate.
 
     A stream whose activity dies (total <= 0 after global inhibition) restarts with one unit at the
     rounded centre of its activity before that frame, as the torch path does."""
+    net = AttractorParams(*net)
     for b in range(activity.shape[0]):
-        _stream_frames(
-            activity[b], centre[b], ke, ki, g, trans[b], rot[b], heading_w, r, stale, translate_first
-        )
+        _stream_frames(activity[b], centre[b], trans[b], rot[b], net, stale)
 
 
 @jit_parallel
-def pose_cell_frames_parallel(activity, centre, ke, ki, g, trans, rot, heading_w, r, stale, translate_first):
+def pose_cell_frames_parallel(activity, centre, trans, rot, net, stale):
     """:func:`pose_cell_frames` with the streams spread over numba's threads. Each stream is computed
     whole by one thread, so the result does not depend on the thread count or scheduling."""
+    net = AttractorParams(*net)
     for b in prange(activity.shape[0]):
-        _stream_frames(
-            activity[b], centre[b], ke, ki, g, trans[b], rot[b], heading_w, r, stale, translate_first
-        )
+        _stream_frames(activity[b], centre[b], trans[b], rot[b], net, stale)
 
 
 @jit
-def pose_cell_block(block, ke, ki, g, trans, rot, heading_w, totals, translate_first):
+def pose_cell_block(block, trans, rot, net, totals):
     """One attractor + path-integration step on a sub-torus block per stream, in place.
 
-    ``block (B, sx, sy, st)`` (C-contiguous), ``trans``/``rot (B,)`` float64 cells,
-    ``heading_w (B, 2, 3, 2, st)`` float64 heading weights of each theta slot. ``totals (B,)`` receives
-    the activity total after global inhibition; a stream with total <= 0 is left unchanged (the caller
-    falls back to the full grid)."""
-    B, nx, ny, nt = block.shape
-    out, s1, s2, f_in, f_out, f1, f3, buf, pad, plane, w3 = _scratch(block[0], max(ke.shape[0], ki.shape[0]))
-    for b in range(B):
-        _row_flags(block[b], f_in)
-        total = _attract(block[b], f_in, ke, ki, g, out, f_out, s1, s2, f1, f3, buf, pad, plane)
+    ``block (B, sx, sy, st)`` (C-contiguous), ``trans``/``rot (B,)`` float64 cells, ``net``:
+    :class:`AttractorParams` with ``heading_w (B, 2, 3, 2, st)``, the float64 heading weights of each
+    theta slot. ``totals (B,)`` receives the activity total after global inhibition; a stream with
+    total <= 0 is left unchanged (the caller falls back to the full grid)."""
+    net = AttractorParams(*net)
+    sc = _scratch(block[0], max(net.ke.shape[0], net.ki.shape[0]))
+    for b in range(block.shape[0]):
+        _row_flags(block[b], sc.f_in)
+        total = _attract(block[b], sc.f_in, sc.out, sc.f_out, net, sc)
         totals[b] = total
         if total <= 0.0:
             continue
-        _path_integrate(out, f_out, total, trans[b], rot[b], heading_w[b], s1, f1, w3, buf, translate_first)
-        _write_back(out, f_out, block[b])
+        _path_integrate(sc.out, sc.f_out, total, trans[b], rot[b], net.heading_w[b], net.translate_first, sc)
+        _write_back(sc.out, sc.f_out, block[b])
 
 
 @jit
@@ -494,59 +558,53 @@ def pose_cell_centres(activity, r, centre):
 
 
 @jit
-def view_template_injection(
-    activity,
-    centre,
-    vt_cell,
-    vt_decay,
-    num_vt,
-    current_vt,
-    vt_delta_rad,
-    injected,
-    vt_id,
-    vt_rad,
-    active,
-    decay0,
-    restore,
-    energy0,
-    excl,
-):
-    """:meth:`PoseCellNetwork.on_view_template` for every active stream, in place (the tables must already
-    hold a slot for each new template). ``vt_id (B,)`` int64, ``vt_rad (B,)`` float64 rad, ``active (B,)``
-    bool; ``decay0`` = ``vt_active_decay``, ``restore`` = ``pc_vt_restore``, ``energy0`` =
-    ``pc_vt_inject_energy``, ``excl`` = ``pc_vt_recent_exclusion``. ``vt_delta_rad (B,)`` receives the
-    relative angle of an injection, ``injected (B,)`` the energy injected (0 when none)."""
-    B, nx, ny, nt = activity.shape
-    dt = activity.dtype
-    cap = vt_decay.shape[1]
-    for b in range(B):
+def view_template_injection(cells, vt_id, vt_rad, active, params):
+    """:meth:`PoseCellNetwork.on_view_template` for every active stream, in place on the arrays of
+    :class:`ViewCells` ``cells`` (the tables must already hold a slot for each new template). ``vt_id
+    (B,)`` int64, ``vt_rad (B,)`` float64 rad, ``active (B,)`` bool; ``params``: :class:`InjectionParams`.
+    ``cells.vt_delta_rad`` receives the relative angle of an injection, ``cells.injected`` the energy
+    injected (0 when none)."""
+    cells, params = ViewCells(*cells), InjectionParams(*params)
+    dt = cells.activity.dtype
+    decay0, restore = dt.type(params.decay0), dt.type(params.restore)
+    for b in range(cells.activity.shape[0]):
         if not active[b]:
             continue
-        injected[b] = 0.0
+        cells.injected[b] = 0.0
         vt = vt_id[b]
-        slot = min(max(vt, 0), cap - 1)
-        if vt >= num_vt[b]:  # new template: remember where the packet is
+        slot = min(max(vt, 0), cells.vt_decay.shape[1] - 1)
+        if vt >= cells.num_vt[b]:  # new template: remember where the packet is
             for a in range(3):
-                vt_cell[b, slot, a] = centre[b, a]
-            vt_decay[b, slot] = decay0
-            num_vt[b] += 1
+                cells.vt_cell[b, slot, a] = cells.centre[b, a]
+            cells.vt_decay[b, slot] = params.decay0
+            cells.num_vt[b] += 1
         else:
-            n = num_vt[b]
-            if n < excl or vt < n - excl:  # OpenRatSLAM's unsigned ``vt < size - 10``
-                dec = vt_decay[b, slot]
-                if vt == current_vt[b]:
-                    dec = dt.type(dec + dt.type(decay0))
-                vt_decay[b, slot] = dec
-                energy = dt.type(energy0 * (30.0 - math.exp(1.2 * dec)) / 30.0)
-                if energy > 0:
-                    th = vt_cell[b, slot, 2] + dt.type(vt_rad[b]) / dt.type(2 * math.pi) * dt.type(nt)
-                    th = th % nt
-                    ix = int(vt_cell[b, slot, 0]) % nx
-                    iy = int(vt_cell[b, slot, 1]) % ny
-                    ith = int(th) % nt
-                    activity[b, ix, iy, ith] += energy
-                    vt_delta_rad[b] = vt_rad[b]
-                    injected[b] = energy
-        for i in range(num_vt[b]):
-            vt_decay[b, i] = max(vt_decay[b, i] - dt.type(restore), dt.type(decay0))
-        current_vt[b] = vt
+            _inject_known(cells, b, vt, slot, vt_rad[b], params)
+        for i in range(cells.num_vt[b]):
+            cells.vt_decay[b, i] = max(cells.vt_decay[b, i] - restore, decay0)
+        cells.current_vt[b] = vt
+
+
+@jit
+def _inject_known(cells, b, vt, slot, rad, params):
+    """A known template ``vt`` (table row ``slot``) of stream ``b`` seen at ``rad``: outside the recent
+    window, decay bookkeeping, then energy at its stored cell, theta shifted by ``rad``."""
+    nx, ny, nt = cells.activity.shape[1], cells.activity.shape[2], cells.activity.shape[3]
+    dt = cells.activity.dtype
+    n = cells.num_vt[b]
+    if not (n < params.excl or vt < n - params.excl):  # OpenRatSLAM's unsigned ``vt < size - 10``
+        return
+    dec = cells.vt_decay[b, slot]
+    if vt == cells.current_vt[b]:
+        dec = dt.type(dec + dt.type(params.decay0))
+    cells.vt_decay[b, slot] = dec
+    energy = dt.type(params.energy0 * (30.0 - math.exp(1.2 * dec)) / 30.0)
+    if energy > 0:
+        th = cells.vt_cell[b, slot, 2] + dt.type(rad) / dt.type(2 * math.pi) * dt.type(nt)
+        th = th % nt
+        ix = int(cells.vt_cell[b, slot, 0]) % nx
+        iy = int(cells.vt_cell[b, slot, 1]) % ny
+        ith = int(th) % nt
+        cells.activity[b, ix, iy, ith] += energy
+        cells.vt_delta_rad[b] = rad
+        cells.injected[b] = energy
