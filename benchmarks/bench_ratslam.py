@@ -52,11 +52,13 @@ def fill_templates(lv: LocalViewCells, n: int, g: torch.Generator) -> None:
     """Store ``n`` smooth random templates per stream (in chunks, through the public add path)."""
     c = lv.config
     for _ in range(n):
-        coarse = torch.rand(lv.B, 1, 3, 8, generator=g)
+        coarse = torch.rand(lv.num_streams, 1, 3, 8, generator=g)
         v = torch.nn.functional.interpolate(
             coarse, size=(c.template_y_size, c.template_x_size), mode="bilinear"
         )
-        lv._add(v[:, 0].to(lv.device, lv.dtype), torch.ones(lv.B, dtype=torch.bool, device=lv.device))
+        lv._add(
+            v[:, 0].to(lv.device, lv.dtype), torch.ones(lv.num_streams, dtype=torch.bool, device=lv.device)
+        )
 
 
 def bench_pose_cells(rows, device, n):

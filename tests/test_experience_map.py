@@ -27,7 +27,7 @@ def cfg(**kw) -> RatSLAMConfig:
 
 
 def step(em: ExperienceMap, pc, vt, rad=0.0, allow=None):
-    B = em.batch_size
+    B = em.num_streams
     pc_t = torch.tensor(pc, dtype=torch.float64).reshape(B, 3)
     vt_t = torch.tensor(vt, dtype=torch.int64).reshape(B)
     rad_t = torch.full((B,), float(rad), dtype=torch.float64) if np.isscalar(rad) else torch.tensor(rad)
@@ -36,7 +36,7 @@ def step(em: ExperienceMap, pc, vt, rad=0.0, allow=None):
 
 
 def odo(em: ExperienceMap, vtrans, vrot, dt=1.0):
-    B = em.batch_size
+    B = em.num_streams
     em.integrate_odometry(
         torch.tensor(vtrans, dtype=torch.float64).reshape(B),
         torch.tensor(vrot, dtype=torch.float64).reshape(B),

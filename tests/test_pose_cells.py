@@ -25,10 +25,14 @@ def _wrapped_delta(a: torch.Tensor, b: torch.Tensor, n: float) -> torch.Tensor:
 def _drive(pc: PoseCellNetwork, vtrans: float, vrot: float, steps: int) -> torch.Tensor:
     """Run ``steps`` steps and return the accumulated (unwrapped) centre displacement (B, 3)."""
     X, _, TH = pc.shape
-    total = torch.zeros(pc.B, 3, dtype=torch.float64)
+    total = torch.zeros(pc.num_streams, 3, dtype=torch.float64)
     prev = pc.centre.clone().double()
     for _ in range(steps):
-        c = pc.step(torch.full((pc.B,), vtrans), torch.full((pc.B,), vrot), torch.ones(pc.B)).double()
+        c = pc.step(
+            torch.full((pc.num_streams,), vtrans),
+            torch.full((pc.num_streams,), vrot),
+            torch.ones(pc.num_streams),
+        ).double()
         total[:, 0] += _wrapped_delta(prev[:, 0], c[:, 0], X)
         total[:, 1] += _wrapped_delta(prev[:, 1], c[:, 1], X)
         total[:, 2] += _wrapped_delta(prev[:, 2], c[:, 2], TH)

@@ -34,7 +34,7 @@ Example:
     ...     },
     ...     slots={"N": "count"},
     ... )
-    >>> s = spec.allocate(batch_size=2, sizes={"N": 2})
+    >>> s = spec.allocate(num_streams=2, sizes={"N": 2})
     >>> s.grow("N", 3)  # doubles: 2 -> 4
     >>> s.size("N")
     4
@@ -149,7 +149,7 @@ class StateSpec:
 
     def allocate(
         self,
-        batch_size: int,
+        num_streams: int,
         sizes: Mapping[str, int] | None = None,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
@@ -160,17 +160,17 @@ class StateSpec:
         dev = torch.device(device) if device is not None else torch.device("cpu")
         tensors = {
             k: torch.full(
-                self._shape(f, batch_size, sizes), f.fill, dtype=self.dtype_of(k, dtype), device=dev
+                self._shape(f, num_streams, sizes), f.fill, dtype=self.dtype_of(k, dtype), device=dev
             )
             for k, f in self.fields.items()
         }
-        return StreamState(self, tensors, int(batch_size), dtype, dev, sizes)
+        return StreamState(self, tensors, int(num_streams), dtype, dev, sizes)
 
     # ------------------------------------------------------------------------------------ checks
     def validate(
         self,
         state: Any,
-        batch_size: int,
+        num_streams: int,
         sizes: Mapping[str, int],
         dtype: torch.dtype,
         where: str | None = None,
@@ -192,7 +192,7 @@ class StateSpec:
         found: dict[str, int] = {}
         for k in saved:
             if k in state:
-                self._check_field(where, k, state[k], batch_size, sizes, dtype, found)
+                self._check_field(where, k, state[k], num_streams, sizes, dtype, found)
         present = {k: f for k, f in saved.items() if k in state}
         for k, f in present.items():  # counts first: the index checks below rely on them
             if f.count_of is not None:
@@ -295,14 +295,14 @@ class StreamState(Mapping):
         self,
         spec: StateSpec,
         tensors: dict[str, torch.Tensor],
-        batch_size: int,
+        num_streams: int,
         dtype: torch.dtype,
         device: torch.device,
         sizes: Mapping[str, int],
     ) -> None:
         self.spec = spec
         self.tensors = tensors
-        self.batch_size = batch_size
+        self.num_streams = num_streams
         self.dtype = dtype
         self.device = device
         self.sizes = dict(sizes)
@@ -347,7 +347,7 @@ class StreamState(Mapping):
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Copies of the saved fields, each slot dimension trimmed to its largest count."""
-        used = {dim: int(self.count(dim).max()) if self.batch_size else 0 for dim in self.spec.slots}
+        used = {dim: int(self.count(dim).max()) if self.num_streams else 0 for dim in self.spec.slots}
         out = {}
         for k, f in self.spec.fields.items():
             if not f.saved:
@@ -364,11 +364,11 @@ class StreamState(Mapping):
         :meth:`StateSpec.validate`; on an error nothing changes. Slot capacities become the larger of
         the saved size and the initial one; unsaved fields and absent optional ones are refilled."""
         spec = self.spec
-        found = spec.validate(state, self.batch_size, self.sizes, self.dtype, where)
+        found = spec.validate(state, self.num_streams, self.sizes, self.dtype, where)
         sizes = {**self.sizes, **{d: max(n, int(self.initial_sizes.get(d, 1)), 1) for d, n in found.items()}}
         for dim in spec.slots:
             sizes.setdefault(dim, int(self.initial_sizes.get(dim, 1)))
-        fresh = spec.allocate(self.batch_size, sizes, self.dtype, self.device).tensors
+        fresh = spec.allocate(self.num_streams, sizes, self.dtype, self.device).tensors
         for k, t in state.items():
             dst = fresh[k]
             region = tuple(slice(0, n) for n in t.shape)
@@ -379,7 +379,7 @@ class StreamState(Mapping):
     def clone(self) -> StreamState:
         """An independent copy."""
         other = StreamState(
-            self.spec, {k: v.clone() for k, v in self.tensors.items()}, self.batch_size, self.dtype,
+            self.spec, {k: v.clone() for k, v in self.tensors.items()}, self.num_streams, self.dtype,
             self.device, self.sizes,
         )  # fmt: skip
         other.initial_sizes = dict(self.initial_sizes)
@@ -390,13 +390,13 @@ class StreamState(Mapping):
         (every field with that dimension; the count grows). Returns the ``(B,)`` offsets at which
         ``other``'s slots now start, for shifting ids that refer to them. Fields without ``dim`` are
         left alone. ``other`` must have the same spec and stream count."""
-        if other.spec is not self.spec or other.batch_size != self.batch_size:
+        if other.spec is not self.spec or other.num_streams != self.num_streams:
             raise ValueError(f"{self.spec.owner}: append_slots needs a state of the same spec and batch size")
         count_name = self.spec.slots[dim]
         mine, theirs = self.count(dim), other.count(dim).to(self.device)
         total = mine + theirs
-        self.grow(dim, int(total.max()) if self.batch_size else 0)
-        m = int(theirs.max()) if self.batch_size else 0
+        self.grow(dim, int(total.max()) if self.num_streams else 0)
+        m = int(theirs.max()) if self.num_streams else 0
         if m:
             pos = torch.arange(m, device=self.device)
             ok = pos[None, :] < theirs[:, None]  # (B, m)

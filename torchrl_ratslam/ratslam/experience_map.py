@@ -136,7 +136,7 @@ class ExperienceMap:
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ValueError(f"ExperienceMap: dtype = {dtype!r}: expected a floating torch.dtype")
         self.config = config
-        self.batch_size = batch_size
+        self.num_streams = batch_size
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.backend = cpu_kernels.resolve_backend(backend, self.device, "ExperienceMap")
@@ -147,7 +147,7 @@ class ExperienceMap:
     # ------------------------------------------------------------------------------------------------
     # storage
     def _allocate(self, n: int, l: int) -> None:
-        self.state = STATE_SPEC.allocate(self.batch_size, {"N": n, "L": l}, self.dtype, self.device)
+        self.state = STATE_SPEC.allocate(self.num_streams, {"N": n, "L": l}, self.dtype, self.device)
         self.accum_facing = torch.full_like(self.accum_facing, self._initial_th())
 
     def _initial_th(self) -> float:
@@ -178,7 +178,7 @@ class ExperienceMap:
         # Python / numpy numbers keep double precision (torch.as_tensor(0.1) would round to float32)
         t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
         t = t.to(self.device)
-        B = self.batch_size
+        B = self.num_streams
         if allow_scalar and t.dim() == 0:
             t = t.expand(B)
         if tuple(t.shape) != (B,):
@@ -195,7 +195,7 @@ class ExperienceMap:
         return t
 
     def _mask(self, name: str, x: Any) -> torch.Tensor:
-        B = self.batch_size
+        B = self.num_streams
         if x is None:
             return torch.ones(B, dtype=torch.bool, device=self.device)
         m = torch.as_tensor(x, device=self.device)
@@ -284,7 +284,7 @@ class ExperienceMap:
             ``closed_loop (B,)`` bool (loop-closure jump to an existing experience) and ``pose (B, 3)``
             the current experience's map pose after relaxation (NaN where there is none).
         """
-        B, dev = self.batch_size, self.device
+        B, dev = self.num_streams, self.device
         pc = torch.as_tensor(pc_centre, device=dev)
         if tuple(pc.shape) != (B, 3):
             raise ValueError(f"ExperienceMap: pc_centre has shape {tuple(pc.shape)}: expected ({B}, 3)")
@@ -316,7 +316,7 @@ class ExperienceMap:
         path): ``pc (B, 3)``, ``vt_rad (B,)`` and ``pc_rad (B,)`` (default
         ``vt_rad``) of this map's dtype, ``vt (B,)`` int64 >= 0, ``allow`` / ``act`` (B,) bool, all on this
         map's device."""
-        B, dev = self.batch_size, self.device
+        B, dev = self.num_streams, self.device
         pc_rad = vt_rad if pc_rad is None else pc_rad
         if self.backend == "numba":
             action = self._rule_numba(pc, vt, vt_rad, pc_rad, allow, act)
@@ -359,7 +359,7 @@ class ExperienceMap:
         _, best_any = torch.where(same, delta, inf).min(1)
         other = same & (ar_n[None, :] != cur[:, None])
         best_other_d, best_other = torch.where(other, delta, inf).min(1)
-        delta_cur = delta[torch.arange(self.batch_size, device=self.device), cur.clamp(min=0)]
+        delta_cur = delta[torch.arange(self.num_streams, device=self.device), cur.clamp(min=0)]
         return same.any(1), best_any, best_other, best_other_d, delta_cur
 
     def _linked(self, i: torch.Tensor, j: torch.Tensor) -> torch.Tensor:
@@ -427,7 +427,7 @@ class ExperienceMap:
         """``(B, 3)`` map pose of a new experience: the current experience (or, after a teleport, the
         last current one) plus the accumulated odometry; the very first one at the origin unless
         ``exp_first_experience="odometry"``."""
-        cfg, ar_b = self.config, torch.arange(self.batch_size, device=self.device)
+        cfg, ar_b = self.config, torch.arange(self.num_streams, device=self.device)
         base_idx = torch.where(self.current >= 0, self.current, self.last_current)
         base = self.exp_pose[ar_b, base_idx.clamp(min=0)]
         base_xy = torch.where((base_idx >= 0)[:, None], base[:, :2], torch.zeros_like(base[:, :2]))
@@ -438,7 +438,7 @@ class ExperienceMap:
         new_pose = torch.stack([base_xy[:, 0] + self.accum_x, base_xy[:, 1] + self.accum_y, new_th], 1)
         if cfg.exp_first_experience == "origin":
             init = torch.tensor([0.0, 0.0, self._initial_th()], dtype=self.dtype, device=self.device)
-            new_pose = torch.where(first[:, None], init.expand(self.batch_size, 3), new_pose)
+            new_pose = torch.where(first[:, None], init.expand(self.num_streams, 3), new_pose)
         return new_pose
 
     def _new_link_geometry(
@@ -447,7 +447,7 @@ class ExperienceMap:
         """``(d, heading, facing)`` of a link from the current experience made by the accumulated
         odometry; OpenRatSLAM's loop-closure links (``exp_view_angle="injection"``) add ``pc_rad``."""
         th_cur = self.exp_pose[
-            torch.arange(self.batch_size, device=self.device), self.current.clamp(min=0), 2
+            torch.arange(self.num_streams, device=self.device), self.current.clamp(min=0), 2
         ]
         if self.config.exp_view_angle == "injection":
             facing = wrap_angle(self.accum_facing + torch.where(link_new, 0.0, pc_rad) - th_cur)
@@ -506,7 +506,7 @@ class ExperienceMap:
         the odometry when it was placed by it."""
         keep = first & (self.config.exp_first_experience == "odometry")
         reset = event & ~keep
-        th_new = self.exp_pose[torch.arange(self.batch_size, device=self.device), target.clamp(min=0), 2]
+        th_new = self.exp_pose[torch.arange(self.num_streams, device=self.device), target.clamp(min=0), 2]
         zero = torch.zeros_like(self.accum_x)
         self.accum_x = torch.where(reset, zero, self.accum_x)
         self.accum_y = torch.where(reset, zero, self.accum_y)
@@ -542,7 +542,7 @@ class ExperienceMap:
             c.exp_view_angle == "injection",
             c.exp_first_experience == "odometry",
         )
-        action = torch.empty(self.batch_size, dtype=torch.int64)
+        action = torch.empty(self.num_streams, dtype=torch.int64)
         cpu_kernels.experience_rule(frame, arrays, const, action.numpy())
         return action
 
@@ -556,11 +556,11 @@ class ExperienceMap:
         if isinstance(loops, bool) or not isinstance(loops, int) or loops < 0:
             raise ValueError(f"ExperienceMap.relax: loops = {loops!r}: expected an integer >= 0")
         if mask is None:
-            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+            mask = torch.ones(self.num_streams, dtype=torch.bool, device=self.device)
         else:
             mask = torch.as_tensor(mask, device=self.device)
-            if tuple(mask.shape) != (self.batch_size,) or mask.dtype != torch.bool:
-                raise ValueError(f"ExperienceMap.relax: mask: expected a ({self.batch_size},) bool tensor")
+            if tuple(mask.shape) != (self.num_streams,) or mask.dtype != torch.bool:
+                raise ValueError(f"ExperienceMap.relax: mask: expected a ({self.num_streams},) bool tensor")
         self._relax(mask, loops)
 
     def _relax(self, active: torch.Tensor, loops: int | None = None) -> None:
@@ -594,7 +594,7 @@ class ExperienceMap:
     def _relax_jacobi(self, active: torch.Tensor, n_links: torch.Tensor, Lm: int, loops: int) -> None:
         """The degree-normalised Jacobi passes as tensor operations over the flattened nodes of all
         streams (see the class docstring)."""
-        B, dev = self.batch_size, self.device
+        B, dev = self.num_streams, self.device
         Nm = int(self.num_exps.max())
         M = B * Nm  # flattened nodes; index M is a dummy node that absorbs padding links
         valid = torch.arange(Lm, device=dev)[None, :] < n_links[:, None]  # (B, Lm)
@@ -651,7 +651,7 @@ class ExperienceMap:
         """OpenRatSLAM's Gauss-Seidel passes on the tensor path (see
         :func:`~torchrl_ratslam.ratslam.cpu_kernels.relax_links_sequential`): one link of every stream
         at a time, links ordered by source experience then creation; streams are vectorised."""
-        B, dev = self.batch_size, self.device
+        B, dev = self.num_streams, self.device
         ar = torch.arange(B, device=dev)
         pos = torch.arange(Lm, device=dev)[None, :]
         valid = pos < n_links[:, None]  # (B, Lm)
@@ -682,8 +682,8 @@ class ExperienceMap:
     def clear(self, mask: torch.Tensor) -> None:
         """Empty the maps of the masked streams ``(B,)`` bool (experiences, links, accumulators)."""
         m = torch.as_tensor(mask, device=self.device)
-        if tuple(m.shape) != (self.batch_size,) or m.dtype != torch.bool:
-            raise ValueError(f"ExperienceMap.clear: mask: expected a ({self.batch_size},) bool tensor")
+        if tuple(m.shape) != (self.num_streams,) or m.dtype != torch.bool:
+            raise ValueError(f"ExperienceMap.clear: mask: expected a ({self.num_streams},) bool tensor")
         kept = ("exp_pc", "exp_pose", "link_src", "link_dst", "link_d", "link_heading", "link_facing")
         kept += ("link_dt", "last_action")  # unused slots keep stale values; counts say what is valid
         self.state.reset_streams(m, tuple(k for k in STATE_SPEC.fields if k not in kept))
@@ -700,9 +700,9 @@ class ExperienceMap:
         current experience's th (zero change of facing).
         """
         m = torch.as_tensor(mask, device=self.device)
-        if tuple(m.shape) != (self.batch_size,) or m.dtype != torch.bool:
-            raise ValueError(f"ExperienceMap.teleport: mask: expected a ({self.batch_size},) bool tensor")
-        ar_b = torch.arange(self.batch_size, device=self.device)
+        if tuple(m.shape) != (self.num_streams,) or m.dtype != torch.bool:
+            raise ValueError(f"ExperienceMap.teleport: mask: expected a ({self.num_streams},) bool tensor")
+        ar_b = torch.arange(self.num_streams, device=self.device)
         had = m & (self.current >= 0)
         self.last_current = torch.where(had, self.current, self.last_current)
         th_last = self.exp_pose[ar_b, self.last_current.clamp(min=0), 2]
@@ -720,10 +720,10 @@ class ExperienceMap:
         if (
             isinstance(stream, bool)
             or not isinstance(stream, int | np.integer)
-            or not 0 <= stream < self.batch_size
+            or not 0 <= stream < self.num_streams
         ):
             raise ValueError(
-                f"ExperienceMap: stream = {stream!r}: expected an integer in [0, {self.batch_size})"
+                f"ExperienceMap: stream = {stream!r}: expected an integer in [0, {self.num_streams})"
             )
         return int(stream)
 
@@ -831,6 +831,6 @@ class ExperienceMap:
 
     def __repr__(self) -> str:
         return (
-            f"ExperienceMap(batch_size={self.batch_size}, experiences={self.num_exps.tolist()}, "
+            f"ExperienceMap(batch_size={self.num_streams}, experiences={self.num_exps.tolist()}, "
             f"links={self.num_links.tolist()}, device={self.device}, dtype={self.dtype})"
         )

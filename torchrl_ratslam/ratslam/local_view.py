@@ -157,7 +157,7 @@ class LocalViewCells:
         if int(batch_size) < 1:
             raise ValueError(f"LocalViewCells: batch_size={batch_size}, expected >= 1")
         self.config = config
-        self.B = int(batch_size)
+        self.num_streams = int(batch_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.backend = cpu_kernels.resolve_backend(backend, self.device, "LocalViewCells")
@@ -170,10 +170,12 @@ class LocalViewCells:
         n_off = self.offsets.numel()
         R, w = (1, tx) if config.vt_panoramic else (n_off, tx - 2 * self.shift)
         sizes = {"T": max(1, int(capacity)), "ty": ty, "tx": tx, "R": R, "w": w}
-        self.state = STATE_SPEC.allocate(self.B, sizes, dtype, self.device)
+        self.state = STATE_SPEC.allocate(self.num_streams, sizes, dtype, self.device)
         # per-stream bounds of the numba exact-error kernel (float64, CPU): the threshold, or none
-        self._thr_bound = torch.full((self.B,), config.vt_match_threshold + _LB_SLACK, dtype=torch.float64)
-        self._no_bound = torch.full((self.B,), math.inf, dtype=torch.float64)
+        self._thr_bound = torch.full(
+            (self.num_streams,), config.vt_match_threshold + _LB_SLACK, dtype=torch.float64
+        )
+        self._no_bound = torch.full((self.num_streams,), math.inf, dtype=torch.float64)
 
     def _panoramic_offsets(self) -> None:
         """Panoramic offsets ``0, step, ..`` below ``tx`` and where each one's compared current columns
@@ -285,7 +287,7 @@ class LocalViewCells:
 
     def _no_match(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The result of a match without any candidate: id -1, error ``inf``, angle 0."""
-        B, dev = self.B, self.device
+        B, dev = self.num_streams, self.device
         none = torch.full((B,), -1, dtype=torch.long, device=dev)
         inf = torch.full((B,), math.inf, dtype=self.dtype, device=dev)
         return none, inf, torch.zeros(B, dtype=self.dtype, device=dev)
@@ -358,7 +360,7 @@ class LocalViewCells:
         bnd = (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)[:, None, None]  # (B, 1, 1)
         cand = lb <= bnd  # (B, T, n_off)
         pairs = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
-        n_c = torch.bincount(pairs[0], minlength=self.B)
+        n_c = torch.bincount(pairs[0], minlength=self.num_streams)
         hard = ok.any(dim=1) & ((e1 > thr) | (n_c * self.config.template_y_size > T * n_off))
         hard = hard.nonzero(as_tuple=True)[0]
         if hard.numel():
@@ -376,11 +378,11 @@ class LocalViewCells:
         if pairs is not None and pairs[0].numel():
             b_idx, t_idx, o_idx = pairs
             err = self._errors(view, b_idx, t_idx, o_idx, err_bound)
-            best = torch.full((self.B,), math.inf, dtype=err.dtype, device=self.device)
+            best = torch.full((self.num_streams,), math.inf, dtype=err.dtype, device=self.device)
             best = best.scatter_reduce(0, b_idx, err, reduce="amin")
             K = err.numel()
             pos = torch.arange(K, device=self.device)
-            first = torch.full((self.B,), K, dtype=torch.long, device=self.device)
+            first = torch.full((self.num_streams,), K, dtype=torch.long, device=self.device)
             first = first.scatter_reduce(0, b_idx, torch.where(err == best[b_idx], pos, K), reduce="amin")
             matched = (best <= thr) & (first < K)
             sel = first.clamp(max=K - 1)
@@ -388,10 +390,10 @@ class LocalViewCells:
             if self.config.vt_panoramic:
                 rad = self._relative_rad(o_idx[sel], matched)
             else:
-                rad = torch.zeros(self.B, dtype=self.dtype, device=self.device)
+                rad = torch.zeros(self.num_streams, dtype=self.dtype, device=self.device)
         else:
             best_id, best, rad = self._no_match()
-            matched = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+            matched = torch.zeros(self.num_streams, dtype=torch.bool, device=self.device)
         # unmatched streams report the least column bound (coarse-only streams matched their e1 pair)
         lb_best = lb.flatten(1).amin(dim=1)
         return best_id, torch.where(matched, best, lb_best), rad
@@ -406,13 +408,13 @@ class LocalViewCells:
     def _column_l1_numba(self, q: torch.Tensor, prof: torch.Tensor, ok: torch.Tensor, n_off: int):
         """The column bound (``inf`` where ``ok`` is False) by :func:`cpu_kernels.l1_bounds`; ``q (B, Q, w)``,
         ``prof (B, T, R, w)``."""
-        out = torch.empty(self.B, prof.shape[1], n_off, dtype=self.dtype)
+        out = torch.empty(self.num_streams, prof.shape[1], n_off, dtype=self.dtype)
         cpu_kernels.l1_bounds(q.numpy(), prof.numpy(), ok.contiguous().numpy(), out.numpy())
         return out
 
     def _least_bound_error(self, view: torch.Tensor, lb: torch.Tensor) -> torch.Tensor:
         """Exact error ``(B,)`` of a pair of least bound ``lb (B, T, n_off)`` of each stream."""
-        ar = torch.arange(self.B, device=self.device)
+        ar = torch.arange(self.num_streams, device=self.device)
         t = lb.amin(dim=2).argmin(dim=1)  # (B,) (cheaper than one argmin over T * n_off)
         return self._errors(view, ar, t, lb[ar, t].argmin(dim=1))
 
@@ -463,12 +465,12 @@ class LocalViewCells:
         T = int(self.num_templates.max())
         n_off = self.offsets.numel()
         ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx): compared columns [start, start + tx)
-        if _DENSE_PAIRS * b_idx.numel() >= self.B * T * n_off:
+        if _DENSE_PAIRS * b_idx.numel() >= self.num_streams * T * n_off:
             # many candidates: every (offset, template) error of every stream by one batched cdist
             # (far cheaper per pair than gathering each pair's columns)
             q = ext.unfold(2, tx, 1)[:, :, self._start_sel]  # (B, ty, n_off, tx)
-            q = q.permute(0, 2, 1, 3).reshape(self.B, n_off, ty * tx)
-            tm = self.templates[:, :T].reshape(self.B, T, ty * tx)
+            q = q.permute(0, 2, 1, 3).reshape(self.num_streams, n_off, ty * tx)
+            tm = self.templates[:, :T].reshape(self.num_streams, T, ty * tx)
             return torch.cdist(q, tm, p=1)[b_idx, o_idx, t_idx] / (ty * tx)
         shifted = ext.unfold(2, tx, 1)[b_idx, :, self._starts[o_idx]]  # (K, ty, tx)
         return (shifted - self.templates[b_idx, t_idx]).abs().mean(dim=(1, 2))

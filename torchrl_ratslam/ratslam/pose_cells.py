@@ -144,7 +144,7 @@ class PoseCellNetwork:
         if int(batch_size) < 1:
             raise ValueError(f"PoseCellNetwork: batch_size={batch_size}, expected >= 1")
         self.config = config
-        self.B = int(batch_size)
+        self.num_streams = int(batch_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.method = method
@@ -158,7 +158,7 @@ class PoseCellNetwork:
         self._centre_stale = False  # only inside step_many: the centre is read out after its last frame
         self._translate_first = config.pc_path_integration_order == "translate_rotate"
         sizes = {"X": X, "Y": X, "TH": TH, "T": max(1, int(capacity))}
-        self.state = STATE_SPEC.allocate(self.B, sizes, dtype, self.device)
+        self.state = STATE_SPEC.allocate(self.num_streams, sizes, dtype, self.device)
         self.reset()
         self._engine = _NumbaEngine(self) if self.backend == "numba" else _TensorEngine(self)
 
@@ -167,13 +167,15 @@ class PoseCellNetwork:
         """Put a single unit of activity at ``cell (B, 3)`` (default the grid centre) for masked streams."""
         X, _, TH = self.shape
         if cell is None:
-            cell = torch.tensor([X // 2, X // 2, TH // 2], device=self.device).expand(self.B, 3)
+            cell = torch.tensor([X // 2, X // 2, TH // 2], device=self.device).expand(self.num_streams, 3)
         cell = cell.to(self.device).long() % torch.tensor(self.shape, device=self.device)
         mask = (
-            torch.ones(self.B, dtype=torch.bool, device=self.device) if mask is None else mask.to(self.device)
+            torch.ones(self.num_streams, dtype=torch.bool, device=self.device)
+            if mask is None
+            else mask.to(self.device)
         )
         fresh = torch.zeros_like(self.activity)
-        fresh[torch.arange(self.B, device=self.device), cell[:, 0], cell[:, 1], cell[:, 2]] = 1.0
+        fresh[torch.arange(self.num_streams, device=self.device), cell[:, 0], cell[:, 1], cell[:, 2]] = 1.0
         self.activity = torch.where(mask[:, None, None, None], fresh, self.activity)
         self.centre = torch.where(mask[:, None], cell.to(self.dtype), self.centre)
 
@@ -219,7 +221,9 @@ class PoseCellNetwork:
         Streams with ``active`` False are left untouched. An active stream's id must be a known
         template or the next new one (``0 <= vt_id <= num_vt``), else ``ValueError`` and nothing changes.
         """
-        active = torch.ones(self.B, dtype=torch.bool, device=self.device) if active is None else active
+        active = (
+            torch.ones(self.num_streams, dtype=torch.bool, device=self.device) if active is None else active
+        )
         active = active.to(self.device)
         vt_id = vt_id.to(self.device).long()
         num_vt = self.num_vt
@@ -365,7 +369,7 @@ class PoseCellNetwork:
         (``margin``: kernel half-widths; ``shift``: the path integration distance); an axis it would
         wrap onto itself is taken whole. All activity the step creates then lies inside it, and the
         circular convolutions on it equal those on the full grid."""
-        B = self.B
+        B = self.num_streams
         X, Y, TH = self.shape
         margin = self.config.pc_w_e_dim // 2 + self.config.pc_w_i_dim // 2
         shift_xy = int(math.ceil(float(trans.abs().max()))) + 1
@@ -418,9 +422,9 @@ class PoseCellNetwork:
             win.append(pos)
             trig.append(torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).to(dt))
         self._consts = {
-            "batch": torch.arange(self.B, device=dev),
+            "batch": torch.arange(self.num_streams, device=dev),
             "arange": [torch.arange(n, device=dev) for n in self.shape],
-            "th_index": torch.arange(TH, device=dev)[None, :].expand(self.B, TH),
+            "th_index": torch.arange(TH, device=dev)[None, :].expand(self.num_streams, TH),
             # per direction (forward, backwards): max(c, 0), max(-c, 0), |c| of c = (cos, sin)(heading)
             "heading_w": _heading_weights(torch.stack([torch.cos(heading), torch.sin(heading)], dim=1), 1),
             "win": torch.cat(win),  # (X+Y+TH, 2r+1) window positions around each centre coordinate
@@ -490,7 +494,7 @@ class PoseCellNetwork:
         centre = self._find_centre(self.activity) if self._centre_stale else self.centre
         c = torch.round(centre).long() % torch.tensor(self.shape, device=self.device)
         seed = torch.zeros_like(P)
-        ar = torch.arange(self.B, device=self.device)
+        ar = torch.arange(self.num_streams, device=self.device)
         seed[ar, c[:, 0], c[:, 1], c[:, 2]] = 1.0
         return torch.where(dead[:, None, None, None], seed, P)
 
@@ -656,7 +660,7 @@ class _TensorEngine:
     def view_template(self, vt_id, vt_rad, active, is_new) -> None:
         """:meth:`PoseCellNetwork.on_view_template` after its checks (the tables have room)."""
         net = self.net
-        ar = torch.arange(net.B, device=net.device)
+        ar = torch.arange(net.num_streams, device=net.device)
         safe = vt_id.clamp(min=0, max=net.vt_cell.shape[1] - 1)
         net._vt_store(ar, safe, is_new)
         net._vt_inject(vt_id, vt_rad, ar, safe, active & ~is_new, active)
@@ -698,7 +702,7 @@ class _NumbaEngine(_TensorEngine):
         P = net.activity.contiguous().clone()
         centre = net.centre.clone()
         cpu_kernels.run_pose_cell_frames(
-            cpu_kernels.threads_for(net.B),
+            cpu_kernels.threads_for(net.num_streams),
             P.numpy(),
             centre.numpy(),
             trans.contiguous().numpy(),
@@ -716,7 +720,7 @@ class _NumbaEngine(_TensorEngine):
         ang = heading[:, None, :] + torch.tensor([0.0, math.pi], dtype=torch.float64)[None, :, None]
         # (B, 2, 3, 2, th)
         heading_w = _heading_weights(torch.stack([torch.cos(ang), torch.sin(ang)], dim=2), dim=2)
-        totals = np.empty(self.net.B)
+        totals = np.empty(self.net.num_streams)
         cpu_kernels.pose_cell_block(
             block.numpy(),
             trans.contiguous().numpy(),

@@ -114,19 +114,19 @@ class RatSLAM:
             raise ValueError(f"RatSLAM: batch_size={batch_size}, expected positive sizes")
         self.config = config
         self.batch_size = torch.Size(batch_size)
-        self.B = int(np.prod(batch_size)) if batch_size else 1
+        self.num_streams = int(np.prod(batch_size)) if batch_size else 1
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.pose_cell_method = pose_cell_method
         self.backend = backend
-        self.local_view = LocalViewCells(config, self.B, self.device, dtype, backend=backend)
+        self.local_view = LocalViewCells(config, self.num_streams, self.device, dtype, backend=backend)
         self.pose_cells = PoseCellNetwork(
-            config, self.B, self.device, dtype, method=pose_cell_method, backend=backend
+            config, self.num_streams, self.device, dtype, method=pose_cell_method, backend=backend
         )
-        self.experience_map = ExperienceMap(config, self.B, self.device, dtype, backend=backend)
-        self.visual_odometry = VisualOdometry(config, self.B, self.device, dtype)
+        self.experience_map = ExperienceMap(config, self.num_streams, self.device, dtype, backend=backend)
+        self.visual_odometry = VisualOdometry(config, self.num_streams, self.device, dtype)
         self.image_shape: tuple[int, ...] | None = None
-        self.state = STATE_SPEC.allocate(self.B, device=self.device)
+        self.state = STATE_SPEC.allocate(self.num_streams, device=self.device)
 
     # ----------------------------------------------------------------------------------- checks
     def _flat_image(self, image: Any) -> torch.Tensor:
@@ -164,23 +164,23 @@ class RatSLAM:
             raise ValueError(
                 f"image: frame shape {frame_shape} differs from the first frame's {self.image_shape}"
             )
-        return image.reshape(self.B, *frame_shape)
+        return image.reshape(self.num_streams, *frame_shape)
 
     def _flat_scalar(self, name: str, value: Any, default: float | None = None) -> torch.Tensor | None:
         if value is None:
             return (
                 None
                 if default is None
-                else torch.full((self.B,), default, dtype=self.dtype, device=self.device)
+                else torch.full((self.num_streams,), default, dtype=self.dtype, device=self.device)
             )
         t = _as_tensor(name, value, self.device)
         if t.dtype == torch.bool or t.dtype.is_complex:
             raise ValueError(f"{name}: dtype {t.dtype}, expected a real number or tensor")
         t = t.to(self.dtype)
         if t.dim() == 0:
-            t = t.expand(self.B)
+            t = t.expand(self.num_streams)
         elif tuple(t.shape) == tuple(self.batch_size):
-            t = t.reshape(self.B)
+            t = t.reshape(self.num_streams)
         else:
             raise ValueError(
                 f"{name}: shape {tuple(t.shape)}, expected a scalar or the batch shape "
@@ -192,15 +192,19 @@ class RatSLAM:
 
     def _flat_mask(self, name: str, value: Any) -> torch.Tensor:
         if value is None or value is False:
-            return torch.zeros(self.B, dtype=torch.bool, device=self.device)
+            return torch.zeros(self.num_streams, dtype=torch.bool, device=self.device)
         if value is True:
-            return torch.ones(self.B, dtype=torch.bool, device=self.device)
+            return torch.ones(self.num_streams, dtype=torch.bool, device=self.device)
         t = torch.as_tensor(value, device=self.device)
         if t.dtype != torch.bool or (t.dim() > 0 and tuple(t.shape) != tuple(self.batch_size)):
             raise ValueError(
                 f"{name}: expected a bool or a bool tensor of the batch shape {tuple(self.batch_size)}"
             )
-        return t.expand(self.batch_size).reshape(self.B) if t.dim() == 0 else t.reshape(self.B)
+        return (
+            t.expand(self.batch_size).reshape(self.num_streams)
+            if t.dim() == 0
+            else t.reshape(self.num_streams)
+        )
 
     # ------------------------------------------------------------------------------------- step
     def step(
@@ -263,7 +267,9 @@ class RatSLAM:
         seen = tid >= 0  # frozen streams that matched nothing have no template this frame
         reloc = self.relocalise & seen & ~lv["new_template"]
         if bool(reloc.any()):  # after a teleport: put the packet where the recognised view was stored
-            cell = self.pose_cells.vt_cell[torch.arange(self.B, device=self.device), tid.clamp(min=0)].clone()
+            cell = self.pose_cells.vt_cell[
+                torch.arange(self.num_streams, device=self.device), tid.clamp(min=0)
+            ].clone()
             cell[:, 2] = torch.remainder(
                 cell[:, 2] + rad / (2 * math.pi) * self.config.pc_dim_th, self.config.pc_dim_th
             )
@@ -315,7 +321,9 @@ class RatSLAM:
         F = vt.shape[1]
         vr = self._frames_tensor("vrot", vrot, F)
         d = (
-            torch.full((self.B, F), 1.0 / self.config.camera_hz, dtype=self.dtype, device=self.device)
+            torch.full(
+                (self.num_streams, F), 1.0 / self.config.camera_hz, dtype=self.dtype, device=self.device
+            )
             if dt is None
             else self._frames_tensor("dt", dt, F)
         )
@@ -344,13 +352,13 @@ class RatSLAM:
         t = t.to(self.dtype)
         nb = len(self.batch_size)
         if frames is not None and t.dim() == 0:
-            t = t.expand(self.B, frames)
+            t = t.expand(self.num_streams, frames)
         elif (
             t.dim() == nb + 1
             and tuple(t.shape[:nb]) == tuple(self.batch_size)
             and (frames is None or t.shape[-1] == frames)
         ):
-            t = t.reshape(self.B, t.shape[-1])
+            t = t.reshape(self.num_streams, t.shape[-1])
         else:
             want = f"(*{tuple(self.batch_size)}, {'F' if frames is None else frames})"
             raise ValueError(f"{name}: shape {tuple(t.shape)}, expected {want}")
@@ -368,11 +376,11 @@ class RatSLAM:
         em.integrate_validated(vtrans.to(em.dtype), vrot.to(em.dtype), dt.to(em.dtype))
         self.frame = self.frame + act.long()
         cur = em.current
-        pose = em.exp_pose[torch.arange(self.B, device=self.device), cur.clamp(min=0)]
+        pose = em.exp_pose[torch.arange(self.num_streams, device=self.device), cur.clamp(min=0)]
         pose = torch.where((cur >= 0)[:, None], pose, torch.full_like(pose, float("nan")))
-        no = torch.zeros(self.B, dtype=torch.bool, device=self.device)
+        no = torch.zeros(self.num_streams, dtype=torch.bool, device=self.device)
         em_out = {"exp_id": cur.clone(), "new_exp": no, "closed_loop": no, "pose": pose}
-        zero = torch.zeros(self.B, dtype=self.dtype, device=self.device)
+        zero = torch.zeros(self.num_streams, dtype=self.dtype, device=self.device)
         return self._output(
             template_id=self.local_view.current_id.clone(),
             new_template=no,

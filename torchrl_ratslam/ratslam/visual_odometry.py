@@ -71,14 +71,14 @@ class VisualOdometry:
         dtype: torch.dtype = torch.float32,
     ) -> None:
         self.config = config
-        self.B = int(batch_size)
+        self.num_streams = int(batch_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.state = self._allocate(0, 0)
 
     def _allocate(self, w_trans: int, w_rot: int) -> StreamState:
         """Fresh state (no previous frame) for profiles of widths ``w_trans``, ``w_rot``."""
-        return STATE_SPEC.allocate(self.B, {"Wt": w_trans, "Wr": w_rot}, self.dtype, self.device)
+        return STATE_SPEC.allocate(self.num_streams, {"Wt": w_trans, "Wr": w_rot}, self.dtype, self.device)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Forget the previous frame for masked streams (their next step gives zero odometry)."""
@@ -139,9 +139,9 @@ class VisualOdometry:
         ``active`` (B,) False report zero and keep their previous frame."""
         c = self.config
         pt, pr = self.profiles(images)
-        zero = torch.zeros(self.B, dtype=self.dtype, device=self.device)
+        zero = torch.zeros(self.num_streams, dtype=self.dtype, device=self.device)
         act = (
-            torch.ones(self.B, dtype=torch.bool, device=self.device)
+            torch.ones(self.num_streams, dtype=torch.bool, device=self.device)
             if active is None
             else active.to(self.device)
         )

@@ -153,8 +153,10 @@ class RatSLAMTransform(Transform):
             return
         self._bs = bs
         self.slam = RatSLAM(self.config, batch_size=tuple(bs), device=self.slam_device, dtype=self.slam_dtype)
-        self.graph = TopologyGraph(self.slam.B, self.max_nodes, self.num_actions, self.grow, self.slam_device)
-        self._node = torch.full((self.slam.B,), -1, dtype=torch.long, device=self.slam_device)
+        self.graph = TopologyGraph(
+            self.slam.num_streams, self.max_nodes, self.num_actions, self.grow, self.slam_device
+        )
+        self._node = torch.full((self.slam.num_streams,), -1, dtype=torch.long, device=self.slam_device)
 
     @property
     def num_nodes(self) -> torch.Tensor:
@@ -186,7 +188,7 @@ class RatSLAMTransform(Transform):
             raise KeyError(f"RatSLAMTransform: the env output has no {self.pixels_key!r} key (pixels_key)")
         px = td.get(self.pixels_key)
         nb = len(self._bs)
-        B = self.slam.B
+        B = self.slam.num_streams
         if px.dtype != torch.uint8 and not px.dtype.is_floating_point:
             raise ValueError(f"{self.pixels_key}: dtype {px.dtype}, expected uint8 or float images")
         extra = px.dim() - nb
@@ -208,7 +210,7 @@ class RatSLAMTransform(Transform):
         keys = td.keys(include_nested=True)
         if self.odometry_key not in keys:
             return None, None
-        B = self.slam.B
+        B = self.slam.num_streams
         odo = td.get(self.odometry_key).to(self.slam_device, torch.float64)
         try:
             odo = odo.reshape(B, F, 2)
@@ -231,13 +233,13 @@ class RatSLAMTransform(Transform):
         if self.ranges_key not in td.keys(include_nested=True):
             return None
         r = td.get(self.ranges_key).to(self.slam_device)
-        return r.reshape(self.slam.B, self.num_actions)
+        return r.reshape(self.slam.num_streams, self.num_actions)
 
     def _actions(self, td: TensorDictBase) -> torch.Tensor:
         if self.action_key not in td.keys(include_nested=True):
             raise KeyError(f"RatSLAMTransform: no {self.action_key!r} in the step input (action_key)")
         a = td.get(self.action_key).to(self.slam_device)
-        B = self.slam.B
+        B = self.slam.num_streams
         if (
             a.numel() == B * self.num_actions
             and a.dim() == len(self._bs) + 1
@@ -271,7 +273,7 @@ class RatSLAMTransform(Transform):
             out = None
             for f in range(F):
                 out = full_step(f, None, None, None)
-            return out, torch.zeros(slam.B, dtype=torch.float64, device=self.slam_device)
+            return out, torch.zeros(slam.num_streams, dtype=torch.float64, device=self.slam_device)
         vt, vr = odo[:, :, 0], odo[:, :, 1]  # (B, F)
         if teleported:
             vt, vr = torch.zeros_like(vt), torch.zeros_like(vr)
@@ -326,7 +328,10 @@ class RatSLAMTransform(Transform):
     def _env_mask(self, td: TensorDictBase) -> torch.Tensor | None:
         if self.env_mask_key in td.keys(include_nested=True):
             return (
-                td.get(self.env_mask_key).to(self.slam_device).reshape(self.slam.B, self.num_actions).bool()
+                td.get(self.env_mask_key)
+                .to(self.slam_device)
+                .reshape(self.slam.num_streams, self.num_actions)
+                .bool()
             )
         return None
 
@@ -361,7 +366,7 @@ class RatSLAMTransform(Transform):
     # ---------------------------------------------------------------------------------- hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         self._ensure(tensordict_reset.batch_size)
-        B = self.slam.B
+        B = self.slam.num_streams
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(B, -1).any(-1).to(self.slam_device)
@@ -382,7 +387,7 @@ class RatSLAMTransform(Transform):
         if self.slam is None:
             raise RuntimeError("RatSLAMTransform: step before reset; call env.reset() first")
         action = self._actions(tensordict)
-        active = torch.ones(self.slam.B, dtype=torch.bool, device=self.slam_device)
+        active = torch.ones(self.slam.num_streams, dtype=torch.bool, device=self.slam_device)
         return self._update(next_tensordict, active, action)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -443,17 +448,21 @@ class RatSLAMTransform(Transform):
             raise ValueError(
                 f"{source} has batch size {tuple(slam.batch_size)}, the env has {tuple(self._bs)}"
             )
-        graph = TopologyGraph(slam.B, self.max_nodes, self.num_actions, self.grow, self.slam_device)
+        graph = TopologyGraph(slam.num_streams, self.max_nodes, self.num_actions, self.grow, self.slam_device)
         graph.load_state_dict(
             {k[len("extra.graph.") :]: v for k, v in extra.items() if k.startswith("extra.graph.")}
         )
         node = extra.get("extra.node")
-        if not isinstance(node, torch.Tensor) or tuple(node.shape) != (slam.B,):
-            raise ValueError(f"{source}: 'extra.node' missing or of the wrong shape (expected ({slam.B},))")
+        if not isinstance(node, torch.Tensor) or tuple(node.shape) != (slam.num_streams,):
+            raise ValueError(
+                f"{source}: 'extra.node' missing or of the wrong shape (expected ({slam.num_streams},))"
+            )
         last = {k[len("extra.last.") :]: v for k, v in extra.items() if k.startswith("extra.last.")}
         for key, v in last.items():
-            if not isinstance(v, torch.Tensor) or v.shape[:1] != (slam.B,):
-                raise ValueError(f"{source}: 'extra.last.{key}' has the wrong shape, expected ({slam.B}, …)")
+            if not isinstance(v, torch.Tensor) or v.shape[:1] != (slam.num_streams,):
+                raise ValueError(
+                    f"{source}: 'extra.last.{key}' has the wrong shape, expected ({slam.num_streams}, …)"
+                )
         self.config = slam.config
         self.slam, self.graph, self._bs = slam, graph, torch.Size(slam.batch_size)
         self._node = node.to(self.slam_device).long()

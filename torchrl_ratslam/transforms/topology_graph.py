@@ -87,11 +87,13 @@ class TopologyGraph:
     ) -> None:
         if int(capacity) < 1:
             raise ValueError(f"TopologyGraph: capacity={capacity}, expected >= 1")
-        self.B = int(batch_size)
+        self.num_streams = int(batch_size)
         self.A = int(num_actions)
         self.grow = bool(grow)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.state = STATE_SPEC.allocate(self.B, {"N": int(capacity), "A": self.A}, device=self.device)
+        self.state = STATE_SPEC.allocate(
+            self.num_streams, {"N": int(capacity), "A": self.A}, device=self.device
+        )
 
     @property
     def capacity(self) -> int:
@@ -142,12 +144,12 @@ class TopologyGraph:
 
     def known_mask(self, node: torch.Tensor) -> torch.Tensor:
         """``(B, A)`` bool: actions with a known neighbour from ``node (B,)``."""
-        ar = torch.arange(self.B, device=self.device)
+        ar = torch.arange(self.num_streams, device=self.device)
         return self.neighbours[ar, node.clamp(min=0)] >= 0
 
     def taken_mask(self, node: torch.Tensor) -> torch.Tensor:
         """``(B, A)`` bool: actions already tried from ``node (B,)`` (known or blocked)."""
-        ar = torch.arange(self.B, device=self.device)
+        ar = torch.arange(self.num_streams, device=self.device)
         n = node.clamp(min=0)
         return (self.neighbours[ar, n] >= 0) | self.blocked[ar, n]
 
@@ -266,7 +268,7 @@ class TopologyGraph:
         nothing changes on an error). A graph larger than ``capacity`` raises :class:`MaxNodesExceeded`
         unless the graph may grow."""
         where = "TopologyGraph.load_state_dict"
-        found = STATE_SPEC.validate(state, self.B, {"A": self.A}, torch.float32, where)
+        found = STATE_SPEC.validate(state, self.num_streams, {"A": self.A}, torch.float32, where)
         if found.get("N", 0) > self.capacity and not self.grow:
             raise MaxNodesExceeded(f"saved graph has {found['N']} nodes, more than max_nodes={self.capacity}")
         self.state.load_state_dict(state, where)

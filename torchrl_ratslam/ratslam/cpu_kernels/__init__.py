@@ -102,6 +102,7 @@ __all__ = [
     "relax_links_sequential",
 ]
 
+
 def available() -> bool:
     """True when numba can be imported (the compiled CPU kernels exist)."""
     return _HAVE_NUMBA
