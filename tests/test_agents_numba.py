@@ -128,3 +128,15 @@ def test_backend_choice_has_the_package_wide_meaning(monkeypatch):
         DynaDSR(4, seed=0, device="meta", backend="numba")
     with pytest.raises(ValueError, match="backend='cuda', expected one of"):
         DynaDSR(4, seed=0, backend="cuda")
+
+
+@pytest.mark.parametrize("reward_model", ["mlp", "linear"])
+def test_kernel_layout_names_the_block_offsets(reward_model):
+    """The kernels read the layers through named offsets (KernelLayout), -1 where the model has none."""
+    lay = DynaDSR(7, hidden=8, reward_model=reward_model).networks.layout
+    named = sr_numba.kernel_layout(lay)
+    assert (named.n, named.hidden, named.linear) == (7, 8, reward_model == "linear")
+    for key in ("w1", "b1", "w2", "b2", "w3", "b3"):
+        assert getattr(named, "sr_" + key) == lay.sr[key][0]
+        assert getattr(named, "rw_" + key) == (lay.rw[key][0] if key in lay.rw else -1)
+    assert named.rw_w == (lay.rw["w"][0] if "w" in lay.rw else -1)

@@ -164,3 +164,26 @@ def test_tabular_learn_validates_input(cls):
         agent.learn(t([[0]]), t([[7]]), t([[1.0]]), t([[1]]), t([[False]]))
     with pytest.raises(ValueError, match="reward: expected shape"):
         agent.learn(t([[0]]), t([[0]]), t([[1.0, 2.0]]), t([[1]]), t([[False]]))
+
+
+def test_agents_table_and_policy_share_one_growth_rule():
+    """Capacity doubles, or jumps to the need when doubling is not enough (agents.growth.grown_capacity),
+    for the agents, the transition table and the inhibition matrix alike."""
+    from tensordict import TensorDict
+
+    from torchrl_ratslam.agents import InhibitionGreedy, TransitionTable
+
+    for need, expected in ((5, 8), (8, 8), (21, 21)):
+        for agent in (TabularSR(4), DynaQ(4)):
+            agent.q_values(torch.tensor(need - 1))
+            assert agent.n_states == expected
+        table = TransitionTable(4)
+        table.ensure_capacity(need - 1)
+        assert table.capacity == expected
+        pol = InhibitionGreedy(max_nodes=4)
+        pol(TensorDict({"action_value": torch.zeros(4), "node": torch.tensor(0)}, []))
+        pol(TensorDict({"action_value": torch.zeros(4), "node": torch.tensor(need - 1)}, []))
+        assert pol.inhibition.shape[1] == expected
+    grown = TabularSR(2)
+    grown.q_values(torch.tensor(4))
+    assert torch.equal(grown.sr_matrix(), torch.eye(5)) and grown.T[0, :, 0].tolist() == [0, 1, 2, 3, 4]

@@ -40,12 +40,10 @@ def _filled() -> dict[str, torch.Tensor]:
 
 @given(have=st.integers(1, 40), need=st.integers(0, 200))
 @settings(max_examples=60, deadline=None)
-def test_grow_dim_doubles_until_it_fits_and_keeps_the_contents(have, need):
+def test_grow_dim_follows_the_one_capacity_rule_and_keeps_the_contents(have, need):
     t = torch.arange(have * 2).reshape(2, have)
     g = grow_dim(t, 1, need, fill=-7)
-    expect = have
-    while expect < need:
-        expect *= 2
+    expect = have if need <= have else max(2 * have, need)  # double, or exactly the need
     assert g.shape == (2, expect)
     assert torch.equal(g[:, :have], t)
     assert bool((g[:, have:] == -7).all())
@@ -56,9 +54,11 @@ def test_allocate_fills_and_grow_moves_every_field_of_the_dimension():
     assert s["tag"].tolist() == [[-1, -1], [-1, -1]] and s["cur"].tolist() == [-1, -1]
     assert s["grid"].dtype == torch.float64 and s["pos"].dtype == torch.float32
     s["tag"][1, 1] = 4
-    s.grow("N", 5)  # 2 -> 4 -> 8
-    assert s.size("N") == 8 and s["pos"].shape == (2, 8, 2) and s["tag"].shape == (2, 8)
-    assert s["tag"][1].tolist() == [-1, 4, -1, -1, -1, -1, -1, -1]
+    s.grow("N", 3)  # 2 -> 4
+    assert s.size("N") == 4
+    s.grow("N", 9)  # doubling is not enough: exactly 9
+    assert s.size("N") == 9 and s["pos"].shape == (2, 9, 2) and s["tag"].shape == (2, 9)
+    assert s["tag"][1].tolist() == [-1, 4] + [-1] * 7
     assert s.size("L") == 1  # other slot dimension untouched
 
 
@@ -141,3 +141,11 @@ def test_state_fields_decorator_reads_and_assigns_the_container():
     o = Owner()
     o.n = torch.tensor([1])
     assert o.state["n"] is o.n and "positions" in Owner.pos.__doc__
+
+
+def test_the_agents_grow_by_the_same_rule():
+    from torchrl_ratslam.agents import growth
+    from torchrl_ratslam.state import grown_capacity
+
+    assert growth.grown_capacity is grown_capacity
+    assert [grown_capacity(4, n) for n in (3, 4, 5, 8, 9, 20)] == [4, 4, 8, 8, 9, 20]

@@ -7,7 +7,9 @@ written out per module, and differently each time, is done once here from the de
 
 * **allocation** (:meth:`StateSpec.allocate`): every field at its fill value;
 * **growth** (:meth:`StreamState.grow`): the padded slot dimensions (experiences, links, templates,
-  nodes ...) double until the requested count fits; every field with that dimension grows together;
+  nodes ...) double (or grow to the requested count when doubling is not enough:
+  :func:`grown_capacity`, the rule the agents' tables use too); every field with that dimension grows
+  together;
 * **save** (:meth:`StreamState.state_dict`): copies, slot dimensions trimmed to the largest count;
 * **load** (:meth:`StreamState.load_state_dict`): a state is checked field by field (missing or unknown
   keys, type, dtype, shape, non-finite floats, integer ranges, counts against their slot dimension,
@@ -35,7 +37,7 @@ Example:
     ...     slots={"N": "count"},
     ... )
     >>> s = spec.allocate(num_streams=2, sizes={"N": 2})
-    >>> s.grow("N", 3)  # doubles: 2 -> 4
+    >>> s.grow("N", 3)  # doubles: 2 -> 4 (a need of 9 would give 9)
     >>> s.size("N")
     4
     >>> s["value"][0, :3] = torch.tensor([1.0, 2.0, 3.0]); s["count"] = torch.tensor([3, 0])
@@ -55,7 +57,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["Field", "StateSpec", "StreamState", "grow_dim", "state_fields"]
+__all__ = ["Field", "StateSpec", "StreamState", "grow_dim", "grow_to", "grown_capacity", "state_fields"]
 
 _DTYPES = {
     "int64": torch.int64,
@@ -102,18 +104,27 @@ class Field:
             raise ValueError(f"Field: dtype {self.dtype!r}: expected 'float' or one of {tuple(_DTYPES)}")
 
 
-def grow_dim(t: torch.Tensor, dim: int, need: int, fill: float | int | bool = 0) -> torch.Tensor:
-    """``t`` with dimension ``dim`` doubled until ``need`` entries fit (new entries ``fill``); ``t``
-    itself when it is large enough already. The package's one grow-by-doubling rule."""
+def grown_capacity(have: int, need: int) -> int:
+    """The package's one capacity rule: ``have`` when ``need`` entries fit already, else
+    ``max(2 * have, need)`` (doubling, or exactly ``need`` when doubling is not enough)."""
+    return have if need <= have else max(2 * have, need, 1)
+
+
+def grow_to(t: torch.Tensor, dim: int, size: int, fill: float | int | bool = 0) -> torch.Tensor:
+    """``t`` with dimension ``dim`` extended to ``size`` entries (new entries ``fill``, same dtype and
+    device); ``t`` itself when it has that many already."""
     have = t.shape[dim]
-    if need <= have:
+    if size <= have:
         return t
-    new = max(have, 1)
-    while new < need:
-        new *= 2
     shape = list(t.shape)
-    shape[dim] = new - have
+    shape[dim] = size - have
     return torch.cat([t, t.new_full(shape, fill)], dim)
+
+
+def grow_dim(t: torch.Tensor, dim: int, need: int, fill: float | int | bool = 0) -> torch.Tensor:
+    """``t`` with dimension ``dim`` grown by :func:`grown_capacity` so that ``need`` entries fit (new
+    entries ``fill``); ``t`` itself when it is large enough already."""
+    return grow_to(t, dim, grown_capacity(t.shape[dim], need), fill)
 
 
 class StateSpec:
@@ -333,7 +344,8 @@ class StreamState(Mapping):
         return self.tensors[self.spec.slots[dim]]
 
     def grow(self, dim: str, need: int) -> None:
-        """Double slot dimension ``dim`` of every field that has it until ``need`` slots fit."""
+        """Grow slot dimension ``dim`` of every field that has it so that ``need`` slots fit
+        (:func:`grown_capacity`)."""
         for k, f in self.spec.fields.items():
             if dim in f.shape:
                 self.tensors[k] = grow_dim(self.tensors[k], f.shape.index(dim), need, f.fill)

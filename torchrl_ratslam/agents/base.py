@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from .growth import grown_capacity
 from .memory import (
     ACTION_KEY,
     NEXT_NODE_KEY,
@@ -92,12 +93,13 @@ class NodeAgent(TensorDictModuleBase):
         raise NotImplementedError
 
     def ensure_capacity(self, max_index: int) -> None:
-        """Grow (doubling) so that node ``max_index`` fits; raises if growth is off."""
+        """Grow so that node ``max_index`` fits (:func:`~torchrl_ratslam.agents.growth.grown_capacity`:
+        doubling, or to ``max_index + 1`` if doubling is not enough); raises if growth is off."""
         if max_index < self.n_states:
             return
         if not self.allow_grow:
             raise ValueError(f"node {max_index} >= n_states {self.n_states} and grow=False")
-        self._grow(max(2 * self.n_states, max_index + 1))
+        self._grow(grown_capacity(self.n_states, max_index + 1))
 
     def _check_nodes(self, node: torch.Tensor, name: str = "node") -> None:
         if not node.numel():

@@ -1,4 +1,11 @@
-"""Typed agent/policy configs and the ``build_agent`` / ``build_policy`` helpers for hydra config nodes."""
+"""Typed agent/policy configs and the ``build_agent`` / ``build_policy`` helpers for hydra config nodes.
+
+Both configs are declared like :class:`~torchrl_ratslam.ratslam.RatSLAMConfig`: every field carries its
+documentation and its valid range or choices (:func:`_field`, :func:`_choice`) and is checked when the
+config is built, with an error naming ``agent.<field>`` / ``policy.<field>`` and what was expected.
+Defaults are the agent and policy classes' own (a test checks they agree); ``None`` where a field's
+default depends on the agent class.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +15,8 @@ from typing import Any
 
 import torch
 
+from torchrl_ratslam.config_fields import check_fields, choice_field, config_field
+
 from .base import NodeAgent
 from .dqn import DQNAgent
 from .dyna_dsr import TERMINAL_TARGETS, DynaDSR
@@ -16,11 +25,17 @@ from .policies import ActionPolicy, EpsilonGreedy, Greedy, InhibitionGreedy, Sof
 from .tabular import DynaQ, TabularSR
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+_AGENTS = ("tabular_sr", "dyna_dsr", "dyna_q", "dqn")
+_POLICIES = ("greedy", "epsilon_greedy", "softmax", "inhibition_greedy")
+
+
+_field = config_field  # the package's one declaration style (torchrl_ratslam.config_fields)
+_choice = choice_field
 
 
 @dataclass
 class AgentConfig:
-    """Agent config (hydra group ``agent``). ``name``: tabular_sr | dyna_dsr | dyna_q | dqn.
+    """Agent config (hydra group ``agent``); every field is checked at construction.
 
     Example:
         >>> build_agent({"name": "dyna_q", "alpha": 0.5}, n_states=10).alpha
@@ -29,58 +44,75 @@ class AgentConfig:
         0.9
         >>> build_agent({"name": "tabular_sr"}, n_states=10).alpha
         0.1
+        >>> AgentConfig(gamma=1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: agent.gamma = 1.0: expected a number >= 0.0 and < 1.0 (discount)
     """
 
-    name: str = "dyna_dsr"
-    gamma: float = 0.9
-    alpha: float | None = None  # tabular learning rate; None: the class default (TabularSR 0.1, DynaQ 0.9)
-    lr: float = 1e-3  # Adam (dyna_dsr, dqn)
-    tau: float = 0.01  # soft target update (dyna_dsr, dqn)
-    hidden: int = 64
-    reward_model: str = "mlp"  # dyna_dsr: mlp | linear
-    ignore_terminal: bool | None = None  # None: dyna_dsr True (CoBeL-RL), tabular agents False
-    follow_up_state: bool = False
-    terminal_target: str = "phi"  # dyna_dsr, with ignore_terminal=False: phi | cobel
-    adam_eps: float = 1e-7  # dyna_dsr: Keras's default (CoBeL-RL's torch backend: 1e-8)
-    identical_init: bool = True  # dyna_dsr: all action networks start from one draw (CoBeL-RL)
-    double_dqn: bool = False
-    dtype: str = "float32"
-    grow: bool = True
-    replay_batch_size: int = 32
-    replays_per_step: int = 1
-    memory: str = "table"  # table | fifo
-    memory_capacity: int = 10000  # fifo only
-    replay_states: str = "known"  # table: known (states seen so far) | all (max_nodes states, CoBeL-RL)
-    unvisited_terminal: bool = False  # table: unvisited pairs count as terminal (CoBeL-RL)
-    seed: int = 0
-    max_nodes: int = 64
+    name: str = _choice("dyna_dsr", "agent class", _AGENTS)
+    gamma: float = _field(0.9, "discount", lo=0.0, hi=1.0, hi_open=True)
+    alpha: float | None = _field(
+        None, "tabular learning rate; null: the class's own (TabularSR 0.1, DynaQ 0.9)", lo=0.0, hi=1.0,
+        lo_open=True,
+    )  # fmt: skip
+    lr: float = _field(1e-3, "Adam learning rate (dyna_dsr, dqn)", lo=0.0, lo_open=True)
+    tau: float = _field(0.01, "soft target update rate (dyna_dsr, dqn)", lo=0.0, hi=1.0, lo_open=True)
+    hidden: int = _field(64, "hidden units per layer (dyna_dsr, dqn)", lo=1)
+    reward_model: str = _choice(
+        "mlp", "dyna_dsr reward model: mlp (n-H-H-1) | linear (Q = psi . w)", ("mlp", "linear")
+    )
+    ignore_terminal: bool | None = _field(
+        None, "bootstrap at terminal transitions too; null: the class's own (dyna_dsr True, tabular False)"
+    )
+    follow_up_state: bool = _field(False, "dyna_dsr: phi(s') in place of phi(s) in the SR target")
+    terminal_target: str = _choice(
+        "phi", "dyna_dsr, with ignore_terminal=false: phi | cobel (phi(s) + gamma phi(s'))", TERMINAL_TARGETS
+    )
+    adam_eps: float = _field(
+        1e-7, "dyna_dsr Adam eps (Keras's 1e-7; CoBeL-RL's torch: 1e-8)", lo=0.0, lo_open=True
+    )
+    identical_init: bool = _field(True, "dyna_dsr: all action networks start from one draw (CoBeL-RL)")
+    double_dqn: bool = _field(False, "dqn: double DQN targets")
+    dtype: str = _choice("float32", "float dtype of the agent's tensors", tuple(_DTYPES))
+    grow: bool = _field(True, "grow the node capacity when a larger node arrives (not dqn)")
+    replay_batch_size: int = _field(32, "transitions per replay", lo=1)
+    replays_per_step: int = _field(1, "replays per env step", lo=0)
+    memory: str = _choice("table", "replay memory: table ((state, action) table) | fifo", ("table", "fifo"))
+    memory_capacity: int = _field(10000, "fifo memory: transitions kept", lo=1)
+    replay_states: str = _choice(
+        "known", "table: replay the states known so far | all (max_nodes states, CoBeL-RL)", REPLAY_STATES
+    )
+    unvisited_terminal: bool = _field(False, "table: unvisited pairs count as terminal (CoBeL-RL)")
+    seed: int = _field(0, "seed of agent 0 (agent b: seed + b)")
+    max_nodes: int = _field(64, "node capacity of the dqn network (no growth) and of the training run", lo=1)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "agent")
 
 
 @dataclass
 class PolicyConfig:
-    """Policy config (hydra group ``policy``).
-
-    ``name``: greedy | epsilon_greedy | softmax | inhibition_greedy;
-    ``tau`` not None wraps it in true exploration (thesis 5.1).
+    """Policy config (hydra group ``policy``); every field is checked at construction. ``tau`` not null
+    wraps the policy in true exploration (thesis 5.1).
 
     Example:
         >>> type(build_policy({"name": "inhibition_greedy", "beta": 10, "tau": 0.5})).__name__
         'TrueExploration'
     """
 
-    name: str = "epsilon_greedy"
-    epsilon: float = 0.3
-    beta: float = 5.0
-    inhibition: float = -5.0
-    decay: float = 0.98
-    tau: float | None = None
-    mask_key: str = "action_mask"
-    seed: int = 0
-    max_nodes: int = 64
+    name: str = _choice("epsilon_greedy", "policy class", _POLICIES)
+    epsilon: float = _field(0.3, "epsilon_greedy, inhibition_greedy: exploration probability", lo=0.0, hi=1.0)
+    beta: float = _field(5.0, "softmax, inhibition_greedy: inverse temperature", lo=0.0)
+    inhibition: float = _field(-5.0, "inhibition_greedy: I[s, a] after choosing a in s")
+    decay: float = _field(0.98, "inhibition_greedy: I <- decay * I every step", lo=0.0, hi=1.0)
+    tau: float | None = _field(None, "true-exploration probability; null: off", lo=0.0, hi=1.0)
+    mask_key: str = _field("action_mask", "tensordict key of the boolean action mask")
+    seed: int = _field(0, "seed of row 0 (row b: seed + b)")
+    max_nodes: int = _field(64, "inhibition_greedy: initial node capacity of I", lo=1)
 
-
-_AGENTS = ("tabular_sr", "dyna_dsr", "dyna_q", "dqn")
-_POLICIES = ("greedy", "epsilon_greedy", "softmax", "inhibition_greedy")
+    def __post_init__(self) -> None:
+        check_fields(self, "policy")
 
 
 def _to_dict(cfg: Any) -> dict:
@@ -112,49 +144,12 @@ def _parse(cls, cfg: Any, group: str):
 
 def agent_config(cfg: Any) -> AgentConfig:
     """Validate an agent config node into an :class:`AgentConfig` (raises ``ValueError`` naming the key)."""
-    c = _parse(AgentConfig, cfg, "agent")
-    if c.name not in _AGENTS:
-        raise ValueError(f"agent.name: expected one of {list(_AGENTS)}, got {c.name!r}")
-    if c.dtype not in _DTYPES:
-        raise ValueError(f"agent.dtype: expected one of {list(_DTYPES)}, got {c.dtype!r}")
-    if c.reward_model not in ("mlp", "linear"):
-        raise ValueError(f"agent.reward_model: expected 'mlp' or 'linear', got {c.reward_model!r}")
-    if c.memory not in ("table", "fifo"):
-        raise ValueError(f"agent.memory: expected 'table' or 'fifo', got {c.memory!r}")
-    if c.replay_states not in REPLAY_STATES:
-        raise ValueError(
-            f"agent.replay_states: expected one of {list(REPLAY_STATES)}, got {c.replay_states!r}"
-        )
-    if c.terminal_target not in TERMINAL_TARGETS:
-        raise ValueError(
-            f"agent.terminal_target: expected one of {list(TERMINAL_TARGETS)}, got {c.terminal_target!r}"
-        )
-    if not float(c.adam_eps) > 0.0:
-        raise ValueError(f"agent.adam_eps: expected > 0, got {c.adam_eps}")
-    if c.alpha is not None and not 0.0 < float(c.alpha) <= 1.0:
-        raise ValueError(f"agent.alpha: expected null or in (0, 1], got {c.alpha}")
-    for key in ("replay_batch_size", "hidden", "max_nodes", "memory_capacity"):
-        if int(getattr(c, key)) < 1:
-            raise ValueError(f"agent.{key}: expected >= 1, got {getattr(c, key)}")
-    if int(c.replays_per_step) < 0:
-        raise ValueError(f"agent.replays_per_step: expected >= 0, got {c.replays_per_step}")
-    if not 0.0 <= float(c.gamma) < 1.0:
-        raise ValueError(f"agent.gamma: expected in [0, 1), got {c.gamma}")
-    return c
+    return _parse(AgentConfig, cfg, "agent")
 
 
 def policy_config(cfg: Any) -> PolicyConfig:
     """Validate a policy config node into a :class:`PolicyConfig`."""
-    c = _parse(PolicyConfig, cfg, "policy")
-    if c.name not in _POLICIES:
-        raise ValueError(f"policy.name: expected one of {list(_POLICIES)}, got {c.name!r}")
-    if not 0.0 <= float(c.epsilon) <= 1.0:
-        raise ValueError(f"policy.epsilon: expected in [0, 1], got {c.epsilon}")
-    if not float(c.beta) >= 0.0:
-        raise ValueError(f"policy.beta: expected >= 0, got {c.beta}")
-    if c.tau is not None and not 0.0 <= float(c.tau) <= 1.0:
-        raise ValueError(f"policy.tau: expected null or in [0, 1], got {c.tau}")
-    return c
+    return _parse(PolicyConfig, cfg, "policy")
 
 
 def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = None, device=None) -> NodeAgent:
@@ -163,17 +158,14 @@ def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = No
     c = agent_config(cfg)
     s = c.seed if seed is None else int(seed)
     common = {"batch_size": batch_size, "device": device}
+    # null fields: the agent class's own default
+    class_default = {k: v for k, v in (("ignore_terminal", c.ignore_terminal),) if v is not None}
     dtype = _DTYPES[c.dtype]
     if c.name in ("tabular_sr", "dyna_q"):
-        alpha = {} if c.alpha is None else {"alpha": c.alpha}  # None: the class's default
+        if c.alpha is not None:
+            class_default["alpha"] = c.alpha
         return (TabularSR if c.name == "tabular_sr" else DynaQ)(
-            n_states,
-            gamma=c.gamma,
-            dtype=dtype,
-            grow=c.grow,
-            ignore_terminal=bool(c.ignore_terminal),
-            **alpha,
-            **common,
+            n_states, gamma=c.gamma, dtype=dtype, grow=c.grow, **class_default, **common
         )
     if c.name == "dyna_dsr":
         return DynaDSR(
@@ -184,13 +176,13 @@ def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = No
             tau=c.tau,
             hidden=c.hidden,
             reward_model=c.reward_model,
-            ignore_terminal=True if c.ignore_terminal is None else bool(c.ignore_terminal),
             follow_up_state=c.follow_up_state,
             terminal_target=c.terminal_target,
             adam_eps=c.adam_eps,
             identical_init=c.identical_init,
             dtype=dtype,
             grow=c.grow,
+            **class_default,
             **common,
         )
     return DQNAgent(

@@ -26,6 +26,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 from torchrl.data.replay_buffers.writers import Writer
 
+from .growth import grow_to, grown_capacity, self_loops
 from .rng import BatchedRNG
 
 #: what replays sample over: the pairs of the states known so far, or of all ``max_nodes`` states
@@ -131,9 +132,7 @@ class TransitionTable(nn.Module):
         n, a = int(max_nodes), self.num_actions
         #: states sampled at least (``replay_states="all"``: ``max_nodes``; ``"known"``: 1)
         self.min_replay_states = n if replay_states == "all" else 1
-        self.register_buffer(
-            "next_node", torch.arange(n, device=device).view(1, n, 1).expand(b, n, a).clone()
-        )
+        self.register_buffer("next_node", self_loops(0, n, b, a, device))
         self.register_buffer("reward", torch.zeros(b, n, a, device=device))
         self.register_buffer(
             "terminal", torch.full((b, n, a), self.unvisited_terminal, dtype=torch.bool, device=device)
@@ -168,17 +167,15 @@ class TransitionTable(nn.Module):
             return
         if not self.allow_grow:
             raise ValueError(f"node index needs capacity {n_new} > max_nodes {n_old} and grow=False")
-        b, a, dev = self.n_agents, self.num_actions, self.next_node.device
-        loops = torch.arange(n_old, n_new, device=dev).view(1, -1, 1).expand(b, -1, a)
+        loops = self_loops(n_old, n_new, self.n_agents, self.num_actions, self.next_node.device)
         self.next_node = torch.cat([self.next_node, loops], 1)
-        self.reward = torch.cat([self.reward, self.reward.new_zeros(b, n_new - n_old, a)], 1)
-        new_term = self.terminal.new_full((b, n_new - n_old, a), self.unvisited_terminal)
-        self.terminal = torch.cat([self.terminal, new_term], 1)
-        self.visited = torch.cat([self.visited, self.visited.new_zeros(b, n_new - n_old, a)], 1)
+        self.reward = grow_to(self.reward, 1, n_new)
+        self.terminal = grow_to(self.terminal, 1, n_new, self.unvisited_terminal)
+        self.visited = grow_to(self.visited, 1, n_new, False)
 
     def ensure_capacity(self, max_index: int) -> None:
-        if max_index >= self.capacity:
-            self.grow(max(2 * self.capacity, max_index + 1))
+        """Grow so that node ``max_index`` fits (:func:`~torchrl_ratslam.agents.growth.grown_capacity`)."""
+        self.grow(grown_capacity(self.capacity, max_index + 1))
 
     # ------------------------------------------------------------------ writing
     def write(
@@ -322,9 +319,8 @@ class TransitionTable(nn.Module):
 
     def reset(self) -> None:
         """Forget everything (back to self-loops, no known states)."""
-        n = self.capacity
         self.next_node.copy_(
-            torch.arange(n, device=self.next_node.device).view(1, n, 1).expand_as(self.next_node)
+            self_loops(0, self.capacity, self.n_agents, self.num_actions, self.next_node.device)
         )
         self.reward.zero_()
         self.terminal.fill_(self.unvisited_terminal)

@@ -20,6 +20,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from .growth import grow_to
+
 
 def _glorot(gen: torch.Generator, fan_in: int, fan_out: int, shape: Sequence[int], dtype) -> torch.Tensor:
     limit = math.sqrt(6.0 / (fan_in + fan_out))
@@ -293,9 +295,9 @@ class BatchedSRNetworks(nn.Module):
             dst_block = block.new_zeros(b, g, size_new)
             for name, (off, shape) in lay_old.items():
                 off_new, shape_new = lay_new[name]
-                src = block[:, :, off : off + math.prod(shape)].reshape(b, g, *shape)
-                dst = block.new_zeros(b, g, *shape_new)
-                dst[(slice(None), slice(None)) + tuple(slice(0, s) for s in shape)] = src
+                dst = block[:, :, off : off + math.prod(shape)].reshape(b, g, *shape)
+                for axis, size in enumerate(shape_new):  # the state dimensions: new entries zero
+                    dst = grow_to(dst, 2 + axis, size)
                 if fill_new and name in glorot_names:
                     for bb, gen in enumerate(gens):  # growth events are rare; not a hot path
                         vals = _glorot(gen, n_new, h, (g_draw, n_new - n0, h), block.dtype)

@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from .growth import grow_to, grown_capacity
 from .rng import BatchedRNG
 from .selection import epsilon_greedy, kth_true, masked_softmax, random_argmax, sample_categorical
 
@@ -215,10 +216,7 @@ class InhibitionGreedy(ActionPolicy):
             )
         if self.inhibition.shape[0] != batch:
             raise ValueError(f"inhibition matrix is for batch {self.inhibition.shape[0]}, got {batch}")
-        n = self.inhibition.shape[1]
-        if max_node >= n:
-            extra = torch.zeros(batch, max(2 * n, max_node + 1) - n, self.num_actions, device=device)
-            self.inhibition = torch.cat([self.inhibition, extra], 1)
+        self.inhibition = grow_to(self.inhibition, 1, grown_capacity(self.inhibition.shape[1], max_node + 1))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         key = prefix + "inhibition"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from .base import NodeAgent
+from .growth import grow_to, self_loops
 
 
 def _bk_index(b: int, device) -> torch.Tensor:
@@ -56,21 +57,21 @@ class TabularSR(NodeAgent):
         eye = torch.eye(n, dtype=dtype, device=self.device)
         self.register_buffer("M", eye.expand(b, n, n).clone())
         self.register_buffer("R", torch.zeros(b, n, dtype=dtype, device=self.device))
-        self.register_buffer("T", torch.arange(n, device=self.device).view(1, n, 1).expand(b, n, a).clone())
+        self.register_buffer("T", self_loops(0, n, b, a, self.device))
 
     @property
     def n_states(self) -> int:
         return self.M.shape[1]
 
     def _grow(self, n_new: int) -> None:
-        b, n, a = self.n_agents, self.n_states, self.num_actions
-        m = torch.eye(n_new, dtype=self.M.dtype, device=self.device).expand(b, n_new, n_new).clone()
-        m[:, :n, :n] = self.M
+        """Enlarge to ``n_new`` nodes: new rows of M are identity rows, new R entries 0, new T self-loops."""
+        n = self.n_states
+        m = grow_to(grow_to(self.M, 1, n_new), 2, n_new)
+        new = torch.arange(n, n_new, device=self.device)
+        m[:, new, new] = 1
         self.M = m
-        self.R = torch.cat([self.R, self.R.new_zeros(b, n_new - n)], 1)
-        self.T = torch.cat(
-            [self.T, torch.arange(n, n_new, device=self.device).view(1, -1, 1).expand(b, -1, a)], 1
-        )
+        self.R = grow_to(self.R, 1, n_new)
+        self.T = torch.cat([self.T, self_loops(n, n_new, self.n_agents, self.num_actions, self.device)], 1)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         key = prefix + "M"
@@ -168,9 +169,7 @@ class DynaQ(NodeAgent):
         return self.Q.shape[1]
 
     def _grow(self, n_new: int) -> None:
-        self.Q = torch.cat(
-            [self.Q, self.Q.new_zeros(self.n_agents, n_new - self.n_states, self.num_actions)], 1
-        )
+        self.Q = grow_to(self.Q, 1, n_new)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         key = prefix + "Q"

@@ -23,9 +23,11 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
+
+from torchrl_ratslam.config_fields import check_fields, choice_field, config_field
 
 from .exploration import exploration_actions, exploration_order
 from .layouts import ACTION_DELTAS, LAYOUTS, GridLayout
@@ -44,36 +46,8 @@ class MazeOptionError(ValueError, TypeError):
     """An unknown maze option was passed (a ValueError; also a TypeError like any bad keyword argument)."""
 
 
-def _field(
-    default=None,
-    doc: str = "",
-    *,
-    lo: float | None = None,
-    hi: float | None = None,
-    lo_open: bool = False,
-    none_ok: bool = False,
-    default_factory=None,
-):
-    """A documented :class:`MazeConfig` field; ``int`` / ``float`` / ``bool`` fields are type- and
-    range-checked (``lo`` <= value <= ``hi``, ``lo`` excluded with ``lo_open``; None allowed with
-    ``none_ok``), the others by :meth:`MazeConfig.__post_init__` (as :class:`RatSLAMConfig`'s fields)."""
-    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "none_ok": none_ok}
-    if default_factory is not None:
-        return field(default_factory=default_factory, metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def _choice(default: str, doc: str, choices: tuple[str, ...]):
-    """A string field restricted to ``choices``."""
-    return field(default=default, metadata={"doc": doc, "choices": choices})
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _is_number(v) -> bool:
-    return _is_int(v) or isinstance(v, (float, np.floating))
+_field = config_field  # the package's one declaration style (torchrl_ratslam.config_fields)
+_choice = choice_field
 
 
 @dataclass
@@ -106,7 +80,7 @@ class MazeConfig:
     width: int = _field(256, "panorama width (pixels)", lo=1)
     fov_deg: float = _field(360.0, "horizontal field of view (degrees)", lo=0.0, hi=360.0, lo_open=True)
     max_range: float | None = _field(
-        None, "range-sensor clip in metres (None: 10 * cell_size)", lo=0.0, lo_open=True, none_ok=True
+        None, "range-sensor clip in metres (None: 10 * cell_size)", lo=0.0, lo_open=True
     )
     step_reward: float = _field(-0.05, "reward of a step that does not enter a goal cell")
     goal_reward: float = _field(5.0, "reward of a step into a goal cell (while rewarded)")
@@ -138,8 +112,7 @@ class MazeConfig:
                 f"MazeConfig.layout = {self.layout!r}: expected a layout name {sorted(LAYOUTS)} or an ASCII "
                 "layout string"
             )
-        for f in fields(self):
-            _check_field(f, getattr(self, f.name))
+        check_fields(self, "MazeConfig", coerce=False)
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> MazeConfig:
@@ -151,31 +124,6 @@ class MazeConfig:
                 f"known: {sorted(names)})"
             )
         return cls(**kwargs)
-
-
-def _check_field(f, v) -> None:
-    """Type and range of one :class:`MazeConfig` field declared with :func:`_field` / :func:`_choice`."""
-    meta, where = f.metadata, f"MazeConfig.{f.name} = {v!r}"
-    if "choices" in meta:
-        if v not in meta["choices"]:
-            raise ValueError(f"{where}: expected one of {list(meta['choices'])} ({meta['doc']})")
-        return
-    kind = f.type.split(" | ")[0]  # "int", "float | None", ... (the annotations are strings)
-    if kind not in ("int", "float", "bool") or (v is None and meta["none_ok"]):
-        return  # layout, cells and noise are checked by __post_init__ and MazeCore
-    if kind == "bool":
-        if not isinstance(v, (bool, np.bool_)):
-            raise ValueError(f"{where}: expected a bool ({meta['doc']})")
-        return
-    lo, hi, lo_open = meta["lo"], meta["hi"], meta["lo_open"]
-    ok = _is_int(v) if kind == "int" else (_is_number(v) and bool(np.isfinite(v)))
-    ok = ok and (lo is None or v > lo or (v == lo and not lo_open)) and (hi is None or v <= hi)
-    if not ok:
-        bounds = [f"{'>' if lo_open else '>='} {lo}"] if lo is not None else []
-        bounds += [f"<= {hi}"] if hi is not None else []
-        what = " ".join(["an integer" if kind == "int" else "a finite number", " and ".join(bounds)]).strip()
-        none = " or None" if meta["none_ok"] else ""
-        raise ValueError(f"{where}: expected {what}{none} ({meta['doc']})")
 
 
 class MazeCore:

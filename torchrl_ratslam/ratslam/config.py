@@ -23,22 +23,17 @@ import configparser
 import dataclasses
 import math
 import warnings
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
+
+from torchrl_ratslam.config_fields import check_fields, choice_field, config_field
 
 __all__ = ["RatSLAMConfig", "PRESETS", "OPENRATSLAM_SEMANTICS"]
 
 
-def _field(
-    default: Any, doc: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False
-):
-    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open})
-
-
-def _choice(default: str, doc: str, choices: tuple[str, ...]):
-    """A string field restricted to ``choices`` (validated like the numeric fields)."""
-    return field(default=default, metadata={"doc": doc, "choices": choices})
+_field = config_field  # the package's one declaration style (torchrl_ratslam.config_fields)
+_choice = choice_field
 
 
 @dataclass(frozen=True)
@@ -145,38 +140,7 @@ class RatSLAMConfig:
     vo_max_shift: int = _field(40, "largest profile shift searched (pixels)", lo=1)
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if "choices" in f.metadata:
-                if v not in f.metadata["choices"]:
-                    raise ValueError(
-                        f"RatSLAMConfig.{f.name} = {v!r}: expected one of {list(f.metadata['choices'])} "
-                        f"({f.metadata['doc']})"
-                    )
-                continue
-            if f.type in ("bool", bool):
-                if not isinstance(v, bool):
-                    raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected a bool")
-                continue
-            if f.type in ("int", int):
-                if isinstance(v, bool) or not isinstance(v, int):
-                    raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected an integer")
-            elif isinstance(v, bool) or not isinstance(v, int | float):
-                raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected a number")
-            if not math.isfinite(v):
-                raise ValueError(f"RatSLAMConfig.{f.name} = {v!r}: expected a finite number")
-            lo, hi, lo_open = f.metadata.get("lo"), f.metadata.get("hi"), f.metadata.get("lo_open")
-            kind = "an integer" if f.type in ("int", int) else "a number"
-            if lo is not None and (v < lo or (lo_open and v == lo)):
-                rel = ">" if lo_open else ">="
-                rng = f" and <= {hi}" if hi is not None else ""
-                raise ValueError(
-                    f"RatSLAMConfig.{f.name} = {v!r}: expected {kind} {rel} {lo}{rng} ({f.metadata['doc']})"
-                )
-            if hi is not None and v > hi:
-                raise ValueError(
-                    f"RatSLAMConfig.{f.name} = {v!r}: expected {kind} <= {hi} ({f.metadata['doc']})"
-                )
+        check_fields(self, "RatSLAMConfig", coerce=False)
         for name in ("pc_w_e_dim", "pc_w_i_dim"):
             if getattr(self, name) % 2 != 1:
                 raise ValueError(f"RatSLAMConfig.{name} = {getattr(self, name)}: expected an odd integer")
