@@ -141,6 +141,10 @@ class ExperienceMap:
         self.dtype = dtype
         self.backend = cpu_kernels.resolve_backend(backend, self.device, "ExperienceMap")
         self._init_capacity = capacity
+        self._rule_constants: tuple | None = None
+        # MapAction -> (new experience, loop closure), read by indexing (two flags in one op)
+        flags = [[a in _CREATED, a in _LOOPS] for a in range(len(MapAction))]
+        self._action_flags = torch.tensor(flags, device=self.device).T.contiguous()
         self._init_link_capacity = link_capacity
         self._allocate(capacity, link_capacity)
 
@@ -324,8 +328,7 @@ class ExperienceMap:
             action, target = self._decide(pc, vt, pc_rad, allow, act)
             self._apply(action, target, pc, vt, vt_rad, pc_rad)
         self.last_action = action
-        new_exp = (action == _CREATED[0]) | (action == _CREATED[1])
-        closed_loop = (action == _LOOPS[0]) | (action == _LOOPS[1])
+        new_exp, closed_loop = self._action_flags[:, action].to(dev).unbind(0)
         relax = allow & act
         if self.config.exp_relaxation == "gauss_seidel":  # OpenRatSLAM relaxes after a map event only
             relax = relax & (new_exp | closed_loop)
@@ -531,19 +534,19 @@ class ExperienceMap:
         for name in ("num_exps", "num_links", "current", "accum_x", "accum_y", "accum_facing", "accum_time"):
             self.state[name] = self.state[name].clone()
         c = self.config
-        frame = cpu_kernels.FrameArrays(
-            *(t.contiguous().numpy() for t in (pc, vt, vt_rad, pc_rad, allow, act))
-        )
-        arrays = cpu_kernels.ExperienceArrays(*(self.state[k].numpy() for k in _KERNEL_FIELDS))
-        const = cpu_kernels.RuleConstants(
-            np.array([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th], dtype=np.float64),
-            float(c.exp_delta_pc_threshold),
-            self._initial_th(),
-            c.exp_view_angle == "injection",
-            c.exp_first_experience == "odometry",
-        )
+        # plain tuples in the kernels' field order (numba types them faster than named tuples)
+        frame = tuple(t.contiguous().numpy() for t in (pc, vt, vt_rad, pc_rad, allow, act))
+        arrays = tuple(self.state[k].numpy() for k in _KERNEL_FIELDS)
+        if self._rule_constants is None:  # RuleConstants; the config never changes
+            self._rule_constants = (
+                np.array([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th], dtype=np.float64),
+                float(c.exp_delta_pc_threshold),
+                self._initial_th(),
+                c.exp_view_angle == "injection",
+                c.exp_first_experience == "odometry",
+            )
         action = torch.empty(self.num_streams, dtype=torch.int64)
-        cpu_kernels.experience_rule(frame, arrays, const, action.numpy())
+        cpu_kernels.experience_rule(frame, arrays, self._rule_constants, action.numpy())
         return action
 
     # ------------------------------------------------------------------------------------------------
@@ -582,9 +585,7 @@ class ExperienceMap:
     def _relax_numba(self, sequential: bool, n_links: torch.Tensor, active: torch.Tensor, loops: int) -> None:
         """The relaxation kernels, on a copy of the poses (callers may hold the old tensor)."""
         pose = self.exp_pose.contiguous().clone()
-        links = cpu_kernels.LinkArrays(
-            *(self.state[k].contiguous().numpy() for k in _LINK_FIELDS), n_links.numpy()
-        )
+        links = (*(self.state[k].contiguous().numpy() for k in _LINK_FIELDS), n_links.numpy())  # LinkArrays
         kernel = cpu_kernels.relax_links_sequential if sequential else cpu_kernels.relax_links
         kernel(
             pose.numpy(), links, active.contiguous().numpy(), float(self.config.exp_correction), int(loops)

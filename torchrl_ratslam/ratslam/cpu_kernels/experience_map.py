@@ -221,7 +221,9 @@ def experience_rule(f, m, c, action):
     in place on ``m`` (:data:`ExperienceArrays`; the storage must hold one more experience and link than
     the largest counts): per active stream :func:`decide`, then :func:`apply`. ``f``:
     :data:`FrameArrays`; ``c``: :data:`RuleConstants`; ``action (B,)`` int64 output
-    (:class:`MapAction`)."""
+    (:class:`MapAction`). The three may be passed as plain tuples (numba types those faster) and are
+    named here."""
+    f, m, c = FrameArrays(*f), ExperienceArrays(*m), RuleConstants(*c)
     for b in range(f.pc.shape[0]):
         if not f.act[b]:
             action[b] = _NOTHING
