@@ -279,7 +279,7 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path, make
             on_trial_end=interrupt,
             **kw,
         )
-    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert saved["trials_completed"].tolist() == [3] and saved["escape_latency"][3:].eq(-1).all()
     agent = make_agent()
     resumed = train(

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -272,11 +273,22 @@ class TrainingLoop:
             self.checkpointed = completed
 
     def save_checkpoint(self) -> None:
-        """Write :meth:`checkpoint_state` to ``checkpoint.pt`` (atomically, through a temporary file)."""
-        self.checkpoint_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        torch.save(self.checkpoint_state(), tmp)
-        os.replace(tmp, self.checkpoint_path)
+        """Write :meth:`checkpoint_state` to ``checkpoint.pt`` atomically: a temporary file in the same
+        folder, flushed to disk, renamed over the old checkpoint, then the folder flushed too (a crash
+        leaves the old or the new checkpoint, never a partial one)."""
+        path = self.checkpoint_path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        try:
+            with open(tmp, "wb") as f:
+                torch.save(self.checkpoint_state(), f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        _fsync_dir(path.parent)
 
     def checkpoint_state(self) -> dict:
         """What a checkpoint holds; a subclass adds its own entries to this dict."""
@@ -293,7 +305,7 @@ class TrainingLoop:
         """With ``resume=True`` and an existing ``checkpoint.pt``, continue from it."""
         path = self.checkpoint_path
         if self.resume and path is not None and path.exists():
-            self.load_checkpoint_state(torch.load(path, map_location=self.agent.device, weights_only=False))
+            self.load_checkpoint_state(read_checkpoint(path, self.agent.device))
 
     def load_checkpoint_state(self, state: dict) -> None:
         """Restore agent, memory and trial statistics from :meth:`checkpoint_state`'s dict."""
@@ -504,3 +516,33 @@ class _TrialStats:
         self.steps[envs] = 0
         self.reward_sum[envs] = 0.0
         return int(envs.numel())
+
+
+def read_checkpoint(path: str | os.PathLike, device: Any = "cpu") -> dict:
+    """The dict of a ``checkpoint.pt``, read with ``torch.load(weights_only=True)``: tensors, numbers,
+    strings and containers only, so a file from elsewhere cannot run code (a pickled object or
+    function is refused). Raises ``ValueError`` naming the file when it is not a checkpoint."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # UnpicklingError for foreign objects, RuntimeError / EOFError for damage
+        raise ValueError(
+            f"checkpoint {str(path)!r} is not a torchrl-ratslam checkpoint or is damaged "
+            f"(only tensors, numbers, strings and containers are read): {type(e).__name__}: {e}"
+        ) from None
+    if not isinstance(state, dict) or not {"agent", "memory", "escape_latency"} <= set(state):
+        raise ValueError(f"checkpoint {str(path)!r} does not hold a training checkpoint")
+    return state
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Flush a folder's entries (the rename of a file into it) to disk, where the OS allows it."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
