@@ -12,7 +12,7 @@ from test_slam import CFG, _loop_frames
 from test_transform import _maze_env
 
 from torchrl_ratslam.ratslam import RatSLAM
-from torchrl_ratslam.ratslam.io import read_metadata
+from torchrl_ratslam.ratslam.io import read_metadata, tensors_checksum
 
 V1 = Path(__file__).parent / "data" / "map_v1"
 
@@ -66,6 +66,8 @@ def _rewrite(path, out, edit_meta=None, drop=None):
     if edit_meta:
         edit_meta(meta)
     tensors = {k: v for k, v in load_file(str(path)).items() if k != drop}
+    if "checksum" in meta:
+        meta["checksum"] = tensors_checksum(tensors)
     save_file(tensors, str(out), metadata=meta)
     return out
 
@@ -105,3 +107,31 @@ def test_version_2_files_describe_every_field_and_must_hold_them_all(tmp_path):
     nofields = _rewrite(path, tmp_path / "nofields.safetensors", lambda m: m.pop("fields"))
     with pytest.raises(ValueError, match="needs the 'fields' metadata"):
         RatSLAM.load(nofields)
+
+
+def test_every_flipped_data_bit_is_refused_and_stale_temporaries_go(tmp_path):
+    import os
+    import random
+    import stat
+
+    slam = RatSLAM(CFG)
+    for f in _loop_frames(12, seed=3, laps=1):
+        slam.step(f, vtrans=1.0, vrot=0.5, dt=0.1)
+    stale = tmp_path / ".map.safetensors.abc123.tmp"  # left by a save that was killed
+    stale.write_bytes(b"x" * 1000)
+    path = slam.save(tmp_path / "map.safetensors")
+    assert not stale.exists()
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask  # not mkstemp's 0600
+    data = path.read_bytes()
+    header_end = 8 + int.from_bytes(data[:8], "little")
+    rng = random.Random(0)
+    for i in range(20):
+        pos = rng.randrange(header_end, len(data))
+        bad = bytearray(data)
+        bad[pos] ^= 1 << rng.randrange(8)
+        p = tmp_path / f"flip{i}.safetensors"
+        p.write_bytes(bytes(bad))
+        with pytest.raises(ValueError, match="is damaged: its data do not match the checksum"):
+            RatSLAM.load(p)

@@ -6,7 +6,8 @@ Layout: every state tensor (``local_view.templates``, ``pose_cells.activity``, `
 
 Versions: **2** (written now) adds ``fields`` to the metadata, a JSON object that describes every state
 tensor of the file (symbolic shape, dtype and meaning, from the modules' state declarations), and
-requires every declared state field to be present. **1** (read, never written) lacks ``fields``; fields
+``checksum`` (SHA-256 of the tensors: a damaged file is refused), and requires every declared state
+field to be present. **1** (read, never written) lacks ``fields``; fields
 declared after it (``pose_cells.vt_delta_rad``) load at their default values.
 Writes go to a temporary file in the same folder, are flushed to disk, then renamed over the target,
 so a crash or a bad state never leaves a partial or half-updated map behind.
@@ -24,6 +25,7 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -54,24 +56,71 @@ READABLE_VERSIONS = (1, 2)
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
+def _umask_mode() -> int:
+    """The mode a new file gets from the user's umask (``mkstemp`` alone would give 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Delete temporary files an interrupted save of ``path`` left behind (``.<name>.*.tmp``)."""
+    for old in path.parent.glob(f".{path.name}.*.tmp"):
+        try:
+            old.unlink()
+        except OSError:
+            pass
+
+
 def atomic_save_tensors(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> Path:
-    """Write ``tensors`` + ``metadata`` to ``path`` via a temporary file and an atomic rename."""
+    """Write ``tensors`` + ``metadata`` to ``path`` via a temporary file in the same folder, flushed to
+    disk, renamed over the target, then the folder flushed: a crash leaves the old or the new file, never
+    a partial one, and the temporaries of earlier interrupted saves are removed first. The file gets the
+    mode the umask gives new files."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"path: {str(path)!r} is a directory, expected a file name")
     path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    _fsync_dir(path.parent)
     return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Flush a folder's entries (a rename into it) to disk, where the OS allows it."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def tensors_checksum(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order (the map files' ``checksum``
+    metadata: a flipped data bit becomes a clear error instead of a silently different map)."""
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        t = tensors[k].detach().contiguous().cpu()
+        h.update(f"{k}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 def save_ratslam(
@@ -100,7 +149,9 @@ def save_ratslam(
         "extra": json.dumps(extra_metadata or {}, sort_keys=True),
         "fields": json.dumps(slam.state_fields(), sort_keys=True),
     }
-    return atomic_save_tensors({**slam.state_dict(), **extra_tensors}, path, meta)
+    tensors = {**slam.state_dict(), **extra_tensors}
+    meta["checksum"] = tensors_checksum(tensors)
+    return atomic_save_tensors(tensors, path, meta)
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
@@ -177,6 +228,10 @@ def read_map_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, 
         raise ValueError(f"map file {str(path)!r} has incomplete metadata: {e!r}") from None
     tensors = load_tensors(path)
     if fields["format_version"] >= 2:
+        if meta.get("checksum") != tensors_checksum(tensors):
+            raise ValueError(
+                f"map file {str(path)!r} is damaged: its data do not match the checksum saved with it"
+            )
         described = fields["fields"]
         if not isinstance(described, dict):
             raise ValueError(f"map file {str(path)!r}: format_version 2 needs the 'fields' metadata")
