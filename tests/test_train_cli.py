@@ -82,6 +82,36 @@ def test_bad_config_names_the_key(tmp_path):
         run(compose_config([*FAST, "trials=1", "logger=wandb"]), tmp_path)
 
 
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("trials=abc", "trials='abc': expected an integer"),
+        ("trials=2.5", "trials=2.5: expected an integer"),
+        ("seed=1.5", "seed=1.5: expected an integer"),
+        ("seed=-1", "seed=-1: expected an integer >= 0"),
+        ("simulations=2.5", "simulations=2.5: expected an integer"),
+        ("simulations=true", "simulations=True: expected an integer"),
+        ("resume=maybe", "resume='maybe': expected true or false"),
+        ("plots=1", "plots=1: expected true or false"),
+    ],
+)
+def test_top_level_values_are_parsed_strictly_before_any_work(tmp_path, override, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        run(compose_config([*FAST, override]), tmp_path / "run")
+    assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
+def test_resume_without_a_checkpoint_says_so_and_starts_nothing(tmp_path):
+    with pytest.raises(ValueError, match="holds no checkpoint.pt: nothing to resume"):
+        run(compose_config([*FAST, "resume=true"]), tmp_path / "empty")
+    assert not (tmp_path / "empty").exists()
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    (lone / "map.safetensors").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"it has a map but no checkpoint"):
+        run(compose_config([*FAST, "resume=true"]), lone)
+
+
 @pytest.mark.parametrize("module", ["torchrl_ratslam.train", "torchrl_ratslam"])  # the README main job
 def test_cli_module_runs(tmp_path, module):
     cmd = [

@@ -84,13 +84,48 @@ def build_env(cfg: DictConfig) -> TransformedEnv:
     return TransformedEnv(base, transform)
 
 
+#: the run's top-level keys: (type, smallest value); checked strictly before any work
+_TOP_LEVEL = {
+    "seed": (int, 0),
+    "simulations": (int, 1),
+    "trials": (int, 1),
+    "checkpoint_every": (int, 1),
+    "resume": (bool, None),
+    "premap": (bool, None),
+    "progress": (bool, None),
+    "plots": (bool, None),
+}
+
+
+def check_top_level(cfg: DictConfig) -> None:
+    """Refuse top-level values of the wrong type or range before any work, naming the key (``trials=abc``,
+    ``seed=1.5`` or ``resume=maybe`` would otherwise be truncated, coerced or fail mid-run)."""
+    for key, (kind, lo) in _TOP_LEVEL.items():
+        v = cfg.get(key)
+        name = "an integer" if kind is int else "true or false"
+        if isinstance(v, bool) != (kind is bool) or not isinstance(v, kind):
+            raise ValueError(f"{key}={v!r}: expected {name}")
+        if lo is not None and v < lo:
+            raise ValueError(f"{key}={v!r}: expected an integer >= {lo}")
+
+
+def _check_resume(out: Path) -> None:
+    """``resume=true`` needs this run directory's checkpoint; a missing one is an error, not a fresh run."""
+    ckpt, map_path = out / "checkpoint.pt", out / MAP_NAME
+    if not ckpt.exists():
+        has_map = " (it has a map but no checkpoint)" if map_path.exists() else ""
+        raise ValueError(
+            f"resume=true: {str(out)!r} holds no checkpoint.pt{has_map}: nothing to resume; pass the run "
+            "directory of an earlier run (hydra.run.dir=...) or leave resume=false to start afresh"
+        )
+
+
 def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     """Build env, transform, agent and policy from ``cfg``, train, and write logs, map and figures."""
-    if int(cfg.simulations) < 1:
-        raise ValueError(f"simulations: expected >= 1, got {cfg.simulations}")
-    if int(cfg.trials) < 1:
-        raise ValueError(f"trials: expected >= 1, got {cfg.trials}")
+    check_top_level(cfg)
     out = Path(out_dir) if out_dir is not None else Path.cwd()
+    if cfg.resume:
+        _check_resume(out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.seed))
     env = build_env(cfg)
