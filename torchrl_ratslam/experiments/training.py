@@ -33,6 +33,7 @@ from torchrl_ratslam.agents.memory import (
     memory_extend,
     memory_sample,
 )
+from torchrl_ratslam.ratslam.io import fsync_dir
 
 __all__ = [
     "TrainResult",
@@ -288,7 +289,7 @@ class TrainingLoop:
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
 
     def checkpoint_state(self) -> dict:
         """What a checkpoint holds; a subclass adds its own entries to this dict."""
@@ -532,17 +533,3 @@ def read_checkpoint(path: str | os.PathLike, device: Any = "cpu") -> dict:
     if not isinstance(state, dict) or not {"agent", "memory", "escape_latency"} <= set(state):
         raise ValueError(f"checkpoint {str(path)!r} does not hold a training checkpoint")
     return state
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Flush a folder's entries (the rename of a file into it) to disk, where the OS allows it."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

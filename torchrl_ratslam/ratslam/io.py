@@ -44,6 +44,7 @@ __all__ = [
     "FORMAT_VERSION",
     "READABLE_VERSIONS",
     "atomic_save_tensors",
+    "fsync_dir",
     "read_map_file",
     "read_metadata",
     "save_ratslam",
@@ -94,11 +95,11 @@ def atomic_save_tensors(tensors: dict[str, torch.Tensor], path: str | Path, meta
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return path
 
 
-def _fsync_dir(folder: Path) -> None:
+def fsync_dir(folder: Path) -> None:
     """Flush a folder's entries (a rename into it) to disk, where the OS allows it."""
     try:
         fd = os.open(folder, os.O_RDONLY)
