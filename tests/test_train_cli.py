@@ -66,6 +66,10 @@ def test_short_run_writes_logs_map_figures_and_resumes(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "results.csv")))
     assert len(rows) == 4 and {r["trial"] for r in rows} == {"0", "1"}
     assert any(p.suffix == ".csv" for p in (tmp_path / "train").rglob("*"))  # TorchRL CSV logger
+    files = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    again = run(compose_config([*FAST, "trials=2", "simulations=2", "resume=true"]), tmp_path)
+    assert torch.equal(again.escape_latency, result.escape_latency)  # a finished run: nothing to do
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == files  # nothing on disk changed
     more = run(compose_config([*FAST, "trials=3", "simulations=2", "resume=true", "plots=false"]), tmp_path)
     assert torch.equal(more.escape_latency[:2], result.escape_latency)  # earlier trials kept
     assert bool((more.escape_latency[2] > 0).all())

@@ -33,7 +33,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ratslam.agents import build_agent, build_policy
-from torchrl_ratslam.experiments.training import TrainResult, agent_config, train
+from torchrl_ratslam.experiments.training import TrainResult, agent_config, read_checkpoint, train
 from torchrl_ratslam.ratslam import RatSLAMConfig
 from torchrl_ratslam.transforms import RatSLAMTransform, premap
 
@@ -120,12 +120,28 @@ def _check_resume(out: Path) -> None:
         )
 
 
+def _finished_result(out: Path, trials: int, simulations: int) -> TrainResult | None:
+    """The result stored in ``out``'s checkpoint when every simulation completed all ``trials`` there
+    (resuming a finished run then changes nothing on disk), else None."""
+    state = read_checkpoint(out / "checkpoint.pt")
+    done, lat = state["trials_completed"], state["escape_latency"]
+    if lat.shape[:2] != (trials, simulations) or int(done.min()) < trials:
+        return None
+    shape = (trials, simulations)
+    return TrainResult(
+        lat.reshape(shape), state["reward"].reshape(shape), state["known_states"].reshape(shape), done.clone()
+    )
+
+
 def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
     """Build env, transform, agent and policy from ``cfg``, train, and write logs, map and figures."""
     check_top_level(cfg)
     out = Path(out_dir) if out_dir is not None else Path.cwd()
     if cfg.resume:
         _check_resume(out)
+        finished = _finished_result(out, int(cfg.trials), int(cfg.simulations))
+        if finished is not None:  # nothing left to run: leave every file of the run as it is
+            return finished
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.seed))
     env = build_env(cfg)
