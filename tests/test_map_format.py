@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 from test_slam import CFG, _loop_frames
-from test_transform import _maze_env
+from test_transform import _maze_env, _walk
 
 from torchrl_ratslam.ratslam import RatSLAM
 from torchrl_ratslam.ratslam.io import read_metadata, tensors_checksum
@@ -37,21 +37,14 @@ def test_v1_slam_map_loads_and_continues_as_an_uninterrupted_run():
 def test_v1_transform_map_loads_and_continues_as_an_uninterrupted_run():
     acts = torch.randint(0, 4, (60,), generator=torch.Generator().manual_seed(6))
     ref = _maze_env("blodgett")
-    td = ref.reset()
-    ref_nodes = []
-    for a in acts:
-        td = ref.step(td.set("action", a[None]))["next"]
-        ref_nodes.append(int(td["node"]))
+    _, ref_nodes = _walk(ref, ref.reset(), acts)
     env = _maze_env("blodgett")
     td = env.reset()
     env.transform.load(V1 / "transform_blodgett.safetensors")
     robot = json.loads((V1 / "transform_blodgett_cells.json").read_text())
     for name, value in robot.items():  # put the robot where the version-1 run left it
         getattr(env.base_env.core, name)[:] = value
-    nodes = []
-    for a in acts[30:]:
-        td = env.step(td.set("action", a[None]))["next"]
-        nodes.append(int(td["node"]))
+    _, nodes = _walk(env, td, acts[30:])
     assert nodes == ref_nodes[30:]
     assert len(set(nodes)) > 3
 

@@ -252,14 +252,19 @@ def test_bad_input_errors():
         t._update(td.clone().set("odometry", torch.zeros(1, 3, 2)), torch.ones(1, dtype=torch.bool), None)
 
 
+def _walk(env, td, acts):
+    """Step ``env`` (one stream) through ``acts`` from ``td``; returns the last tensordict and the nodes."""
+    nodes = []
+    for a in acts:
+        td = env.step(td.set("action", a[None]))["next"]
+        nodes.append(int(td["node"]))
+    return td, nodes
+
+
 def test_save_load_and_state_dict_resume(tmp_path):
     acts = torch.randint(0, 4, (60,), generator=torch.Generator().manual_seed(6))
     ref = _maze_env("blodgett")
-    td = ref.reset()
-    ref_nodes = []
-    for a in acts:
-        td = ref.step(td.set("action", a[None]))["next"]
-        ref_nodes.append(int(td["node"]))
+    _, ref_nodes = _walk(ref, ref.reset(), acts)
     first = _maze_env("blodgett")
     td = first.reset()
     for a in acts[:30]:
