@@ -1,9 +1,10 @@
-"""Nothing the package reads runs code from the file: checkpoints are read with
-``torch.load(weights_only=True)``, map files are safetensors + JSON, and no module uses an unsafe
-loader."""
+"""Nothing the package reads runs code from the file: checkpoints and map files are safetensors + JSON
+(nothing is unpickled), an old pickle ``checkpoint.pt`` is refused without being opened, and no module
+uses an unsafe loader."""
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import re
@@ -12,7 +13,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_ratslam.experiments.training import read_checkpoint
+from torchrl_ratslam.agents import EpsilonGreedy, TabularSR
+from torchrl_ratslam.envs import GraphEnv
+from torchrl_ratslam.experiments.checkpoint import (
+    CheckpointError,
+    encode_tree,
+    read_checkpoint,
+    write_checkpoint,
+)
+from torchrl_ratslam.experiments.training import train
 
 PACKAGE = Path(__file__).parents[1] / "torchrl_ratslam"
 
@@ -27,33 +36,63 @@ class _Payload:
         return (os.system, (f"touch {self.marker}",))
 
 
-def test_a_malicious_checkpoint_is_refused_and_its_payload_never_runs(tmp_path):
+def _resume(run_dir: Path):
+    env = GraphEnv.open_field(3, 3, goal=8, start=0)
+    return train(
+        env,
+        TabularSR(9),
+        EpsilonGreedy(0.1),
+        trials=2,
+        max_steps=30,
+        progress=False,
+        checkpoint_dir=run_dir,
+        resume=True,
+    )
+
+
+def test_a_malicious_pickle_checkpoint_is_refused_and_its_payload_never_runs(tmp_path):
     marker = tmp_path / "pwned"
-    path = tmp_path / "checkpoint.pt"
-    torch.save({"agent": _Payload(marker), "memory": {}, "escape_latency": torch.zeros(1)}, path)
-    with pytest.raises(ValueError, match=r"checkpoint '.*checkpoint.pt' is not a torchrl-ratslam checkpoint"):
-        read_checkpoint(path)
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save(
+        {"agent": _Payload(marker), "memory": {}, "escape_latency": torch.zeros(1)}, run / "checkpoint.pt"
+    )
+    with pytest.raises(ValueError, match=r"checkpoint.pt' is a checkpoint of an earlier torchrl-ratslam"):
+        _resume(run)
+    (run / "checkpoint.pt").write_bytes(pickle.dumps(_Payload(marker)))  # a bare pickle
+    with pytest.raises(ValueError, match=r"checkpoint.pt"):
+        _resume(run)
     assert not marker.exists()
-    raw = tmp_path / "raw.pt"  # a bare pickle, not even a torch file
-    raw.write_bytes(pickle.dumps(_Payload(marker)))
-    with pytest.raises(ValueError, match="raw.pt"):
-        read_checkpoint(raw)
-    assert not marker.exists()
 
 
-def test_damaged_or_foreign_checkpoints_are_named():
-    import tempfile
+def test_the_state_tree_refuses_objects_it_would_have_to_pickle():
+    for bad in (_Payload(Path("x")), {"f": print}, [object()]):
+        with pytest.raises(CheckpointError, match="cannot save a"):
+            encode_tree(bad, {})
 
-    with tempfile.TemporaryDirectory() as d:
-        cut = Path(d) / "cut.pt"
-        torch.save({"agent": {}, "memory": {}, "escape_latency": torch.zeros(3)}, cut)
-        cut.write_bytes(cut.read_bytes()[:40])
-        with pytest.raises(ValueError, match="cut.pt"):
-            read_checkpoint(cut)
-        other = Path(d) / "weights.pt"
-        torch.save({"w": torch.zeros(2)}, other)
-        with pytest.raises(ValueError, match="does not hold a training checkpoint"):
-            read_checkpoint(other)
+
+def test_damaged_forged_or_foreign_checkpoints_are_named(tmp_path):
+    run = tmp_path / "run"
+    write_checkpoint(run, {"w": torch.arange(1000.0)}, {"map.safetensors": lambda p: p.write_bytes(b"map")})
+    pointer = json.loads((run / "checkpoint.json").read_text())
+    snap = run / pointer["snapshot"]
+    state = snap / "state.safetensors"
+    data = bytearray(state.read_bytes())
+    data[-7] ^= 0x10  # one bit of the tensor data
+    state.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"state.safetensors' is damaged \(its SHA-256"):
+        read_checkpoint(run)
+    (snap / "map.safetensors").unlink()
+    with pytest.raises(ValueError, match=r"map.safetensors' is missing"):
+        read_checkpoint(run)
+    for forged in ("../../etc", "checkpoints/../..", "/tmp"):
+        (run / "checkpoint.json").write_text(json.dumps({**pointer, "snapshot": forged}))
+        with pytest.raises(ValueError, match="is not a folder of checkpoints/"):
+            read_checkpoint(run)
+    for text in ("{", "[]", '{"format": "other"}', json.dumps({**pointer, "format_version": 99})):
+        (run / "checkpoint.json").write_text(text)
+        with pytest.raises(ValueError, match="checkpoint.json"):
+            read_checkpoint(run)
 
 
 _UNSAFE = [
@@ -75,5 +114,9 @@ def test_no_module_of_the_package_uses_an_unsafe_loader():
                 line = text.count("\n", 0, m.start()) + 1
                 found.append(f"{path.relative_to(PACKAGE.parent)}:{line}: {what}")
     assert not found, "\n".join(found)
-    loads = [p for p in PACKAGE.rglob("*.py") if "torch.load(" in p.read_text()]
-    assert [p.name for p in loads] == ["training.py"]  # the one torch.load, inside read_checkpoint
+    loads = [
+        p.name
+        for p in PACKAGE.rglob("*.py")
+        if re.search(r"torch\.load\(|import pickle|pickle\.", p.read_text())
+    ]
+    assert loads == []  # checkpoints are safetensors + JSON: the package never unpickles

@@ -56,7 +56,7 @@ def test_short_run_writes_logs_map_figures_and_resumes(tmp_path):
     assert bool((result.escape_latency > 0).all()) and bool((result.escape_latency <= 40).all())
     for name in (
         "results.csv",
-        "checkpoint.pt",
+        "checkpoint.json",
         "map.safetensors",
         "learning_curve.png",
         "experience_map.png",
@@ -106,13 +106,13 @@ def test_top_level_values_are_parsed_strictly_before_any_work(tmp_path, override
 
 
 def test_resume_without_a_checkpoint_says_so_and_starts_nothing(tmp_path):
-    with pytest.raises(ValueError, match="holds no checkpoint.pt: nothing to resume"):
+    with pytest.raises(ValueError, match="nothing to resume: .* holds no checkpoint.json"):
         run(compose_config([*FAST, "resume=true"]), tmp_path / "empty")
     assert not (tmp_path / "empty").exists()
     lone = tmp_path / "lone"
     lone.mkdir()
     (lone / "map.safetensors").write_bytes(b"")
-    with pytest.raises(ValueError, match=r"it has a map but no checkpoint"):
+    with pytest.raises(ValueError, match=r"it has a map.safetensors but no checkpoint"):
         run(compose_config([*FAST, "resume=true"]), lone)
 
 

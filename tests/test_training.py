@@ -15,16 +15,20 @@ from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ratslam.agents import DynaDSR, DynaQ, EpsilonGreedy, Greedy, TabularSR, TrueExploration
 from torchrl_ratslam.agents.memory import make_fifo_buffer
-from torchrl_ratslam.experiments.training import train
+from torchrl_ratslam.envs.run_state import RunState
+from torchrl_ratslam.experiments.checkpoint import read_checkpoint
+from torchrl_ratslam.experiments.training import TrainingLoop, train
 
 # actions: 0 right, 1 up, 2 left, 3 down
 _MOVES = torch.tensor([1, 0, -1, 0])
 
 
-class ChainGraphEnv(EnvBase):
+class ChainGraphEnv(RunState, EnvBase):
     """Deterministic chain of ``n`` nodes (start 0, goal n-1). Right/left move along the chain, up/down
     are blocked (self-loops). Emits ``node``, ``num_nodes`` (nodes discovered so far, in order),
     ``known_action_mask`` (tried), ``possible_action_mask`` (untried, not blocked), ``action_mask``."""
+
+    RUN_STATE = ("_pos", "_disc", "_tried")  # what an exact resume needs
 
     def __init__(
         self,
@@ -196,7 +200,7 @@ def test_checkpoint_resume_continues_trials(tmp_path):
         progress=False,
         checkpoint_dir=tmp_path,
     )
-    assert (tmp_path / "checkpoint.pt").exists()
+    assert (tmp_path / "checkpoint.json").exists() and not (tmp_path / "checkpoint.pt").exists()
     agent2 = TabularSR(5, alpha=0.5)
     resumed = train(
         ChainGraphEnv(5),
@@ -279,8 +283,8 @@ def test_resume_after_an_interruption_equals_an_uninterrupted_run(tmp_path, make
             on_trial_end=interrupt,
             **kw,
         )
-    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    assert saved["trials_completed"].tolist() == [3] and saved["escape_latency"][3:].eq(-1).all()
+    saved = read_checkpoint(tmp_path)[0]["stats"]
+    assert saved["done"].tolist() == [3] and saved["lat"][3:].eq(-1).all()
     agent = make_agent()
     resumed = train(
         ChainGraphEnv(5), agent, EpsilonGreedy(0.3, seed=4), checkpoint_dir=tmp_path, resume=True, **kw
@@ -329,3 +333,50 @@ def test_training_loop_subclass_hooks_and_train_agree():
     )
     assert sum(len(c["trial"]) for c in calls) == 8  # the callback still runs
     assert loop.checkpoint_state()["ended"] == loop.ended
+
+
+class _KilledLoop(TrainingLoop):
+    """Stops (as kill -9 would: nothing after it runs) at its ``kill_at``-th env step."""
+
+    kill_at = 0
+
+    def step(self, data):
+        self.steps_seen = getattr(self, "steps_seen", 0) + 1
+        if self.steps_seen == self.kill_at:
+            raise _Interrupt("killed")
+        super().step(data)
+
+
+@pytest.mark.parametrize("kill_at", [3, 17, 29, 44, 58])
+def test_mid_trial_resume_of_out_of_step_simulations_is_exact(tmp_path, kill_at):
+    """B = 2 simulations whose trials end at different steps, stopped at an arbitrary step (mid-trial for
+    at least one of them, before the first checkpoint for kill_at=3) and resumed from the last checkpoint:
+    statistics, agent and memory equal those of the uninterrupted run."""
+    kw = dict(trials=6, max_steps=30, progress=False, replays_per_step=1)
+
+    def parts():
+        return (
+            ChainGraphEnv(6, batch_size=(2,)),
+            DynaQ(6, batch_size=(2,), alpha=0.5),
+            EpsilonGreedy(0.4, seed=3),
+        )
+
+    full_env, full_agent, pol = parts()
+    full = TrainingLoop(full_env, full_agent, pol, **kw)
+    full_result = full.run()
+    assert (full_result.escape_latency[:, 0] != full_result.escape_latency[:, 1]).any()  # out of step
+    env, agent, pol = parts()
+    killed = _KilledLoop(env, agent, pol, checkpoint_dir=tmp_path, **kw)
+    killed.kill_at = kill_at
+    with pytest.raises(_Interrupt):
+        killed.run()
+    env, agent, pol = parts()
+    resumed = TrainingLoop(env, agent, pol, checkpoint_dir=tmp_path, resume=True, **kw)
+    result = resumed.run()
+    assert result.escape_latency.tolist() == full_result.escape_latency.tolist()
+    assert torch.equal(result.reward, full_result.reward)
+    assert torch.equal(result.known_states, full_result.known_states)
+    for key, value in full_agent.state_dict().items():
+        assert torch.equal(agent.state_dict()[key], value), key
+    for key, value in full.memory.storage.table.state_dict().items():
+        assert torch.equal(resumed.memory.storage.table.state_dict()[key], value), key

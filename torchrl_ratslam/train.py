@@ -6,12 +6,15 @@
 
 The env (``conf/env``) is wrapped in a :class:`~torchrl_ratslam.transforms.RatSLAMTransform` built from
 ``conf/ratslam`` (a full RatSLAMConfig), the agent (``conf/agent``) and policy (``conf/policy``) come
-from :mod:`torchrl_ratslam.agents`, and :func:`~torchrl_ratslam.experiments.training.train` runs the trials
-through ``torchrl.collectors.Collector`` and the (state, action) table replay memory. The run directory
-receives ``train/`` (TorchRL CSV logs of escape latency, reward and known states per trial),
-``results.csv`` (one row per simulation and trial), ``checkpoint.pt`` (agent, memory, counters),
-``map.safetensors`` (the RatSLAM map and topology graph) and figures: ``learning_curve.png``,
-``experience_map.png``, ``sr_matrix.png``. ``resume=true hydra.run.dir=<that directory>`` continues a run.
+from :mod:`torchrl_ratslam.agents`, and :class:`~torchrl_ratslam.experiments.training.TrainingLoop` runs the
+trials through ``torchrl.collectors.Collector`` and the replay memory (``agent.memory``: table or fifo).
+The run directory receives ``run.json`` (the run's config and overrides, written first), ``train/``
+(TorchRL CSV logs of escape latency, reward and known states per trial), ``results.csv`` (one row per
+simulation and trial), ``checkpoint.json`` + ``checkpoints/<n>/`` (one consistent snapshot of the run,
+safetensors + JSON, see :mod:`~torchrl_ratslam.experiments.checkpoint`), ``map.safetensors`` (the
+RatSLAM map and topology graph) and figures: ``learning_curve.png``, ``experience_map.png``,
+``sr_matrix.png``. ``resume=true hydra.run.dir=<that directory>`` continues a run exactly, with its own
+recorded overrides (:mod:`~torchrl_ratslam.experiments.run_record`).
 
 Example:
     >>> from torchrl_ratslam.train import compose_config, run
@@ -22,7 +25,6 @@ Example:
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +35,18 @@ from torchrl.envs import TransformedEnv
 from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ratslam.agents import build_agent, build_policy
-from torchrl_ratslam.experiments.training import TrainResult, agent_config, read_checkpoint, train
+from torchrl_ratslam.agents.factory import build_memory, policy_config
+from torchrl_ratslam.experiments.checkpoint import has_checkpoint, read_checkpoint
+from torchrl_ratslam.experiments.run_record import (
+    RESUMABLE_CHANGES,
+    config_differences,
+    merged_overrides,
+    read_run_record,
+    results_csv,
+    write_if_changed,
+    write_run_record,
+)
+from torchrl_ratslam.experiments.training import TrainingLoop, TrainResult, agent_config
 from torchrl_ratslam.ratslam import RatSLAMConfig
 from torchrl_ratslam.transforms import RatSLAMTransform, premap
 
@@ -97,6 +110,40 @@ _TOP_LEVEL = {
 }
 
 
+#: ``transform.*`` keys: (type, smallest value, choices)
+_TRANSFORM = {
+    "max_nodes": (int, 1, None),
+    "min_range": (float, 0.0, None),
+    "min_move": (float, 0.0, None),
+    "view_frames": (str, None, ("last", "all")),
+    "clear_on_reset": (bool, None, None),
+}
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Validate the whole run config before any work, each error naming its key: the top-level values,
+    ``transform.*``, and the ``agent``, ``policy`` and ``ratslam`` groups (the env group is checked by its
+    own factory when the env is built, before training starts)."""
+    check_top_level(cfg)
+    t = cfg.get("transform")
+    unknown = sorted(set(t or {}) - set(_TRANSFORM))
+    if unknown:
+        raise ValueError(f"transform: unknown key(s) {unknown}; expected some of {sorted(_TRANSFORM)}")
+    for key, (kind, lo, choices) in _TRANSFORM.items():
+        v = t.get(key)
+        ok = isinstance(v, kind) and not (kind is not bool and isinstance(v, bool))
+        if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            ok = True
+        if not ok or (lo is not None and not v >= lo) or (choices is not None and v not in choices):
+            what = {int: f"an integer >= {lo}", float: f"a number >= {lo}", bool: "true or false"}.get(
+                kind, f"one of {choices}"
+            )
+            raise ValueError(f"transform.{key}={v!r}: expected {what}")
+    agent_config(cfg.agent)
+    policy_config(cfg.policy)
+    RatSLAMConfig.from_dict(OmegaConf.to_container(cfg.ratslam, resolve=True))
+
+
 def check_top_level(cfg: DictConfig) -> None:
     """Refuse top-level values of the wrong type or range before any work, naming the key (``trials=abc``,
     ``seed=1.5`` or ``resume=maybe`` would otherwise be truncated, coerced or fail mid-run)."""
@@ -109,65 +156,81 @@ def check_top_level(cfg: DictConfig) -> None:
             raise ValueError(f"{key}={v!r}: expected an integer >= {lo}")
 
 
-def _check_resume(out: Path) -> None:
-    """``resume=true`` needs this run directory's checkpoint; a missing one is an error, not a fresh run."""
-    ckpt, map_path = out / "checkpoint.pt", out / MAP_NAME
-    if not ckpt.exists():
-        has_map = " (it has a map but no checkpoint)" if map_path.exists() else ""
-        raise ValueError(
-            f"resume=true: {str(out)!r} holds no checkpoint.pt{has_map}: nothing to resume; pass the run "
-            "directory of an earlier run (hydra.run.dir=...) or leave resume=false to start afresh"
-        )
-
-
 def _finished_result(out: Path, trials: int, simulations: int) -> TrainResult | None:
-    """The result stored in ``out``'s checkpoint when every simulation completed all ``trials`` there
-    (resuming a finished run then changes nothing on disk), else None."""
-    state = read_checkpoint(out / "checkpoint.pt")
-    done, lat = state["trials_completed"], state["escape_latency"]
+    """The result stored in ``out``'s checkpoint when every simulation completed all ``trials`` there,
+    else None (also without a checkpoint yet)."""
+    if not has_checkpoint(out):
+        return None
+    state, files = read_checkpoint(out)
+    stats = state.get("stats", {})
+    done, lat = stats.get("done"), stats.get("lat")
+    if not isinstance(done, torch.Tensor) or not isinstance(lat, torch.Tensor):
+        raise ValueError(f"resume=true: the checkpoint in {str(out)!r} holds no trial tables")
     if lat.shape[:2] != (trials, simulations) or int(done.min()) < trials:
         return None
     shape = (trials, simulations)
     return TrainResult(
-        lat.reshape(shape), state["reward"].reshape(shape), state["known_states"].reshape(shape), done.clone()
+        lat.reshape(shape), stats["rew"].reshape(shape), stats["known"].reshape(shape), done.clone()
     )
 
 
-def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
-    """Build env, transform, agent and policy from ``cfg``, train, and write logs, map and figures."""
-    check_top_level(cfg)
+def resume_config(out: Path, overrides: list[str]) -> tuple[DictConfig, list[str]]:
+    """The config of the run in ``out`` (its recorded overrides, updated by ``overrides``) and the merged
+    overrides; for ``resume=true`` from the command line."""
+    merged = merged_overrides(read_run_record(out), overrides)
+    return compose_config([*merged, "resume=true"]), merged
+
+
+def _group_seed(group_seed: Any, run_seed: int) -> int:
+    """A group's own seed (``agent.seed``, ``policy.seed``) when set, else the run's."""
+    return int(run_seed) if group_seed is None else int(group_seed)
+
+
+def run(
+    cfg: DictConfig, out_dir: str | Path | None = None, overrides: list[str] | None = None
+) -> TrainResult:
+    """Build env, transform, agent and policy from ``cfg``, train, and write logs, map and figures.
+    ``overrides`` (the command line, recorded in the checkpoint for ``resume=true``) defaults to none."""
+    check_config(cfg)
     out = Path(out_dir) if out_dir is not None else Path.cwd()
+    config = OmegaConf.to_container(cfg, resolve=True)
     if cfg.resume:
-        _check_resume(out)
+        diff = config_differences(read_run_record(out)["config"], config)
+        if diff:
+            raise ValueError(
+                f"resume=true: the config differs from the one {str(out)!r} was started with (only "
+                f"{', '.join(RESUMABLE_CHANGES)} may change): " + "; ".join(diff)
+            )
         finished = _finished_result(out, int(cfg.trials), int(cfg.simulations))
-        if finished is not None:  # nothing left to run: leave every file of the run as it is
+        if finished is not None:  # nothing left to run: files are left as they are (or repaired)
+            write_if_changed(out / "results.csv", results_csv(finished.rows()))
             return finished
-    out.mkdir(parents=True, exist_ok=True)
+    elif has_checkpoint(out):
+        raise ValueError(
+            f"{str(out)!r} already holds a run with a checkpoint: resume=true continues it; pass another "
+            "hydra.run.dir to start afresh"
+        )
+    write_run_record(out, config, list(overrides or []))
     torch.manual_seed(int(cfg.seed))
     env = build_env(cfg)
     transform = env.transform
-    map_path = out / MAP_NAME
-    if bool(cfg.resume) and map_path.exists():
-        env.reset()
-        transform.load(map_path)
-    elif bool(cfg.premap):
+    if bool(cfg.premap) and not bool(cfg.resume):
         premap(env, progress=bool(cfg.progress))
     B = int(cfg.simulations)
     a_cfg = agent_config(cfg.agent)
-    agent = build_agent(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=int(cfg.seed))
-    policy = build_policy(cfg.policy, seed=int(cfg.seed))
+    agent = build_agent(
+        cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=_group_seed(cfg.agent.seed, cfg.seed)
+    )
+    policy = build_policy(cfg.policy, seed=_group_seed(cfg.policy.seed, cfg.seed))
+    memory = build_memory(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=0)
     logger = _logger(str(cfg.get("logger", "csv")), out)
-
-    def save_map(_info: dict) -> None:
-        transform.save(map_path)
-
-    result = train(
+    loop = TrainingLoop(
         env,
         agent,
         policy,
         trials=int(cfg.trials),
         max_steps=None,
-        replay_batch_size=a_cfg.replay_batch_size,
+        memory=memory,
         replays_per_step=a_cfg.replays_per_step,
         logger=logger,
         checkpoint_dir=out,
@@ -175,23 +238,14 @@ def run(cfg: DictConfig, out_dir: str | Path | None = None) -> TrainResult:
         resume=bool(cfg.resume),
         progress=bool(cfg.progress),
         seed=int(cfg.seed),
-        on_trial_end=save_map,
     )
-    transform.save(map_path)
-    _write_results(result, out / "results.csv")
+    result = loop.run()
+    transform.save(out / MAP_NAME)
+    write_if_changed(out / "results.csv", results_csv(result.rows()))
     if bool(cfg.plots):
         _figures(cfg, env, agent, result, out)
     env.close()
     return result
-
-
-def _write_results(result: TrainResult, path: Path) -> None:
-    """``results.csv``: one row per simulation and completed trial (:meth:`TrainResult.rows`)."""
-    with open(path, "w", newline="") as f:
-        rows = result.rows()
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["env", "trial"])
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def _logger(kind: str, out: Path):
@@ -251,8 +305,12 @@ def main(cfg: DictConfig) -> None:
     """CLI entry point (hydra): ``python -m torchrl_ratslam.train [overrides]``."""
     from hydra.core.hydra_config import HydraConfig
 
-    out = Path(HydraConfig.get().runtime.output_dir)
-    result = run(cfg, out)
+    hc = HydraConfig.get()
+    out = Path(hc.runtime.output_dir)
+    overrides = [o for o in hc.overrides.task if o.split("=", 1)[0].lstrip("+~") != "resume"]
+    if cfg.get("resume") is True:  # the run's own overrides first, then today's
+        cfg, overrides = resume_config(out, overrides)
+    result = run(cfg, out, overrides=overrides)
     lat = result.escape_latency.double()
     lat[lat < 0] = float("nan")
     per_trial = lat.reshape(lat.shape[0], -1).nanmean(1)

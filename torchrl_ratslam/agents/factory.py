@@ -84,7 +84,7 @@ class AgentConfig:
         "known", "table: replay the states known so far | all (max_nodes states, CoBeL-RL)", REPLAY_STATES
     )
     unvisited_terminal: bool = _field(False, "table: unvisited pairs count as terminal (CoBeL-RL)")
-    seed: int = _field(0, "seed of agent 0 (agent b: seed + b)")
+    seed: int | None = _field(None, "seed of agent 0 (agent b: seed + b); null: the run's seed (0 alone)")
     max_nodes: int = _field(64, "node capacity of the dqn network (no growth) and of the training run", lo=1)
 
     def __post_init__(self) -> None:
@@ -108,7 +108,7 @@ class PolicyConfig:
     decay: float = _field(0.98, "inhibition_greedy: I <- decay * I every step", lo=0.0, hi=1.0)
     tau: float | None = _field(None, "true-exploration probability; null: off", lo=0.0, hi=1.0)
     mask_key: str = _field("action_mask", "tensordict key of the boolean action mask")
-    seed: int = _field(0, "seed of row 0 (row b: seed + b)")
+    seed: int | None = _field(None, "seed of row 0 (row b: seed + b); null: the run's seed (0 alone)")
     max_nodes: int = _field(64, "inhibition_greedy: initial node capacity of I", lo=1)
 
     def __post_init__(self) -> None:
@@ -156,7 +156,7 @@ def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = No
     """Agent from a hydra ``agent`` node: ``n_states`` initial capacity, ``batch_size`` () or (B,) agents,
     ``seed`` overrides ``cfg.seed`` (agent b uses ``seed + b``)."""
     c = agent_config(cfg)
-    s = c.seed if seed is None else int(seed)
+    s = int(seed) if seed is not None else (c.seed or 0)
     common = {"batch_size": batch_size, "device": device}
     # null fields: the agent class's own default
     class_default = {k: v for k, v in (("ignore_terminal", c.ignore_terminal),) if v is not None}
@@ -201,7 +201,7 @@ def build_agent(cfg: Any, n_states: int, *, batch_size=(), seed: int | None = No
 def build_policy(cfg: Any, *, seed: int | None = None) -> ActionPolicy:
     """Policy from a hydra ``policy`` node (``seed`` overrides ``cfg.seed``; row b uses ``seed + b``)."""
     c = policy_config(cfg)
-    s = c.seed if seed is None else int(seed)
+    s = int(seed) if seed is not None else (c.seed or 0)
     kw = {"seed": s, "mask_key": c.mask_key}
     if c.name == "greedy":
         pol: ActionPolicy = Greedy(**kw)

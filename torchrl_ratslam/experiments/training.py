@@ -12,6 +12,7 @@ that finished ``trials`` trials is frozen (no more memory writes or updates) unt
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -22,6 +23,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import OneHot
+from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
 from torchrl_ratslam.agents.factory import agent_config, build_agent, build_memory, build_policy
@@ -33,7 +35,14 @@ from torchrl_ratslam.agents.memory import (
     memory_extend,
     memory_sample,
 )
-from torchrl_ratslam.ratslam.io import fsync_dir
+from torchrl_ratslam.experiments.checkpoint import (
+    LEGACY_NAME,
+    CheckpointError,
+    has_checkpoint,
+    read_checkpoint,
+    read_pointer,
+    write_checkpoint,
+)
 
 __all__ = [
     "TrainResult",
@@ -45,7 +54,8 @@ __all__ = [
     "agent_config",
 ]
 
-CHECKPOINT_NAME = "checkpoint.pt"
+#: the RatSLAM map's file inside a checkpoint snapshot
+MAP_FILE = "map.safetensors"
 
 
 @dataclass
@@ -84,15 +94,16 @@ def _action_encoding(env) -> str:
 class TrainingLoop:
     """The trial loop behind :func:`train`, one method per step (see the module docstring).
 
-    :meth:`run` reads as the sequence: :meth:`resume_from_checkpoint`, seed the env, then for every
-    collector batch :meth:`step` (:meth:`learn`: memory write, online update, replays; then
-    :meth:`account_trials`), :meth:`log_trials` and :meth:`checkpoint_if_due`, and finally :meth:`result`.
+    :meth:`run` reads as the sequence: :meth:`read_resume_state`, seed the env, build the collector,
+    :meth:`load_checkpoint_state` (when resuming), then for every collector batch :meth:`step`
+    (:meth:`learn`: memory write, online update, replays; then :meth:`account_trials`),
+    :meth:`log_trials` and :meth:`checkpoint_if_due`, and finally :meth:`result`.
 
     Extension points for subclasses (e.g. experiments that change the task between trials):
 
     * :meth:`on_trial_end` is called once per batch of trials that just ended (default: the
       ``on_trial_end`` callback);
-    * :meth:`checkpoint_state` / :meth:`load_checkpoint_state` add entries to ``checkpoint.pt``;
+    * :meth:`checkpoint_state` / :meth:`load_checkpoint_state` add entries to the checkpoint;
     * :meth:`log_trials` writes the per-trial scalars of completed trials.
 
     Args:
@@ -109,8 +120,15 @@ class TrainingLoop:
         logger: a TorchRL logger (e.g. ``torchrl.record.loggers.csv.CSVLogger``): per trial
             ``escape_latency``, ``reward``, ``known_states`` (means over simulations), ``env{b}/...`` if
             ``log_per_env``.
-        checkpoint_dir: where ``checkpoint.pt`` is written every ``checkpoint_every`` trials;
-            ``resume=True`` continues from it (agent, policy, memory, random streams, trial counters).
+        checkpoint_dir: where the checkpoint (``checkpoint.json`` + ``checkpoints/<n>/``, safetensors +
+            JSON, see :mod:`~torchrl_ratslam.experiments.checkpoint`) is written every ``checkpoint_every``
+            trials completed by every simulation, and after the last; ``resume=True`` continues from it
+            exactly (a folder without one: a fresh start). The snapshot is taken between two env steps:
+            agent with its policy and random streams, memory, trial tables with the running trials, the
+            torch random state, the RatSLAM map, the collector's pending observation and the base env's
+            ``run_state()`` (an env with ``run_state()`` / ``load_run_state(state)``, as the package's
+            envs have, resumes exactly; one without resumes with the restored observation but its own
+            internal state as the fresh collector's reset left it).
         seed: seeds the env (``env.set_seed``) when given. memory_seed: seed of the replay sampler.
         on_trial_end: called with ``{"env": (k,), "trial": (k,), "escape_latency": (k,), "reward": (k,),
             "known_states": (k,)}`` for the trials that just ended.
@@ -166,7 +184,8 @@ class TrainingLoop:
         self.table_memory = is_table_buffer(self.memory)
         self.replays_per_step = int(replays_per_step)
         self.logger, self.log_per_env = logger, log_per_env
-        self.checkpoint_path = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
+        self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+        self.checkpoint_info: dict[str, Any] = {}  # extra JSON for checkpoint.json (e.g. the run's config)
         self.checkpoint_every = int(checkpoint_every)
         self.resume, self.progress, self.seed = resume, progress, seed
         self.trial_end_callback = on_trial_end
@@ -174,6 +193,7 @@ class TrainingLoop:
         self.logged = 0  # trials [0, logged) of every simulation are logged
         self.checkpointed = 0  # ... and saved in the checkpoint
         self.bar = None
+        self.collector: Collector | None = None
 
     def _table_memory(self, replay_batch_size: int, memory_seed: int):
         table = TransitionTable(
@@ -183,25 +203,28 @@ class TrainingLoop:
 
     # ------------------------------------------------------------------------------------- the loop
     def run(self) -> TrainResult:
-        """Resume, seed the env, run the collector until every simulation finished its trials."""
-        self.resume_from_checkpoint()
+        """Read the checkpoint (``resume``), seed the env, build the collector, restore the snapshot into
+        it, then run the collector until every simulation finished its trials."""
+        resumed = self.read_resume_state()
         if self.seed is not None:
             self.env.set_seed(int(self.seed))
         with self._acting_with_env_encoding():
-            collector = self._collector()
-            self.logged = self.checkpointed = self.completed_by_all()
+            self.collector = self._collector()
+            if resumed is not None:
+                self.load_checkpoint_state(*resumed)
+            else:
+                self.logged = self.checkpointed = self.completed_by_all()
+            if self.resume:
+                _trim_logs(self.logger, self.logged)
             self.bar = self._progress_bar()
             try:
-                for data in collector:
-                    if self.finished:
-                        break
-                    self.step(data)
+                batches = iter(self.collector)
+                while not self.finished:
+                    self.step(next(batches))
                     self.log_trials()
                     self.checkpoint_if_due()
-                    if self.finished:
-                        break
             finally:
-                collector.shutdown()
+                self.collector.shutdown()
                 self.bar.close()
         return self.result()
 
@@ -269,59 +292,78 @@ class TrainingLoop:
         """Save every ``checkpoint_every`` trials completed by all simulations, and after the last one."""
         completed = self.completed_by_all()
         due = completed - self.checkpointed >= self.checkpoint_every or completed == self.trials
-        if self.checkpoint_path is not None and due and completed > self.checkpointed:
-            self.save_checkpoint()
+        if self.checkpoint_dir is not None and due and completed > self.checkpointed:
             self.checkpointed = completed
+            self.save_checkpoint()
 
     def save_checkpoint(self) -> None:
-        """Write :meth:`checkpoint_state` to ``checkpoint.pt`` atomically: a temporary file in the same
-        folder, flushed to disk, renamed over the old checkpoint, then the folder flushed too (a crash
-        leaves the old or the new checkpoint, never a partial one)."""
-        path = self.checkpoint_path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        try:
-            with open(tmp, "wb") as f:
-                torch.save(self.checkpoint_state(), f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        fsync_dir(path.parent)
+        """Write :meth:`checkpoint_state` (and the RatSLAM map, when the env has a
+        :class:`~torchrl_ratslam.transforms.RatSLAMTransform`) as one checkpoint of ``checkpoint_dir``,
+        atomically (:func:`~torchrl_ratslam.experiments.checkpoint.write_checkpoint`): killed at any
+        moment, the folder holds the old or the new snapshot, whole."""
+        transform = _ratslam_transform(self.env)
+        files = {MAP_FILE: transform.save} if transform is not None and transform.slam is not None else {}
+        info = {
+            "trials": self.trials,
+            "simulations": self.n_env,
+            "trials_completed": self.stats.done.tolist(),
+            **self.checkpoint_info,
+        }
+        write_checkpoint(self.checkpoint_dir, self.checkpoint_state(), files, info)
 
     def checkpoint_state(self) -> dict:
-        """What a checkpoint holds; a subclass adds its own entries to this dict."""
+        """What a checkpoint holds: one consistent snapshot between two env steps (agent with its policy
+        and random streams, replay memory, trial tables including the running trials, the torch random
+        state, the env's own run state and the collector's pending observation). A subclass adds its own
+        entries to this dict (tensors, numbers, strings and containers of them)."""
         return {
             "agent": self.agent.state_dict(),
             "memory": self.memory.state_dict(),
-            "escape_latency": self.stats.lat,
-            "reward": self.stats.rew,
-            "known_states": self.stats.known,
-            "trials_completed": self.stats.done,
+            "stats": self.stats.state(),
+            "loop": {
+                "trials": self.trials,
+                "n_env": self.n_env,
+                "logged": self.logged,
+                "checkpointed": self.checkpointed,
+            },
+            "rng": {"torch": torch.get_rng_state()},
+            "env": _env_run_state(self.env),
+            "carrier": _carrier_state(self.collector),
         }
 
-    def resume_from_checkpoint(self) -> None:
-        """With ``resume=True`` and an existing ``checkpoint.pt``, continue from it."""
-        path = self.checkpoint_path
-        if self.resume and path is not None and path.exists():
-            self.load_checkpoint_state(read_checkpoint(path, self.agent.device))
-
-    def load_checkpoint_state(self, state: dict) -> None:
-        """Restore agent, memory and trial statistics from :meth:`checkpoint_state`'s dict."""
-        self.agent.load_state_dict(state["agent"])
-        self.memory.load_state_dict(state["memory"])
-        t_saved, n_saved = state["escape_latency"].shape[:2]
-        if t_saved > self.trials or n_saved != self.n_env:
-            raise ValueError(
-                f"checkpoint {self.checkpoint_path} holds {t_saved} trials x {n_saved} "
+    def read_resume_state(self) -> tuple[dict, dict] | None:
+        """With ``resume=True``: the checkpoint of ``checkpoint_dir`` (state, extra file paths), read and
+        checked before anything is built; None when there is none yet (a fresh start)."""
+        if not self.resume or self.checkpoint_dir is None:
+            return None
+        if not has_checkpoint(self.checkpoint_dir):
+            if (self.checkpoint_dir / LEGACY_NAME).exists():
+                read_pointer(self.checkpoint_dir)  # an old pickle checkpoint.pt is refused, not ignored
+            return None
+        state, files = read_checkpoint(self.checkpoint_dir)
+        loop = state.get("loop")
+        if not isinstance(loop, dict) or not {"trials", "n_env", "logged", "checkpointed"} <= set(loop):
+            raise CheckpointError(f"checkpoint in {str(self.checkpoint_dir)!r} holds no training-loop state")
+        if int(loop["n_env"]) != self.n_env or int(loop["trials"]) > self.trials:
+            raise CheckpointError(
+                f"checkpoint in {str(self.checkpoint_dir)!r} holds {loop['trials']} trials x {loop['n_env']} "
                 f"envs; cannot resume into trials={self.trials} with {self.n_env} envs"
             )
-        self.stats.lat[:t_saved] = state["escape_latency"]
-        self.stats.rew[:t_saved] = state["reward"]
-        self.stats.known[:t_saved] = state["known_states"]
-        self.stats.done = state["trials_completed"].clone()
+        return state, files
+
+    def load_checkpoint_state(self, state: dict, files: dict | None = None) -> None:
+        """Restore :meth:`checkpoint_state`'s dict (and the map file among ``files``) after the collector
+        was built: the env and the collector continue exactly where the snapshot was taken."""
+        self.agent.load_state_dict(state["agent"])
+        self.memory.load_state_dict(state["memory"])
+        self.stats.load_state(state["stats"], self.trials, f"checkpoint in {str(self.checkpoint_dir)!r}")
+        self.logged, self.checkpointed = int(state["loop"]["logged"]), int(state["loop"]["checkpointed"])
+        torch.set_rng_state(state["rng"]["torch"])
+        transform = _ratslam_transform(self.env)
+        if transform is not None and MAP_FILE in (files or {}):
+            transform.load(files[MAP_FILE])
+        _load_env_run_state(self.env, state.get("env"))
+        _load_carrier_state(self.collector, state.get("carrier"))
 
     # ---------------------------------------------------------------------------------- helpers
     def result(self) -> TrainResult:
@@ -487,6 +529,45 @@ class _TrialStats:
             reward_sum=torch.zeros(n_env, dtype=torch.float64),
         )
 
+    def state(self) -> dict[str, torch.Tensor]:
+        """Every table and running counter (for checkpoints)."""
+        return {k: getattr(self, k).clone() for k in self.__dataclass_fields__}
+
+    def load_state(self, state: dict, trials: int, where: str) -> None:
+        """Install :meth:`state` of a run with at most ``trials`` trials (the tables are extended to
+        ``trials`` rows); checked first, so a mismatch changes nothing."""
+        n_env = self.done.shape[0]
+        want = {
+            "lat": torch.int64,
+            "rew": torch.float32,
+            "known": torch.int64,
+            "done": torch.int64,
+            "steps": torch.int64,
+            "reward_sum": torch.float64,
+        }
+        for key, dtype in want.items():
+            v = state.get(key)
+            table = key in ("lat", "rew", "known")
+            ok = (
+                isinstance(v, torch.Tensor)
+                and v.dtype == dtype
+                and (
+                    (v.dim() == 2 and v.shape[1] == n_env and v.shape[0] <= trials)
+                    if table
+                    else v.shape == (n_env,)
+                )
+            )
+            if not ok:
+                raise CheckpointError(
+                    f"{where}: trial table 'stats.{key}' is missing or of the wrong shape/dtype"
+                )
+        for key in want:
+            v = state[key]
+            if key in ("lat", "rew", "known"):
+                getattr(self, key)[: v.shape[0]] = v
+            else:
+                setattr(self, key, v.clone())
+
     def account(
         self, data, active: torch.Tensor, n_known: torch.Tensor, on_trial_end: Callable[[dict], None]
     ) -> int:
@@ -519,17 +600,81 @@ class _TrialStats:
         return int(envs.numel())
 
 
-def read_checkpoint(path: str | os.PathLike, device: Any = "cpu") -> dict:
-    """The dict of a ``checkpoint.pt``, read with ``torch.load(weights_only=True)``: tensors, numbers,
-    strings and containers only, so a file from elsewhere cannot run code (a pickled object or
-    function is refused). Raises ``ValueError`` naming the file when it is not a checkpoint."""
+# ------------------------------------------------------------------------------ snapshot helpers
+def _ratslam_transform(env):
+    """The env's RatSLAMTransform, or None."""
+    from torchrl_ratslam.transforms import find_ratslam_transform
+
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # UnpicklingError for foreign objects, RuntimeError / EOFError for damage
-        raise ValueError(
-            f"checkpoint {str(path)!r} is not a torchrl-ratslam checkpoint or is damaged "
-            f"(only tensors, numbers, strings and containers are read): {type(e).__name__}: {e}"
-        ) from None
-    if not isinstance(state, dict) or not {"agent", "memory", "escape_latency"} <= set(state):
-        raise ValueError(f"checkpoint {str(path)!r} does not hold a training checkpoint")
-    return state
+        return find_ratslam_transform(env)
+    except ValueError:
+        return None
+
+
+def _base_env(env):
+    return env.base_env if isinstance(env, TransformedEnv) else env
+
+
+def _env_run_state(env) -> dict | None:
+    """The base env's ``run_state()`` (positions, step counters, random generator: what an exact resume
+    needs), or None for an env without one (it then resumes with fresh episodes, see ``TrainingLoop``)."""
+    base = _base_env(env)
+    get = getattr(base, "run_state", None)
+    if get is None:
+        warnings.warn(
+            f"{type(base).__name__} has no run_state(): a resumed run restarts from the checkpoint with the "
+            "env's internal state (positions, random generator) as a fresh reset leaves it, so it is not "
+            "exact; give the env run_state() / load_run_state(state) for an exact resume",
+            stacklevel=3,
+        )
+        return None
+    return get()
+
+
+def _load_env_run_state(env, state: dict | None) -> None:
+    base = _base_env(env)
+    if state is None:
+        return
+    load = getattr(base, "load_run_state", None)
+    if load is None:
+        raise CheckpointError(
+            f"the checkpoint holds an env run state but {type(base).__name__} has no load_run_state()"
+        )
+    load(state)
+
+
+def _carrier_state(collector: Collector | None) -> dict | None:
+    """The collector's pending observation (what the policy acts on next), as nested tensors."""
+    carrier = getattr(collector, "_carrier", None)
+    if carrier is None:
+        return None
+    return {
+        "/".join(k if isinstance(k, tuple) else (k,)): v
+        for k, v in carrier.items(include_nested=True, leaves_only=True)
+    }
+
+
+def _load_carrier_state(collector: Collector, state: dict | None) -> None:
+    """Put a saved pending observation back into a fresh collector (built with a reset, which the env's
+    restored run state and map have replaced)."""
+    if state is None:
+        return
+    carrier = getattr(collector, "_carrier", None)
+    if carrier is None:
+        raise CheckpointError(
+            "this torchrl Collector keeps no _carrier: cannot restore its pending observation"
+        )
+    for key, value in state.items():
+        nested = tuple(key.split("/"))
+        carrier.set(nested if len(nested) > 1 else nested[0], value.to(carrier.device or value.device))
+
+
+def _trim_logs(logger, logged: int) -> None:
+    """A resumed run re-logs the trials after its checkpoint: drop them (and torn lines) from a TorchRL
+    CSV logger's files first, so the logs equal those of an uninterrupted run."""
+    from torchrl.record.loggers.csv import CSVLogger
+
+    from torchrl_ratslam.experiments.run_record import trim_csv_logs
+
+    if isinstance(logger, CSVLogger):
+        trim_csv_logs(Path(logger.experiment.log_dir), logged)

@@ -11,5 +11,5 @@ replays_per_step: 1
 memory: table
 replay_states: known     # known | all (max_nodes states, CoBeL-RL)
 unvisited_terminal: false
-seed: 0
+seed: null               # null: the run's seed (agent / row b: seed + b)
 max_nodes: 64

@@ -18,5 +18,5 @@ memory: table            # table (n x 4 memory) | fifo
 memory_capacity: 10000
 replay_states: known     # table: known (states seen so far) | all (max_nodes states from the first replay, CoBeL-RL)
 unvisited_terminal: false  # table: unvisited pairs count as terminal (CoBeL-RL)
-seed: 0
+seed: null               # null: the run's seed (agent / row b: seed + b)
 max_nodes: 64

@@ -1,7 +1,5 @@
-# blodgett maze (torchrl_ratslam.envs.make_maze_env; keys = MazeConfig fields + backend/batch_size/device/seed)
+# blodgett maze (torchrl_ratslam.envs.make_maze_env; keys = MazeConfig fields + device and seed; the run sets backend and batch_size)
 _target_: torchrl_ratslam.envs.make_maze_env
-backend: torchrl
-batch_size: 1
 device: cpu
 seed: null
 layout: blodgett

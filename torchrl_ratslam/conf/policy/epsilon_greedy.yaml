@@ -3,4 +3,4 @@ name: epsilon_greedy
 epsilon: 0.3
 tau: null
 mask_key: action_mask
-seed: 0
+seed: null               # null: the run's seed (agent / row b: seed + b)

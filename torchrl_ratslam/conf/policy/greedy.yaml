@@ -2,4 +2,4 @@
 name: greedy
 tau: null
 mask_key: action_mask
-seed: 0
+seed: null               # null: the run's seed (agent / row b: seed + b)

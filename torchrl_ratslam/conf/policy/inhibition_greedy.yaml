@@ -7,5 +7,5 @@ inhibition: -5.0
 decay: 0.98
 tau: null
 mask_key: action_mask
-seed: 0
+seed: null               # null: the run's seed (agent / row b: seed + b)
 max_nodes: 64

@@ -3,4 +3,4 @@ name: softmax
 beta: 5.0
 tau: null
 mask_key: action_mask
-seed: 0
+seed: null               # null: the run's seed (agent / row b: seed + b)
