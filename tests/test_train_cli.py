@@ -106,14 +106,26 @@ def test_top_level_values_are_parsed_strictly_before_any_work(tmp_path, override
 
 
 def test_resume_without_a_checkpoint_says_so_and_starts_nothing(tmp_path):
-    with pytest.raises(ValueError, match="nothing to resume: .* holds no checkpoint.json"):
+    with pytest.raises(ValueError, match="nothing to resume: .*empty' holds no run.json"):
         run(compose_config([*FAST, "resume=true"]), tmp_path / "empty")
     assert not (tmp_path / "empty").exists()
     lone = tmp_path / "lone"
     lone.mkdir()
     (lone / "map.safetensors").write_bytes(b"")
-    with pytest.raises(ValueError, match=r"it has a map.safetensors but no checkpoint"):
+    with pytest.raises(ValueError, match=r"nothing to resume: .*lone' holds no run.json"):
         run(compose_config([*FAST, "resume=true"]), lone)
+    assert [p.name for p in lone.iterdir()] == ["map.safetensors"]
+
+
+def test_resume_refuses_a_different_config_and_a_fresh_run_refuses_a_used_directory(tmp_path):
+    run(compose_config([*FAST, "trials=1", "plots=false"]), tmp_path)
+    files = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    bad = compose_config([*FAST, "trials=1", "seed=1", "env.goal_reward=2.0", "resume=true"])
+    with pytest.raises(ValueError, match=r"env.goal_reward: run has 5.0, now 2.0; seed: run has 0, now 1"):
+        run(bad, tmp_path)
+    with pytest.raises(ValueError, match="already holds a run with a checkpoint: resume=true continues it"):
+        run(compose_config([*FAST, "trials=1"]), tmp_path)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == files  # nothing changed
 
 
 @pytest.mark.parametrize("module", ["torchrl_ratslam.train", "torchrl_ratslam"])  # the README main job
