@@ -12,9 +12,10 @@ written out per module, and differently each time, is done once here from the de
   together;
 * **save** (:meth:`StreamState.state_dict`): copies, slot dimensions trimmed to the largest count;
 * **load** (:meth:`StreamState.load_state_dict`): a state is checked field by field (missing or unknown
-  keys, type, dtype, shape, non-finite floats, integer ranges, counts against their slot dimension,
-  indices against their counts) *before* anything is replaced; errors name the key and what was
-  expected, and a failed load changes nothing;
+  keys, type, dtype, shape, non-finite floats, float ranges, integer ranges, counts against their slot
+  dimension, indices against their counts) *before* anything is replaced; errors name the key and what
+  was expected, and a failed load changes nothing. Ids that refer to *another* container's slots are
+  declared as :class:`Ref` and checked by :func:`check_refs`;
 * **clear** (:meth:`StreamState.reset_streams`): the masked streams' fields back to their fill values;
 * **merge** (:meth:`StreamState.append_slots`): the used slots of another state appended after this
   one's, per stream (multisession maps).
@@ -57,7 +58,18 @@ from typing import Any
 
 import torch
 
-__all__ = ["Field", "StateSpec", "StreamState", "grow_dim", "grow_to", "grown_capacity", "state_fields"]
+__all__ = [
+    "BOUND_TOLERANCE",
+    "Field",
+    "Ref",
+    "StateSpec",
+    "StreamState",
+    "check_refs",
+    "grow_dim",
+    "grow_to",
+    "grown_capacity",
+    "state_fields",
+]
 
 _DTYPES = {
     "int64": torch.int64,
@@ -65,6 +77,9 @@ _DTYPES = {
     "float64": torch.float64,
     "float32": torch.float32,
 }
+#: Float bounds (:attr:`Field.low`, :attr:`Field.high`) are checked with this allowance: float images may
+#: exceed [0, 1] by 1e-6 (``RatSLAM.step``'s tolerance), and means of such values round.
+BOUND_TOLERANCE = 1e-5
 
 
 @dataclass(frozen=True)
@@ -77,6 +92,8 @@ class Field:
         fill: value of fresh and cleared entries (e.g. ``-1`` for "no experience").
         doc: what the field holds (becomes the attribute's docstring).
         minimum: integer fields: the smallest valid value in used slots (e.g. ``-1`` or ``0``).
+        low, high: float fields: inclusive bounds of the values in used slots (e.g. ``low=0.0`` for
+            pose-cell activity, ``0.0, 1.0`` for templates), checked up to :data:`BOUND_TOLERANCE`.
         count_of: ``(B,)`` integer fields that count the used slots of a slot dimension.
         index_of: integer fields whose values in used slots (and, for ``(B,)`` fields, everywhere) are
             ids below this count field (``-1`` allowed when ``minimum`` is ``-1``).
@@ -91,6 +108,8 @@ class Field:
     fill: float | int | bool = 0
     doc: str = ""
     minimum: int | None = None
+    low: float | None = None
+    high: float | None = None
     count_of: str | None = None
     index_of: str | None = None
     saved: bool = True
@@ -102,6 +121,25 @@ class Field:
             raise ValueError(f"Field: shape {self.shape!r} must start with 'B'")
         if self.dtype != "float" and self.dtype not in _DTYPES:
             raise ValueError(f"Field: dtype {self.dtype!r}: expected 'float' or one of {tuple(_DTYPES)}")
+        if (self.low is not None or self.high is not None) and not self.dtype.startswith("float"):
+            raise ValueError(f"Field: low / high apply to float fields, not to dtype {self.dtype!r}")
+        if self.low is not None and self.high is not None and self.low > self.high:
+            raise ValueError(f"Field: low={self.low} > high={self.high}")
+
+    def bounds(self) -> str:
+        """The float bounds in words (``"in [0, 1]"``, ``">= 0"``; ``""`` without any)."""
+        if self.low is not None and self.high is not None:
+            return f"in [{self.low:g}, {self.high:g}]"
+        if self.low is not None:
+            return f">= {self.low:g}"
+        return f"<= {self.high:g}" if self.high is not None else ""
+
+    def describe(self) -> str:
+        """``"(B, N, 3) float: doc"``, with the bounds when there are any (``"(B, T) float >= 0: ..."``):
+        the attribute docstrings and the map files' ``fields`` metadata."""
+        shape = "(" + ", ".join(str(d) for d in self.shape) + (",)" if len(self.shape) == 1 else ")")
+        kind = f"{self.dtype} {self.bounds()}".rstrip()
+        return f"{shape} {kind}: {self.doc}"
 
 
 def grown_capacity(have: int, need: int) -> int:
@@ -211,6 +249,8 @@ class StateSpec:
         for k, f in present.items():
             if f.count_of is None and (f.minimum is not None or f.index_of is not None):
                 self._check_ids(where, k, f, state)
+            if f.low is not None or f.high is not None:
+                self._check_bounds(where, k, f, state)
         return found
 
     def _expected(self, f: Field, B: int, sizes: Mapping[str, int], found: Mapping[str, int]) -> str:
@@ -261,12 +301,17 @@ class StateSpec:
                 f"{where}: {k!r} = {int(t.max())} exceeds the {cap} stored slots of {f.count_of!r}"
             )
 
+    def used(self, name: str, state: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Mask of field ``name``'s entries in ``state`` that lie in used slots (all entries of a field
+        without a slot dimension); ``state`` holds the field and its slot dimension's count."""
+        return self._used(self.fields[name], state[name], state)
+
     def _used(self, f: Field, t: torch.Tensor, state: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Mask of ``t``'s entries that lie in used slots (all entries of fields without a slot dim)."""
         for axis, s in enumerate(f.shape):
             if s in self.slots:
                 count = state[self.slots[s]]
-                used = torch.arange(t.shape[axis])[None, :] < count[:, None]
+                used = torch.arange(t.shape[axis], device=t.device)[None, :] < count[:, None].to(t.device)
                 shape = [1] * t.dim()
                 shape[0], shape[axis] = t.shape[0], t.shape[axis]
                 return used.reshape(shape).expand_as(t)
@@ -285,6 +330,71 @@ class StateSpec:
                 raise ValueError(
                     f"{where}: {k!r} refers to entries that do not exist: expected ids below {f.index_of!r}"
                 )
+
+    def _check_bounds(self, where, k, f, state) -> None:
+        vals = state[k][self._used(f, state[k], state)].double()
+        if not vals.numel():
+            return
+        lo, hi = float(vals.min()), float(vals.max())
+        if f.low is not None and lo < f.low - BOUND_TOLERANCE:
+            raise ValueError(f"{where}: {k!r} has values down to {lo:.6g}: expected values {f.bounds()}")
+        if f.high is not None and hi > f.high + BOUND_TOLERANCE:
+            raise ValueError(f"{where}: {k!r} has values up to {hi:.6g}: expected values {f.bounds()}")
+
+
+@dataclass(frozen=True)
+class Ref:
+    """A relation between fields of two containers (a module's own ids are its spec's ``index_of``),
+    checked by :func:`check_refs`. Names are ``"prefix.field"``, as in ``RatSLAM.state_dict``.
+
+    Args:
+        field: an integer field whose values in used slots are ids below ``count`` (negative values are
+            "none", bounded by the field's ``minimum``), or, with ``same``, a ``(B,)`` count.
+        count: a ``(B,)`` count field of another container.
+        same: ``field`` is a count that must equal ``count`` stream by stream.
+
+    Example:
+        >>> exps = StateSpec("Exps", {"vt": Field(("B", "N"), "int64", minimum=0),
+        ...                           "n": Field(("B",), "int64", count_of="N")}, slots={"N": "n"})
+        >>> views = StateSpec("Views", {"count": Field(("B",), "int64")})
+        >>> e, v = exps.allocate(1, {"N": 2}), views.allocate(1)
+        >>> e["vt"][0, 0], e["n"][0], v["count"][0] = 3, 1, 2
+        >>> check_refs({"e": e, "v": v}, [Ref("e.vt", "v.count")], "x")
+        Traceback (most recent call last):
+        ...
+        ValueError: x: 'e.vt' refers to entries that do not exist: expected ids below 'v.count' (stream 0 ...
+    """
+
+    field: str
+    count: str
+    same: bool = False
+
+
+def check_refs(states: Mapping[str, StreamState], refs: Any, where: str) -> None:
+    """``ValueError`` naming the field when one of ``refs`` (:class:`Ref`) does not hold between the
+    containers ``states`` (prefix -> :class:`StreamState`, each validated by its own spec already)."""
+    for r in refs:
+        prefix, name = r.field.split(".", 1)
+        state = states[prefix]
+        t = state[name]
+        count = states[r.count.split(".", 1)[0]][r.count.split(".", 1)[1]]
+        if r.same:
+            bad = t != count
+            if bool(bad.any()):
+                b = int(bad.nonzero()[0, 0])
+                raise ValueError(
+                    f"{where}: {r.field!r} = {int(t[b])} in stream {b} differs from {r.count!r} = "
+                    f"{int(count[b])}: expected equal counts"
+                )
+            continue
+        bound = count.reshape(count.shape + (1,) * (t.dim() - 1)).expand_as(t)
+        bad = state.spec.used(name, state) & (t >= 0) & (t >= bound)
+        if bool(bad.any()):
+            idx = tuple(int(i) for i in bad.nonzero()[0])
+            raise ValueError(
+                f"{where}: {r.field!r} refers to entries that do not exist: expected ids below {r.count!r} "
+                f"(stream {idx[0]} has {int(t[idx])}, {r.count!r} is {int(count[idx[0]])})"
+            )
 
 
 class StreamState(Mapping):
@@ -438,8 +548,7 @@ def state_fields(spec: StateSpec):
             def setter(self, value, _n=name):
                 self.state.tensors[_n] = value
 
-            shape = "(" + ", ".join(str(s) for s in f.shape) + (",)" if len(f.shape) == 1 else ")")
-            setattr(cls, name, property(getter, setter, doc=f"{shape} {f.dtype}: {f.doc}".rstrip(": ")))
+            setattr(cls, name, property(getter, setter, doc=f.describe().rstrip(": ")))
         return cls
 
     return install

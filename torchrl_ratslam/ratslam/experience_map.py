@@ -39,15 +39,17 @@ STATE_SPEC = StateSpec(
         "num_exps": _F(("B",), "int64", count_of="N", doc="experiences per stream"),
         "link_src": _F(("B", "L"), "int64", minimum=0, index_of="num_exps", doc="link source"),
         "link_dst": _F(("B", "L"), "int64", minimum=0, index_of="num_exps", doc="link destination"),
-        "link_d": _F(("B", "L"), doc="link length (m)"),
+        "link_d": _F(("B", "L"), low=0.0, doc="link length (m)"),
         "link_heading": _F(("B", "L"), doc="direction of travel relative to the source's th (rad)"),
         "link_facing": _F(("B", "L"), doc="change of facing relative to the source's th (rad)"),
-        "link_dt": _F(("B", "L"), doc="time the link took (s)"),
+        "link_dt": _F(("B", "L"), low=0.0, doc="time the link took (s)"),
         "num_links": _F(("B",), "int64", count_of="L", doc="links per stream"),
         "current": _F(
             ("B",), "int64", fill=-1, minimum=-1, index_of="num_exps", doc="current experience (-1: none)"
         ),
-        "prev_vt": _F(("B",), "int64", fill=-1, doc="template of the previous active frame (-1: none)"),
+        "prev_vt": _F(
+            ("B",), "int64", fill=-1, minimum=-1, doc="template of the previous active frame (-1: none)"
+        ),
         "last_current": _F(
             ("B",),
             "int64",
@@ -59,7 +61,7 @@ STATE_SPEC = StateSpec(
         "accum_x": _F(("B",), doc="odometry since the last map event: x (world metres)"),
         "accum_y": _F(("B",), doc="odometry since the last map event: y (world metres)"),
         "accum_facing": _F(("B",), doc="absolute facing (rad); reset to exp_initial_em_deg on clear"),
-        "accum_time": _F(("B",), doc="time since the last map event (s)"),
+        "accum_time": _F(("B",), low=0.0, doc="time since the last map event (s)"),
         "last_action": _F(("B",), "int64", saved=False, doc="the MapAction of the last update"),
     },
     slots={"N": "num_exps", "L": "num_links"},

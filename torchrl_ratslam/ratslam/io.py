@@ -2,13 +2,23 @@
 
 Layout: every state tensor (``local_view.templates``, ``pose_cells.activity``, ``experience_map.*``,
 ...) is a safetensors entry; the header's ``__metadata__`` holds ``format = "torchrl_ratslam.map"``,
-``format_version``, the package version, the config (JSON), batch size, dtype and the frame shape.
+``format_version``, the package version, the config (JSON), batch size, dtype, the frame shape
+(``image_shape``), the pose-cell method and the ``backend`` the map was made with.
 
 Versions: **2** (written now) adds ``fields`` to the metadata, a JSON object that describes every state
-tensor of the file (symbolic shape, dtype and meaning, from the modules' state declarations), and
+tensor of the file (symbolic shape, dtype, bounds and meaning, from the modules' state declarations), and
 ``checksum`` (SHA-256 of the tensors: a damaged file is refused), and requires every declared state
-field to be present. **1** (read, never written) lacks ``fields``; fields
-declared after it (``pose_cells.vt_delta_rad``) load at their default values.
+field to be present. Version 2 files also carry ``backend`` (``"numba"`` or ``"torch"``) and
+``metadata_checksum`` (SHA-256 of the metadata entries that rebuild the map, :data:`CHECKED_METADATA`);
+files written before those two were added lack them and load as before. **1** (read, never written)
+lacks ``fields``; fields declared after it (``pose_cells.vt_delta_rad``) load at their default values.
+
+Reading checks the whole file before anything is built (:func:`read_map_file`): the safetensors header
+(length, JSON, tensor entries), every metadata entry (type and value), both checksums, and the
+tensors against the metadata (stream count, pose-cell grid and template sizes of the config).
+Whatever is wrong raises ``ValueError`` naming the file and the entry. Values (ranges, ids, counts,
+the image shape) are checked by :meth:`~torchrl_ratslam.ratslam.RatSLAM.load_state_dict`.
+
 Writes go to a temporary file in the same folder, are flushed to disk, then renamed over the target,
 so a crash or a bad state never leaves a partial or half-updated map behind.
 
@@ -27,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -40,21 +51,30 @@ from torchrl_ratslam import __version__
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 
 __all__ = [
+    "CHECKED_METADATA",
     "FORMAT",
     "FORMAT_VERSION",
     "READABLE_VERSIONS",
     "atomic_save_tensors",
     "fsync_dir",
+    "metadata_checksum",
     "read_map_file",
     "read_metadata",
     "save_ratslam",
+    "tensors_checksum",
 ]
 
 FORMAT = "torchrl_ratslam.map"
 FORMAT_VERSION = 2
 #: Versions this package reads.
 READABLE_VERSIONS = (1, 2)
+#: The metadata entries that rebuild the map, covered by ``metadata_checksum`` (the others are the
+#: format's own: ``format``, ``format_version``, ``package_version``, ``fields``, ``checksum``).
+CHECKED_METADATA = ("backend", "batch_size", "config", "dtype", "extra", "image_shape", "pose_cell_method")
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+_BACKENDS = ("numba", "torch")
+_POSE_CELL_METHODS = ("auto", "full")
+_HEADER_MAX = 100_000_000  # bytes: safetensors' own limit
 
 
 def _umask_mode() -> int:
@@ -124,6 +144,13 @@ def tensors_checksum(tensors: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
+def metadata_checksum(meta: dict[str, str]) -> str:
+    """SHA-256 over the :data:`CHECKED_METADATA` entries of ``meta`` (a missing entry counts as absent):
+    the map files' ``metadata_checksum``, which makes a damaged config or batch size a clear error."""
+    covered = {k: meta.get(k) for k in CHECKED_METADATA}
+    return hashlib.sha256(json.dumps(covered, sort_keys=True).encode()).hexdigest()
+
+
 def save_ratslam(
     slam: Any,
     path: str | Path,
@@ -146,56 +173,103 @@ def save_ratslam(
         "batch_size": json.dumps(list(slam.batch_size)),
         "dtype": "float64" if slam.dtype == torch.float64 else "float32",
         "pose_cell_method": slam.pose_cell_method,
+        "backend": slam.backend,
         "image_shape": json.dumps(list(slam.image_shape) if slam.image_shape is not None else None),
         "extra": json.dumps(extra_metadata or {}, sort_keys=True),
         "fields": json.dumps(slam.state_fields(), sort_keys=True),
     }
     tensors = {**slam.state_dict(), **extra_tensors}
     meta["checksum"] = tensors_checksum(tensors)
+    meta["metadata_checksum"] = metadata_checksum(meta)
     return atomic_save_tensors(tensors, path, meta)
 
 
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The JSON metadata of a map file, after checking that it is one of ours and not too new."""
-    path = Path(path)
+def _where(path: str | Path) -> str:
+    return f"map file {str(path)!r}"
+
+
+def _read_header(path: Path) -> dict[str, Any]:
+    """The safetensors header of ``path`` as a dict, its structure checked: the 8-byte length, UTF-8
+    JSON object, every tensor entry (``dtype``, ``shape``, ``data_offsets`` inside the file) and the
+    metadata (a JSON object of strings)."""
+    where = _where(path)
     if not path.is_file():
-        raise ValueError(f"map file {str(path)!r} does not exist")
+        raise ValueError(f"{where} does not exist")
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(8)
         if len(head) < 8:
-            raise ValueError(f"map file {str(path)!r} is truncated ({size} bytes): not a safetensors file")
+            raise ValueError(f"{where} is truncated ({size} bytes): not a safetensors file")
         n = int.from_bytes(head, "little")
-        if n <= 0 or n > 100_000_000 or 8 + n > size:
-            raise ValueError(
-                f"map file {str(path)!r} is truncated or not a safetensors file (header size {n})"
-            )
-        try:
-            header = json.loads(f.read(n))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ValueError(f"map file {str(path)!r} has a corrupt header: {e}") from None
-    meta = header.get("__metadata__") if isinstance(header, dict) else None
+        if n <= 0 or n > _HEADER_MAX or 8 + n > size:
+            raise ValueError(f"{where} is truncated or not a safetensors file (header size {n})")
+        raw = f.read(n)
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise ValueError(f"{where} has a corrupt header: {e}") from None
+    if not isinstance(header, dict):
+        raise ValueError(f"{where} has a corrupt header: a JSON {type(header).__name__}, expected an object")
+    meta = header.get("__metadata__")
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ValueError(
-            f"map file {str(path)!r} is not a torchrl_ratslam map (metadata 'format' is "
+            f"{where} is not a torchrl_ratslam map (metadata 'format' is "
             f"{None if not isinstance(meta, dict) else meta.get('format')!r}, expected {FORMAT!r})"
         )
+    for k, v in meta.items():
+        if not isinstance(v, str):
+            raise ValueError(f"{where}: metadata {k!r} is a {type(v).__name__}: expected a string")
+    end = 0
+    for k, v in header.items():
+        if k != "__metadata__":
+            end = max(end, _entry_end(where, k, v))
+    if 8 + n + end > size:
+        raise ValueError(f"{where} is truncated: tensor data ends past the end of the file")
+    return header
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _entry_end(where: str, name: str, entry: Any) -> int:
+    """End offset of one tensor entry of the header, after checking its fields' types."""
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where} has a corrupt header: tensor {name!r} is a {type(entry).__name__}")
+    shape, offsets = entry.get("shape"), entry.get("data_offsets")
+    if not isinstance(entry.get("dtype"), str):
+        raise ValueError(f"{where} has a corrupt header: tensor {name!r} has no dtype string")
+    if not isinstance(shape, list) or not all(_is_int(d) and d >= 0 for d in shape):
+        raise ValueError(f"{where} has a corrupt header: tensor {name!r} has shape {shape!r}")
+    if (
+        not isinstance(offsets, list)
+        or len(offsets) != 2
+        or not all(_is_int(o) for o in offsets)
+        or not 0 <= offsets[0] <= offsets[1]
+    ):
+        raise ValueError(f"{where} has a corrupt header: tensor {name!r} has data_offsets {offsets!r}")
+    return offsets[1]
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The JSON metadata of a map file, after checking that it is one of ours and not too new (and the
+    header's structure: see :func:`read_map_file`)."""
+    path = Path(path)
+    where = _where(path)
+    meta = _read_header(path)["__metadata__"]
     try:
         version = int(meta.get("format_version", "-1"))
     except ValueError:
         raise ValueError(
-            f"map file {str(path)!r}: format_version {meta.get('format_version')!r} is not an integer"
+            f"{where}: format_version {meta.get('format_version')!r} is not an integer"
         ) from None
     if version > FORMAT_VERSION:
         raise ValueError(
-            f"map file {str(path)!r} has format_version {version}, newer than this package supports "
+            f"{where} has format_version {version}, newer than this package supports "
             f"({FORMAT_VERSION}); upgrade torchrl-ratslam"
         )
     if version not in READABLE_VERSIONS:
-        raise ValueError(f"map file {str(path)!r} has an invalid format_version {version}")
-    ends = [v["data_offsets"][1] for k, v in header.items() if k != "__metadata__" and isinstance(v, dict)]
-    if ends and 8 + n + max(ends) > size:
-        raise ValueError(f"map file {str(path)!r} is truncated: tensor data ends past the end of the file")
+        raise ValueError(f"{where} has an invalid format_version {version}")
     return meta
 
 
@@ -203,43 +277,131 @@ def load_tensors(path: str | Path) -> dict[str, torch.Tensor]:
     """All tensors of a map file (CPU), with safetensors errors turned into ``ValueError``."""
     try:
         return load_file(str(path))
-    except (SafetensorError, OSError, RuntimeError, ValueError) as e:
-        raise ValueError(f"map file {str(path)!r} is corrupt: {e}") from None
+    except (SafetensorError, OSError, RuntimeError, ValueError, TypeError) as e:
+        raise ValueError(f"{_where(path)} is corrupt: {e}") from None
+
+
+def _json(where: str, meta: dict[str, str], key: str, default: str | None = None) -> Any:
+    """Metadata entry ``key`` decoded from JSON (``default`` when absent; absent without one: error)."""
+    text = meta.get(key, default)
+    if text is None:
+        raise ValueError(f"{where} has incomplete metadata: missing {key!r}")
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
+        raise ValueError(f"{where}: metadata {key!r} = {text[:80]!r} is not valid JSON") from None
+
+
+def _choice(where: str, meta: dict[str, str], key: str, choices: tuple[str, ...], default: Any) -> Any:
+    value = meta.get(key, default)
+    if value is not default and value not in choices:
+        raise ValueError(f"{where}: metadata {key!r} = {value!r}: expected one of {choices}")
+    return value
+
+
+def _sizes(where: str, key: str, value: Any, lengths: range | None, what: str) -> tuple[int, ...]:
+    """A JSON list of positive integers (of a length in ``lengths``, when given), as a tuple."""
+    ok = isinstance(value, list) and all(_is_int(v) and v > 0 for v in value)
+    ok = ok and (lengths is None or len(value) in lengths)
+    if not ok:
+        raise ValueError(f"{where}: metadata {key!r} = {value!r}: expected {what}")
+    return tuple(value)
+
+
+def _decode(where: str, meta: dict[str, str]) -> dict[str, Any]:
+    """The typed metadata entries (see :func:`read_map_file`), each checked; errors name the key."""
+    config = _json(where, meta, "config")
+    if not isinstance(config, dict):
+        raise ValueError(f"{where}: metadata 'config' is a JSON {type(config).__name__}: expected an object")
+    try:
+        config = RatSLAMConfig.from_dict(config)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: metadata 'config': {e}") from None
+    image_shape = _json(where, meta, "image_shape")
+    if image_shape is not None:
+        image_shape = _sizes(where, "image_shape", image_shape, range(2, 4), "null, [H, W] or [H, W, 3]")
+        if len(image_shape) == 3 and image_shape[2] != 3:
+            raise ValueError(f"{where}: metadata 'image_shape' = {list(image_shape)}: expected [H, W, 3]")
+    dtype = _choice(where, meta, "dtype", tuple(_DTYPES), None)
+    if dtype is None:
+        raise ValueError(f"{where} has incomplete metadata: missing 'dtype'")
+    extra = _json(where, meta, "extra", "{}")
+    if not isinstance(extra, dict):
+        raise ValueError(f"{where}: metadata 'extra' is a JSON {type(extra).__name__}: expected an object")
+    version = int(meta["format_version"])
+    if version >= 2 and "fields" not in meta:
+        raise ValueError(f"{where}: format_version {version} needs the 'fields' metadata")
+    fields = _json(where, meta, "fields") if "fields" in meta else None
+    if "fields" in meta and (
+        not isinstance(fields, dict) or not all(isinstance(v, str) for v in fields.values())
+    ):
+        raise ValueError(f"{where}: metadata 'fields' is not a JSON object of descriptions")
+    return {
+        "config": config,
+        "batch_size": _sizes(
+            where, "batch_size", _json(where, meta, "batch_size"), None, "a list of positive integers"
+        ),
+        "dtype": _DTYPES[dtype],
+        "image_shape": image_shape,
+        "pose_cell_method": _choice(where, meta, "pose_cell_method", _POSE_CELL_METHODS, "auto"),
+        "backend": _choice(where, meta, "backend", _BACKENDS, None),
+        "extra": extra,
+        "format_version": version,
+        "fields": fields,
+    }
+
+
+def _check_against_metadata(where: str, tensors: dict[str, torch.Tensor], f: dict[str, Any]) -> None:
+    """The tensors agree with the metadata: every state tensor has the batch's stream count first, the
+    pose-cell grid and the templates have the config's sizes (checked before anything is allocated)."""
+    B = int(math.prod(f["batch_size"]))
+    for k, t in tensors.items():
+        if not k.startswith("extra.") and (t.dim() == 0 or t.shape[0] != B):
+            raise ValueError(
+                f"{where}: {k!r} has shape {tuple(t.shape)}, but metadata 'batch_size' = "
+                f"{list(f['batch_size'])} gives {B} streams"
+            )
+    c = f["config"]
+    expect = {
+        "pose_cells.activity": ((c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th), "pc_dim_xy, pc_dim_xy, pc_dim_th"),
+        "local_view.templates": ((c.template_y_size, c.template_x_size), "template_y_size, template_x_size"),
+    }
+    for k, (sizes, names) in expect.items():
+        t = tensors.get(k)
+        if t is not None and tuple(t.shape[-len(sizes) :]) != sizes:
+            raise ValueError(
+                f"{where}: {k!r} has shape {tuple(t.shape)}, but the metadata 'config' gives ({names}) "
+                f"= {sizes}"
+            )
 
 
 def read_map_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """``(tensors, fields)`` of a map file written by :func:`save_ratslam`, all validated: the CPU tensors
     and the decoded metadata ``config`` (a :class:`RatSLAMConfig`), ``batch_size``, ``dtype``,
-    ``image_shape``, ``pose_cell_method`` and ``extra`` (the extra metadata). The file format only:
-    :meth:`RatSLAM.load <torchrl_ratslam.ratslam.RatSLAM.load>` builds the map from them."""
+    ``image_shape``, ``pose_cell_method``, ``backend`` (``None`` in files written before it was recorded)
+    and ``extra`` (the extra metadata). The file format only:
+    :meth:`RatSLAM.load <torchrl_ratslam.ratslam.RatSLAM.load>` builds the map from them.
+
+    Checked in this order, each failure a ``ValueError`` naming the file and what was wrong: the header
+    (:func:`read_metadata`), ``metadata_checksum`` (when present), every metadata entry's type and value,
+    the tensors (safetensors), ``checksum`` and ``fields`` (version 2), the tensors' shapes against the
+    metadata (stream count, pose-cell grid, template size)."""
+    where = _where(path)
     meta = read_metadata(path)
-    try:
-        image_shape = json.loads(meta["image_shape"])
-        fields = {
-            "config": RatSLAMConfig.from_dict(json.loads(meta["config"])),
-            "batch_size": tuple(json.loads(meta["batch_size"])),
-            "dtype": _DTYPES[meta["dtype"]],
-            "image_shape": tuple(image_shape) if image_shape is not None else None,
-            "pose_cell_method": meta.get("pose_cell_method", "auto"),
-            "extra": json.loads(meta.get("extra", "{}")),
-            "format_version": int(meta["format_version"]),
-            "fields": json.loads(meta["fields"]) if "fields" in meta else None,
-        }
-    except (KeyError, json.JSONDecodeError, TypeError) as e:
-        raise ValueError(f"map file {str(path)!r} has incomplete metadata: {e!r}") from None
+    if "metadata_checksum" in meta and meta["metadata_checksum"] != metadata_checksum(meta):
+        raise ValueError(
+            f"{where} is damaged: its metadata ({', '.join(CHECKED_METADATA)}) do not match the "
+            "metadata_checksum saved with it"
+        )
+    fields = _decode(where, meta)
     tensors = load_tensors(path)
     if fields["format_version"] >= 2:
         if meta.get("checksum") != tensors_checksum(tensors):
-            raise ValueError(
-                f"map file {str(path)!r} is damaged: its data do not match the checksum saved with it"
-            )
+            raise ValueError(f"{where} is damaged: its data do not match the checksum saved with it")
         described = fields["fields"]
-        if not isinstance(described, dict):
-            raise ValueError(f"map file {str(path)!r}: format_version 2 needs the 'fields' metadata")
         state = {k for k in tensors if not k.startswith("extra.")}
         if set(described) != state:
             odd = sorted(set(described) ^ state)[0]
-            raise ValueError(
-                f"map file {str(path)!r}: its 'fields' metadata and its tensors disagree on {odd!r}"
-            )
+            raise ValueError(f"{where}: its 'fields' metadata and its tensors disagree on {odd!r}")
+    _check_against_metadata(where, tensors, fields)
     return tensors, fields

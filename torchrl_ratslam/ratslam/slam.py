@@ -20,6 +20,7 @@ Example:
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -28,15 +29,16 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_ratslam.backends import resolve_backend
 from torchrl_ratslam.ratslam.config import RatSLAMConfig
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap
 from torchrl_ratslam.ratslam.io import read_map_file, save_ratslam
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
 from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
 from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
-from torchrl_ratslam.state import Field, StateSpec, state_fields
+from torchrl_ratslam.state import Field, Ref, StateSpec, check_refs, state_fields
 
-__all__ = ["RatSLAM", "STATE_SPEC"]
+__all__ = ["REFS", "RatSLAM", "STATE_SPEC"]
 
 #: RatSLAM's own per-stream state (its modules declare theirs); saved as ``slam.<field>``.
 STATE_SPEC = StateSpec(
@@ -47,6 +49,14 @@ STATE_SPEC = StateSpec(
             ("B",), "bool", doc="teleported: the next recognised view re-localises the pose-cell packet"
         ),
     },
+)
+
+#: Ids and counts of one module that refer to another module's slots (each module's own ids are checked
+#: by its ``STATE_SPEC``): checked by :meth:`RatSLAM.load_state_dict` before anything is installed.
+REFS = (
+    Ref("experience_map.exp_vt", "local_view.num_templates"),
+    Ref("experience_map.prev_vt", "local_view.num_templates"),
+    Ref("pose_cells.num_vt", "local_view.num_templates", same=True),  # one association per template
 )
 
 _FLOAT_IMAGE_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
@@ -64,7 +74,9 @@ class RatSLAM:
         pose_cell_method: ``"auto"`` (sub-torus updates around the packet on large grids) or ``"full"``.
         backend: ``"auto"`` (compiled numba kernels for the pose cells and the relaxation on the CPU,
             tensor operations elsewhere), ``"numba"`` or ``"torch"``
-            (:mod:`~torchrl_ratslam.ratslam.cpu_kernels`; same results up to float rounding).
+            (:mod:`~torchrl_ratslam.ratslam.cpu_kernels`; same results up to float rounding). The
+            attribute :attr:`backend` holds the resolved choice, ``"numba"`` or ``"torch"``; map files
+            record it and :meth:`load` continues with it.
 
     :meth:`step` takes ``image (*batch, H, W)`` grey or ``(*batch, H, W, 3)`` RGB, uint8 (0..255) or
     float (0..1), and optional odometry ``vtrans`` (m/s), ``vrot`` (rad/s), ``dt`` (s; default
@@ -118,12 +130,14 @@ class RatSLAM:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.pose_cell_method = pose_cell_method
-        self.backend = backend
-        self.local_view = LocalViewCells(config, self.num_streams, self.device, dtype, backend=backend)
+        self.backend = resolve_backend(backend, self.device, "RatSLAM")
+        self.local_view = LocalViewCells(config, self.num_streams, self.device, dtype, backend=self.backend)
         self.pose_cells = PoseCellNetwork(
-            config, self.num_streams, self.device, dtype, method=pose_cell_method, backend=backend
+            config, self.num_streams, self.device, dtype, method=pose_cell_method, backend=self.backend
         )
-        self.experience_map = ExperienceMap(config, self.num_streams, self.device, dtype, backend=backend)
+        self.experience_map = ExperienceMap(
+            config, self.num_streams, self.device, dtype, backend=self.backend
+        )
         self.visual_odometry = VisualOdometry(config, self.num_streams, self.device, dtype)
         self.image_shape: tuple[int, ...] | None = None
         self.state = STATE_SPEC.allocate(self.num_streams, device=self.device)
@@ -466,15 +480,18 @@ class RatSLAM:
         for prefix, state in self._states().items():
             for k, f in state.spec.fields.items():
                 if f.saved:
-                    shape = "(" + ", ".join(str(d) for d in f.shape) + (",)" if len(f.shape) == 1 else ")")
-                    out[f"{prefix}.{k}"] = f"{shape} {f.dtype}: {f.doc}"
+                    out[f"{prefix}.{k}"] = f.describe()
         return out
 
     def load_state_dict(
-        self, state: dict[str, torch.Tensor], image_shape: tuple[int, ...] | None = None
+        self, state: dict[str, torch.Tensor], image_shape: Sequence[int] | None = None
     ) -> None:
         """Restore from :meth:`state_dict`. Everything is validated on scratch modules first, so a bad
-        state raises ``ValueError`` naming the key and leaves this instance unchanged."""
+        state raises ``ValueError`` naming the key and leaves this instance unchanged: each module's
+        fields by its ``STATE_SPEC`` (dtypes, shapes, finite values, bounds, counts, ids), then the ids
+        between modules (:data:`REFS`: experiences' templates, one pose-cell association per template)
+        and ``image_shape`` (the first frame's ``(H, W)`` or ``(H, W, 3)``, or ``None``): the template
+        crop must fit in it and saved visual-odometry profiles must have its crops' widths."""
         if not isinstance(state, dict):
             raise ValueError(
                 f"RatSLAM.load_state_dict: expected a dict of tensors, got {type(state).__name__}"
@@ -494,10 +511,42 @@ class RatSLAM:
             )
         own = {k[len("slam.") :]: v for k, v in state.items() if k.startswith("slam.")}
         scratch.state.load_state_dict(own, where="RatSLAM.load_state_dict: 'slam.*'")
+        check_refs(scratch._states(), REFS, "RatSLAM.load_state_dict")
+        shape = scratch._checked_image_shape(image_shape)
         self.local_view, self.pose_cells = scratch.local_view, scratch.pose_cells
         self.experience_map, self.visual_odometry = scratch.experience_map, scratch.visual_odometry
         self.state = scratch.state
-        self.image_shape = image_shape
+        self.image_shape = shape
+
+    def _checked_image_shape(self, image_shape: Any) -> tuple[int, ...] | None:
+        """``image_shape`` as a tuple after checking it against the config and the (loaded) visual
+        odometry profiles; ``ValueError`` naming ``image_shape`` otherwise."""
+        if image_shape is None:
+            return None
+        where = "RatSLAM.load_state_dict: image_shape"
+        shape = tuple(image_shape) if isinstance(image_shape, Sequence) else ()
+        ints = all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape)
+        if not ints or len(shape) not in (2, 3) or shape[2:] not in ((), (3,)):
+            raise ValueError(f"{where} = {image_shape!r}: expected None, (H, W) or (H, W, 3), all positive")
+        try:
+            self.local_view.check_image_size(*shape[:2])
+        except ValueError as e:
+            raise ValueError(f"{where} = {shape} does not fit the templates: {e}") from None
+        vo = self.visual_odometry
+        for key, crop in (("prev_trans", "vtrans"), ("prev_rot", "vrot")):
+            saved = vo.state[key].shape[1]
+            if saved == 0:  # no frame seen by visual odometry yet
+                continue
+            try:
+                x0, x1, _, _ = vo._bounds(crop, *shape[:2])
+            except ValueError as e:
+                raise ValueError(f"{where} = {shape} leaves no visual odometry crop: {e}") from None
+            if saved != x1 - x0:
+                raise ValueError(
+                    f"{where} = {shape} gives {crop}_image_* crops {x1 - x0} columns wide, but "
+                    f"'visual_odometry.{key}' has {saved}"
+                )
+        return shape
 
     def _modules(self) -> dict[str, Any]:
         return {
@@ -512,33 +561,53 @@ class RatSLAM:
         return {**{k: m.state for k, m in self._modules().items()}, "slam": self.state}
 
     def save(self, path: str | Path) -> Path:
-        """Write the whole state to a safetensors map file (atomic: temporary file, then rename)."""
+        """Write the whole state to a safetensors map file (atomic: temporary file, then rename), with
+        the config, the frame shape and the backend (:mod:`~torchrl_ratslam.ratslam.io`)."""
         return save_ratslam(self, path)
 
     @classmethod
-    def load(cls, path: str | Path, device: torch.device | str | None = None) -> RatSLAM:
+    def load(
+        cls, path: str | Path, device: torch.device | str | None = None, backend: str = "auto"
+    ) -> RatSLAM:
         """Read a map file written by :meth:`save`; continuing from it gives exactly the result of
-        never stopping. Corrupt, truncated, foreign or newer-version files raise ``ValueError``."""
-        return cls.load_with_extra(path, device)[0]
+        never stopping. Corrupt, truncated, foreign or newer-version files, and files whose values are
+        invalid (see :meth:`load_state_dict`), raise ``ValueError`` naming the file and what was wrong.
+
+        ``backend="auto"`` continues with the backend the map was made with (recorded in the file), so
+        that a ``"torch"`` map continues exactly as on ``"torch"``; when that one cannot run here (a
+        ``"numba"`` map on CUDA or without numba) it warns and resolves ``"auto"`` as usual. An explicit
+        ``"numba"`` or ``"torch"`` that differs from the recorded one is honoured with a warning: the
+        continuation may then differ from an uninterrupted run by float rounding. Files written before
+        the backend was recorded resolve ``backend`` as :class:`RatSLAM` does."""
+        return cls.load_with_extra(path, device, backend)[0]
 
     @classmethod
     def load_with_extra(
-        cls, path: str | Path, device: torch.device | str | None = None
+        cls, path: str | Path, device: torch.device | str | None = None, backend: str = "auto"
     ) -> tuple[RatSLAM, dict[str, torch.Tensor], dict[str, Any]]:
         """:meth:`load`, plus the ``extra.*`` tensors and the extra metadata that
         :func:`~torchrl_ratslam.ratslam.io.save_ratslam` stored beside the map (e.g. a transform's
         topology graph)."""
         tensors, f = read_map_file(path)
-        slam = cls(
-            f["config"], batch_size=f["batch_size"], device=device, dtype=f["dtype"],
-            pose_cell_method=f["pose_cell_method"],
-        )  # fmt: skip
+        where = f"map file {str(path)!r}"
+        dev = torch.device(device) if device is not None else torch.device("cpu")
+        chosen = _load_backend(f["backend"], backend, dev, where)
+        try:
+            slam = cls(
+                f["config"], batch_size=f["batch_size"], device=device, dtype=f["dtype"],
+                pose_cell_method=f["pose_cell_method"], backend=chosen,
+            )  # fmt: skip
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
         if f["format_version"] >= 2:  # every declared field is present (version 1 predates some)
             missing = sorted(set(slam.state_fields()) - set(tensors))
             if missing:
-                raise ValueError(f"map file {str(path)!r} (format_version 2) is missing {missing[0]!r}")
+                raise ValueError(f"{where} (format_version 2) is missing {missing[0]!r}")
         state = {k: v for k, v in tensors.items() if not k.startswith("extra.")}
-        slam.load_state_dict(state, image_shape=f["image_shape"])
+        try:
+            slam.load_state_dict(state, image_shape=f["image_shape"])
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
         extra = {k: v for k, v in tensors.items() if k.startswith("extra.")}
         return slam, extra, f["extra"]
 
@@ -548,6 +617,30 @@ class RatSLAM:
             f"templates={self.local_view.num_templates.tolist()}, "
             f"experiences={self.experience_map.num_exps.tolist()}, device={self.device}, dtype={self.dtype})"
         )
+
+
+def _load_backend(recorded: str | None, backend: str, device: torch.device, where: str) -> str:
+    """The backend to continue a map made with ``recorded`` (``None``: not recorded) on, given the
+    ``backend`` asked for (see :meth:`RatSLAM.load`)."""
+    if backend == "auto" and recorded is not None:
+        try:
+            return resolve_backend(recorded, device, "RatSLAM.load")
+        except ValueError as e:
+            chosen = resolve_backend("auto", device, "RatSLAM.load")
+            warnings.warn(
+                f"{where} was made with backend {recorded!r}, which cannot run here ({e}); continuing "
+                f"with {chosen!r}: results may differ from an uninterrupted run by float rounding",
+                stacklevel=4,
+            )
+            return chosen
+    chosen = resolve_backend(backend, device, "RatSLAM.load")
+    if recorded is not None and chosen != recorded:
+        warnings.warn(
+            f"{where} was made with backend {recorded!r}; continuing with {chosen!r} as asked: results "
+            "may differ from an uninterrupted run by float rounding",
+            stacklevel=4,
+        )
+    return chosen
 
 
 def _as_tensor(name: str, value: Any, device: torch.device) -> torch.Tensor:

@@ -38,8 +38,12 @@ __all__ = ["STATE_SPEC", "VisualOdometry"]
 STATE_SPEC = StateSpec(
     "VisualOdometry",
     {
-        "prev_trans": Field(("B", "Wt"), doc="previous frame's translation-crop profile ((B, 0) before one)"),
-        "prev_rot": Field(("B", "Wr"), doc="previous frame's rotation-crop profile ((B, 0) before one)"),
+        "prev_trans": Field(
+            ("B", "Wt"), low=0.0, high=1.0, doc="last frame's translation-crop profile ((B, 0) before one)"
+        ),
+        "prev_rot": Field(
+            ("B", "Wr"), low=0.0, high=1.0, doc="last frame's rotation-crop profile ((B, 0) before one)"
+        ),
         "has_prev": Field(("B",), "bool", fill=False, doc="the stream has a previous frame to compare with"),
     },
 )
