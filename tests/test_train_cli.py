@@ -9,6 +9,7 @@ import sys
 import pytest
 import torch
 
+from torchrl_ratslam.experiments.checkpoint import read_checkpoint
 from torchrl_ratslam.train import compose_config, run
 
 FAST = ["env=blodgett", "env.frames_per_step=2", "max_steps=40", "progress=false"]
@@ -96,6 +97,11 @@ def test_bad_config_names_the_key(tmp_path):
         ("simulations=2.5", "simulations=2.5: expected an integer"),
         ("simulations=true", "simulations=True: expected an integer"),
         ("resume=maybe", "resume='maybe': expected true or false"),
+        ("env.rewarded=nope", "MazeConfig.rewarded = 'nope': expected a bool"),
+        ("env.step_reward=nan", "MazeConfig.step_reward = nan: expected a finite number"),
+        ("transform.max_nodes=abc", "transform.max_nodes='abc': expected an integer >= 1"),
+        ("transform.view_frames=first", "transform.view_frames='first': expected one of ('last', 'all')"),
+        ("agent.seed=1.5", "agent.seed = 1.5: expected"),
         ("plots=1", "plots=1: expected true or false"),
     ],
 )
@@ -115,6 +121,27 @@ def test_resume_without_a_checkpoint_says_so_and_starts_nothing(tmp_path):
     with pytest.raises(ValueError, match=r"nothing to resume: .*lone' holds no run.json"):
         run(compose_config([*FAST, "resume=true"]), lone)
     assert [p.name for p in lone.iterdir()] == ["map.safetensors"]
+
+
+def test_group_seeds_and_the_fifo_memory_take_effect(tmp_path):
+    """agent.seed / policy.seed (null: the run's seed) and agent.memory=fifo reach the run: the saved
+    agent and memory show them."""
+
+    def saved(name, *overrides):
+        run(compose_config([*FAST, "trials=1", "max_steps=5", "plots=false", *overrides]), tmp_path / name)
+        return read_checkpoint(tmp_path / name)[0]
+
+    default, seed0, seed7 = saved("a"), saved("b", "agent.seed=0"), saved("c", "agent.seed=7")
+    w = "networks.sr_flat"
+    assert torch.equal(default["agent"][w], seed0["agent"][w])  # null = the run's seed, 0
+    assert not torch.equal(default["agent"][w], seed7["agent"][w])
+    seeds = [k for k in default["agent"] if k.startswith("policy.") and k.endswith("rng.seeds")]
+    assert seeds and all(default["agent"][k].tolist() == [0, 1, 2, 3] for k in seeds)  # policy + tau wrapper
+    pol = saved("d", "policy.seed=9")["agent"]
+    assert all(pol[k].tolist() == [9, 10, 11, 12] for k in seeds)  # row b: seed + b, 4 simulations
+    assert "num_states" in default["memory"]["_storage"]  # the (state, action) table
+    fifo = saved("e", "agent.memory=fifo", "agent.memory_capacity=50")["memory"]
+    assert "num_states" not in fifo["_storage"] and fifo["_storage"]["_len"] == 5  # 5 steps of 4 transitions
 
 
 def test_resume_refuses_a_different_config_and_a_fresh_run_refuses_a_used_directory(tmp_path):

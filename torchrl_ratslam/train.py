@@ -72,6 +72,7 @@ def build_env(cfg: DictConfig) -> TransformedEnv:
     the run's seed when the env's is null and ``max_steps`` when the run sets it; a ``_target_`` of your
     own receives the same keyword arguments and must return a TorchRL env of batch size
     ``(simulations,)``."""
+    from hydra.errors import InstantiationException
     from hydra.utils import instantiate
 
     env_kw: dict[str, Any] = OmegaConf.to_container(cfg.env, resolve=True)
@@ -82,7 +83,13 @@ def build_env(cfg: DictConfig) -> TransformedEnv:
         env_kw["seed"] = int(cfg.seed)
     if cfg.max_steps is not None:  # the maze truncates trials itself (keeps the transform un-cloned)
         env_kw["max_steps"] = int(cfg.max_steps)
-    base = instantiate({"_target_": target, **env_kw}, _convert_="all")
+    try:
+        base = instantiate({"_target_": target, **env_kw}, _convert_="all")
+    except InstantiationException as e:  # a bad env value: say which, without hydra's wrapping
+        cause = e.__cause__
+        if isinstance(cause, (ValueError, TypeError)):
+            raise ValueError(f"env ({target}): {cause}") from cause
+        raise
     ratslam_cfg = RatSLAMConfig.from_dict(OmegaConf.to_container(cfg.ratslam, resolve=True))
     t = cfg.transform
     transform = RatSLAMTransform(
@@ -177,7 +184,12 @@ def _finished_result(out: Path, trials: int, simulations: int) -> TrainResult | 
 def resume_config(out: Path, overrides: list[str]) -> tuple[DictConfig, list[str]]:
     """The config of the run in ``out`` (its recorded overrides, updated by ``overrides``) and the merged
     overrides; for ``resume=true`` from the command line."""
+    from hydra import compose
+    from hydra.core.global_hydra import GlobalHydra
+
     merged = merged_overrides(read_run_record(out), overrides)
+    if GlobalHydra.instance().is_initialized():  # inside the hydra app (the CLI)
+        return compose(config_name="train", overrides=[*merged, "resume=true"]), merged
     return compose_config([*merged, "resume=true"]), merged
 
 
@@ -210,9 +222,9 @@ def run(
             f"{str(out)!r} already holds a run with a checkpoint: resume=true continues it; pass another "
             "hydra.run.dir to start afresh"
         )
-    write_run_record(out, config, list(overrides or []))
     torch.manual_seed(int(cfg.seed))
-    env = build_env(cfg)
+    env = build_env(cfg)  # checks the env group too, before anything is written
+    write_run_record(out, config, list(overrides or []))
     transform = env.transform
     if bool(cfg.premap) and not bool(cfg.resume):
         premap(env, progress=bool(cfg.progress))

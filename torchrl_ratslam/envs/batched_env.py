@@ -2,8 +2,9 @@
 
 Agent keys: ``pixels (B, F, H, W) uint8``, ``odometry (B, F, 2)``, ``dt (B, F)``, ``ranges (B, 4)``;
 evaluation-only ground truth under ``("ground_truth", "true_cell" | "true_pose" | "blocked")``.
-Actions: ``Categorical(4)`` int64 (B,); one-hot (B, 4) input is accepted too. Partial resets through the
-``"_reset"`` mask.
+Actions: ``Categorical(4)`` int64 (B,); one-hot (B, 4) input is accepted too; a missing, float, bool,
+out-of-range or wrongly shaped action raises ``ValueError`` before any stream moves. Partial resets through
+the ``"_reset"`` mask.
 
 Example::
 
@@ -23,7 +24,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .maze import MazeConfig, MazeCore, MazeFacts
+from .graph_env import read_action
+from .maze import MazeConfig, MazeCore, MazeFacts, check_seed
 
 __all__ = ["BatchedMazeEnv"]
 
@@ -42,10 +44,12 @@ class BatchedMazeEnv(MazeFacts, EnvBase):
     def __init__(
         self, batch_size: int = 1, device: str | torch.device = "cpu", seed: int | None = None, **kwargs: Any
     ) -> None:
-        if not (isinstance(batch_size, int) and batch_size >= 1):
-            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        if not (isinstance(batch_size, int) and not isinstance(batch_size, bool) and batch_size >= 1):
+            raise ValueError(f"batch_size = {batch_size!r}: expected an integer >= 1")
+        check_seed("seed", seed)
+        config = MazeConfig.from_kwargs(**kwargs)  # checked before the env is set up
         super().__init__(device=device, batch_size=torch.Size([batch_size]))
-        self.config = MazeConfig.from_kwargs(**kwargs)
+        self.config = config
         self.core = MazeCore(self.config, batch_size=batch_size, rng_seed=seed)
         b, f, h, w = batch_size, self.config.frames_per_step, self.config.height, self.config.width
         dev = self.device
@@ -112,10 +116,8 @@ class BatchedMazeEnv(MazeFacts, EnvBase):
         return td
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if action.shape[-1:] == (4,) and action.ndim == len(self.batch_size) + 1:
-            action = action.argmax(-1)  # one-hot input
-        out = self.core.step(action.reshape(self.batch_size).cpu().numpy())
+        action = read_action(tensordict, 4, self.batch_size, "BatchedMazeEnv")  # categorical or one-hot
+        out = self.core.step(action.cpu().numpy())
         td = self._obs_td(out)
         b = self.batch_size
         dev = self.device
@@ -128,5 +130,5 @@ class BatchedMazeEnv(MazeFacts, EnvBase):
         return td
 
     def _set_seed(self, seed: int | None) -> None:
-        self.core.rng = np.random.default_rng(seed)
+        self.core.rng = np.random.default_rng(check_seed("seed", seed))
         self.core.start_ptr[:] = 0

@@ -33,21 +33,90 @@ from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unboun
 from torchrl.envs import EnvBase
 
 from .layouts import ACTION_DELTAS, LAYOUTS, GridLayout
+from .run_state import RunState
 
 __all__ = ["GraphEnv"]
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
 def _node_list(value, n: int, name: str) -> list[int]:
-    vals = [int(value)] if isinstance(value, (int, np.integer)) else [int(v) for v in value]
+    if _is_int(value):
+        value = [value]
+    if isinstance(value, torch.Tensor):
+        value = [value] if value.dtype.is_floating_point else value.reshape(-1).tolist()
+    if not isinstance(value, (Sequence, np.ndarray)) or isinstance(value, (str, bytes)):
+        raise ValueError(f"{name} = {value!r}: expected a node index or a list of node indices")
+    vals = list(value)
     if not vals:
         raise ValueError(f"{name}: expected at least one node, got none")
-    bad = [v for v in vals if not 0 <= v < n]
+    bad = [v for v in vals if not (_is_int(v) and 0 <= v < n)]
     if bad:
-        raise ValueError(f"{name}: expected node indices in [0, {n}), got {bad}")
-    return vals
+        raise ValueError(f"{name}: expected node indices (integers) in [0, {n}), got {bad}")
+    return [int(v) for v in vals]
 
 
-class GraphEnv(EnvBase):
+def _check_seed(seed) -> int | None:
+    if seed is not None and not (_is_int(seed) and seed >= 0):
+        raise ValueError(f"seed = {seed!r}: expected null or an integer >= 0")
+    return seed
+
+
+def _number(name: str, value) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} = {value!r}: expected a finite number")
+    if not np.isfinite(value):
+        raise ValueError(f"{name} = {value!r}: expected a finite number")
+    return float(value)
+
+
+def read_action(
+    tensordict: TensorDictBase, num_actions: int, batch_size: torch.Size, owner: str
+) -> torch.Tensor:
+    """The categorical int64 action of shape ``batch_size`` in ``tensordict["action"]``: integers in
+    ``[0, num_actions)`` of shape ``batch_size`` (or ``batch_size + (1,)``), or one-hot ``batch_size +
+    (num_actions,)`` (integer or bool, exactly one 1 per row). Anything else (a missing entry, floats,
+    another shape, an out-of-range value) raises ``ValueError`` naming the action and what was expected.
+
+    Example:
+        >>> td = TensorDict({"action": torch.tensor([[0, 0, 1, 0]])}, batch_size=[1])
+        >>> read_action(td, 4, torch.Size([1]), "Env").tolist()
+        [2]
+    """
+    lead = torch.Size(batch_size)
+    expected = (
+        f"integer actions in [0, {num_actions}) of shape {tuple(lead)} or one-hot of shape "
+        f"{tuple(lead) + (num_actions,)}"
+    )
+    action = tensordict.get("action", None)
+    if action is None:
+        raise ValueError(f"{owner}.step: the tensordict has no 'action' entry; expected {expected}")
+    if not isinstance(action, torch.Tensor):
+        raise ValueError(f"{owner}.step: action = {action!r}: expected {expected}")
+    if action.dtype.is_floating_point or action.dtype.is_complex:
+        raise ValueError(f"{owner}.step: action has dtype {action.dtype}; expected {expected}")
+    if num_actions > 1 and action.shape == lead + (num_actions,):
+        if not (((action == 0) | (action == 1)).all() and (action.long().sum(-1) == 1).all()):
+            raise ValueError(
+                f"{owner}.step: action = {action.tolist()} is not one-hot (one 1 per row); "
+                f"expected {expected}"
+            )
+        return action.long().argmax(-1)
+    if action.dtype == torch.bool:
+        raise ValueError(f"{owner}.step: action has dtype torch.bool; expected {expected}")
+    if action.shape == lead + (1,):
+        action = action.squeeze(-1)
+    if action.shape != lead:
+        raise ValueError(f"{owner}.step: action has shape {tuple(action.shape)}; expected {expected}")
+    action = action.long()
+    if action.numel() and (int(action.min()) < 0 or int(action.max()) >= num_actions):
+        raise ValueError(f"{owner}.step: action = {action.tolist()}: expected {expected}")
+    return action
+
+
+class GraphEnv(RunState, EnvBase):
     """Deterministic graph env: ``transitions[s, a]`` is the node reached from ``s`` with action ``a``.
 
     Args:
@@ -80,6 +149,9 @@ class GraphEnv(EnvBase):
         (torch.Size([3]), True)
     """
 
+    #: what an exact resume needs (``run_state()`` / ``load_run_state()``, see ``envs.run_state``)
+    RUN_STATE = ("_pos", "_steps", "_tried", "_visited", "_rngs")
+
     def __init__(
         self,
         transitions,
@@ -97,8 +169,20 @@ class GraphEnv(EnvBase):
         bs = torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
         if len(bs) > 1 or (len(bs) == 1 and bs[0] < 1):
             raise ValueError(f"batch_size: expected () or (B,) with B >= 1, got {tuple(bs)}")
+        if max_steps is not None and not (_is_int(max_steps) and max_steps >= 1):
+            raise ValueError(f"max_steps = {max_steps!r}: expected null or an integer >= 1")
+        if not isinstance(one_hot_actions, bool):
+            raise ValueError(f"one_hot_actions = {one_hot_actions!r}: expected a bool")
+        goal_reward, step_reward = _number("goal_reward", goal_reward), _number("step_reward", step_reward)
+        _check_seed(seed)
         super().__init__(batch_size=bs, device=device)
-        t = torch.as_tensor(np.asarray(transitions), dtype=torch.int64)
+        as_tensor = isinstance(transitions, torch.Tensor)
+        table = transitions.cpu().numpy() if as_tensor else np.asarray(transitions)
+        if table.dtype == np.bool_ or not np.issubdtype(table.dtype, np.integer):
+            raise ValueError(
+                f"transitions: expected an (n, A) table of integer next nodes, got dtype {table.dtype}"
+            )
+        t = torch.as_tensor(table, dtype=torch.int64)
         if t.ndim != 2 or t.shape[0] < 1 or t.shape[1] < 1:
             raise ValueError(
                 f"transitions: expected an (n, A) table of next nodes, got shape {tuple(t.shape)}"
@@ -108,8 +192,6 @@ class GraphEnv(EnvBase):
             raise ValueError(
                 f"transitions: expected next nodes in [0, {n}), got {int(t.min())}..{int(t.max())}"
             )
-        if max_steps is not None and int(max_steps) < 1:
-            raise ValueError(f"max_steps: expected >= 1 or None, got {max_steps}")
         self.transitions = t.to(self.device)
         self.num_states, self.num_actions = int(n), int(a)
         goals = _node_list(goal, n, "goal")
@@ -123,9 +205,9 @@ class GraphEnv(EnvBase):
         if any(s in set(goals) for s in starts):
             raise ValueError(f"start: expected non-goal nodes, got {sorted(set(starts) & set(goals))}")
         self.start_nodes = torch.tensor(starts, dtype=torch.int64)
-        self.goal_reward, self.step_reward = float(goal_reward), float(step_reward)
+        self.goal_reward, self.step_reward = goal_reward, step_reward
         self.max_steps = None if max_steps is None else int(max_steps)
-        self.one_hot_actions = bool(one_hot_actions)
+        self.one_hot_actions = one_hot_actions
         self.exits = self.transitions != torch.arange(n, device=self.device)[:, None]  # (n, A)
         b = bs[0] if bs else 1
         self._b = b
@@ -167,8 +249,8 @@ class GraphEnv(EnvBase):
             >>> GraphEnv.open_field(2, 3).transitions.tolist()  # next node: right, up, left, down
             [[1, 0, 0, 3], [2, 1, 0, 4], [2, 2, 1, 5], [4, 0, 3, 3], [5, 1, 3, 4], [5, 2, 4, 5]]
         """
-        if int(height) < 1 or int(width) < 1:
-            raise ValueError(f"height/width: expected >= 1, got {height}/{width}")
+        if not (_is_int(height) and _is_int(width) and height >= 1 and width >= 1):
+            raise ValueError(f"height/width = {height!r}/{width!r}: expected integers >= 1")
         h, w = int(height), int(width)
         rows, cols = np.divmod(np.arange(h * w), w)
         nr = np.clip(rows[:, None] + ACTION_DELTAS[None, :, 0], 0, h - 1)
@@ -176,17 +258,24 @@ class GraphEnv(EnvBase):
         return cls(nr * w + nc, goal, start, **kwargs)
 
     @classmethod
-    def from_layout(cls, layout: str | GridLayout, **kwargs) -> GraphEnv:
+    def from_layout(cls, layout: str | GridLayout, doors: bool = True, **kwargs) -> GraphEnv:
         """The free cells of an ASCII maze (``"tolman"``, ``"blodgett"``, ``"open_field"`` or layout text,
-        see :mod:`~torchrl_ratslam.envs.layouts`) as a graph: start ``S``, goal ``G``, one-way doors kept.
+        see :mod:`~torchrl_ratslam.envs.layouts`) as a graph: start ``S``, goal ``G``, the one-way doors
+        kept (``doors=False``: passable both ways; every 'S' must reach every 'G' with that setting).
 
         Example:
             >>> env = GraphEnv.from_layout("tolman")
             >>> env.num_states, env.start_nodes.tolist(), int(env.shortest_path_lengths()[40])
             (43, [40], 28)
         """
-        lay = layout if isinstance(layout, GridLayout) else GridLayout.parse(LAYOUTS.get(layout, layout))
-        nxt, _ = lay.transitions(doors=True)
+        if not isinstance(doors, bool):
+            raise ValueError(f"doors = {doors!r}: expected a bool")
+        if isinstance(layout, GridLayout):
+            lay = layout
+            lay.check_connected(lay.start_cells, lay.goal_cells, doors=doors)
+        else:
+            lay = GridLayout.parse(LAYOUTS.get(layout, layout), doors=doors)
+        nxt, _ = lay.transitions(doors=doors)
         kwargs.setdefault("start", lay.start_cells.tolist())
         return cls(nxt, lay.goal_cells.tolist(), **kwargs)
 
@@ -254,12 +343,8 @@ class GraphEnv(EnvBase):
         return TensorDict({**self._observation(), **self._flags(zeros, zeros)}, batch_size=self.batch_size)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if action.shape == self.batch_size + (self.num_actions,):
-            action = action.argmax(-1)
-        action = action.reshape(self._b).long().to(self.device)
-        if int(action.min()) < 0 or int(action.max()) >= self.num_actions:
-            raise ValueError(f"action: expected values in [0, {self.num_actions}), got {action.tolist()}")
+        action = read_action(tensordict, self.num_actions, self.batch_size, "GraphEnv")
+        action = action.reshape(self._b).to(self.device)
         bi = torch.arange(self._b, device=self.device)
         self._tried[bi, self._pos, action] = True
         self._pos = self.transitions[self._pos, action]
@@ -279,5 +364,5 @@ class GraphEnv(EnvBase):
         return TensorDict(out, batch_size=self.batch_size)
 
     def _set_seed(self, seed: int | None) -> None:
-        base = 0 if seed is None else int(seed)
+        base = 0 if _check_seed(seed) is None else int(seed)
         self._rngs = [np.random.default_rng(base + b) for b in range(self._b)]

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .maze import MazeConfig, MazeCore, MazeFacts
+from .maze import MazeConfig, MazeCore, MazeFacts, check_seed
 
 __all__ = ["MazeEnv", "observation_space"]
 
@@ -77,11 +77,18 @@ class MazeEnv(MazeFacts, gym.Env):
 
     # gymnasium API --------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """gymnasium reset; ``options={"start_cell": i}`` starts at free cell ``i`` (checked like
+        ``MazeConfig.start_cells``); other option keys raise ``ValueError``."""
+        check_seed("seed", seed)
+        if options is not None and (not isinstance(options, dict) or set(options) - {"start_cell"}):
+            raise ValueError(f"options = {options!r}: expected None or a dict with the key 'start_cell'")
+        start = None if options is None else options.get("start_cell")
+        if start is not None:
+            self.core.check_start_cell(start)  # refuse before the seed or the state changes
         super().reset(seed=seed)
         if seed is not None:
             self.core.rng = np.random.default_rng(seed)
             self.core.start_ptr[:] = 0
-        start = None if options is None else options.get("start_cell")
         obs = self.core.reset(start_cell=start)
         self._obs = {k: v[0] for k, v in obs.items()}
         return self._obs, self.ground_truth()
@@ -89,9 +96,17 @@ class MazeEnv(MazeFacts, gym.Env):
     def step(self, action):
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
-        if isinstance(action, np.ndarray) and action.shape not in ((), (1,)):
-            raise ValueError(f"action must be a scalar in 0..3, got shape {action.shape}")
-        out = self.core.step(np.asarray(action).reshape(1))
+        expected = "an integer in 0..3 (0 right, 1 up, 2 left, 3 down)"
+        if action is None:
+            raise ValueError(f"action = None: missing; expected {expected}")
+        a = np.asarray(action)
+        if a.shape not in ((), (1,)):
+            raise ValueError(f"action: expected {expected} (a scalar), got shape {a.shape}")
+        if a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"action = {action!r}: expected {expected}, got dtype {a.dtype}")
+        if not 0 <= int(a.reshape(-1)[0]) <= 3:
+            raise ValueError(f"action = {action!r}: expected {expected}")
+        out = self.core.step(a.reshape(1))
         self._obs = {k: out[k][0] for k in ("pixels", "odometry", "dt", "ranges")}
         return (
             self._obs,

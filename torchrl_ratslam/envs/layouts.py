@@ -5,7 +5,8 @@ Characters
 ``#`` wall, ``.`` free cell, ``S`` start (free), ``G`` goal (free), ``>`` ``^`` ``<`` ``v`` free cell with a
 one-way door on its *back* edge: the door is passed moving in the arrow's direction (into the arrow cell);
 the move out of the arrow cell against the arrow is blocked. Row 0 is the top of the maze (largest y).
-Cells outside the text are walls.
+Cells outside the text are walls. A door whose back (entry) edge is a wall could never be passed and is
+refused; every start must reach every goal with the doors in force (:meth:`GridLayout.unreachable`).
 
 Example::
 
@@ -134,8 +135,27 @@ class GridLayout:
         return int(self.free_cells.shape[0])
 
     @staticmethod
-    def parse(text: str, require_goal: bool = True) -> GridLayout:
-        """Parse and validate an ASCII layout; raises :class:`LayoutError` naming the problem."""
+    def parse(
+        text: str, require_goal: bool = True, *, require_start: bool = True, doors: bool | None = True
+    ) -> GridLayout:
+        """Parse and validate an ASCII layout; raises :class:`LayoutError` naming the problem.
+
+        ``doors``: the door setting under which every 'S' cell must reach every 'G' cell (True: the
+        one-way doors in force); ``None`` skips that check (for callers that check their own start and
+        goal cells, as ``MazeConfig`` does). ``require_start`` / ``require_goal``: an 'S' / 'G' cell must
+        exist.
+
+        Example:
+            >>> text = "#####\\n#S<G#\\n#####"  # the door '<' is passed leftwards only
+            >>> GridLayout.parse(text, doors=False).num_free_cells
+            3
+            >>> try:
+            ...     GridLayout.parse(text)
+            ... except LayoutError as e:
+            ...     print(e)  # doctest: +NORMALIZE_WHITESPACE
+            goal cell 2 (row 1, col 3) is unreachable from start cell 0 (row 1, col 1) with doors=True
+            (the one-way doors in force)
+        """
         if not isinstance(text, str):
             raise LayoutError(f"layout must be a str, got {type(text).__name__}")
         lines = [ln.rstrip("\r") for ln in text.strip("\n").split("\n")]
@@ -163,21 +183,80 @@ class GridLayout:
         door = np.full(len(free), -1, dtype=np.int64)
         for ch, a in _ARROWS.items():
             door[chars == ch] = a
-        if len(start) == 0:
+        if require_start and len(start) == 0:
             raise LayoutError("layout has no start cell 'S'")
         if require_goal and len(goal) == 0:
             raise LayoutError("layout has no goal cell 'G'")
         lay = GridLayout(
             text=text, wall=wall, free_cells=free, start_cells=start, goal_cells=goal, door_dir=door
         )
-        reach = lay.reachable_from(int(start[0]), doors=True)
-        unreachable = [int(g) for g in goal if not reach[g]]
-        if unreachable:
-            rc = [tuple(int(v) for v in free[g]) for g in unreachable]
-            raise LayoutError(
-                f"goal cell(s) at (row, col) {rc} unreachable from the start {tuple(free[start[0]])}"
-            )
+        lay._check_doors()
+        if doors is not None:
+            lay.check_connected(start, goal, doors=doors)
         return lay
+
+    def _check_doors(self) -> None:
+        """Refuse doors that can never be passed: the cell behind the arrow (the entry edge) is a wall."""
+        r_max, c_max = self.wall.shape
+        bad = []
+        for i in np.flatnonzero(self.door_dir >= 0):
+            d = int(self.door_dir[i])
+            r, c = (int(v) for v in self.free_cells[i])
+            br, bc = r - int(ACTION_DELTAS[d, 0]), c - int(ACTION_DELTAS[d, 1])
+            inside = 0 <= br < r_max and 0 <= bc < c_max
+            if not inside or self.wall[br, bc]:
+                what = "a wall" if inside else "outside the grid"
+                bad.append(f"'{'>^<v'[d]}' at (row {r}, col {c}) (entered from row {br}, col {bc}: {what})")
+        if bad:
+            raise LayoutError(
+                f"one-way door(s) {', '.join(bad)} can never be passed: a door is passed moving in its "
+                "arrow's direction, from the free cell behind the arrow"
+            )
+
+    def cell_text(self, cell: int) -> str:
+        """``"<index> (row r, col c)"``: how error messages name a free cell."""
+        r, c = (int(v) for v in self.free_cells[int(cell)])
+        return f"{int(cell)} (row {r}, col {c})"
+
+    def unreachable(
+        self, starts, goals, doors: bool = True, goals_terminal: bool = False
+    ) -> list[tuple[int, int]]:
+        """``(start, goal)`` pairs of free-cell indices where ``goal`` cannot be reached from ``start``
+        (breadth-first search over the moves :meth:`transitions` allows with ``doors``). With
+        ``goals_terminal`` a goal ends the walk (a trial ends there), so paths through another goal do
+        not count.
+
+        Example:
+            >>> lay = GridLayout.parse("######\\n#S.GG#\\n######")
+            >>> lay.unreachable([0], [2, 3]), lay.unreachable([0], [2, 3], goals_terminal=True)
+            ([], [(0, 3)])
+        """
+        goals = [int(g) for g in goals]
+        stop = goals if goals_terminal else None
+        out = []
+        for s in dict.fromkeys(int(v) for v in starts):
+            seen = self.reachable_from(s, doors, stop=stop)
+            out += [(s, g) for g in goals if not seen[g]]
+        return out
+
+    def check_connected(self, starts, goals, doors: bool = True, goals_terminal: bool = False) -> None:
+        """Raise :class:`LayoutError` naming the cells when a goal is unreachable from a start (see
+        :meth:`unreachable`)."""
+        pairs = self.unreachable(starts, goals, doors, goals_terminal)
+        if not pairs:
+            return
+        shown = "; ".join(
+            f"goal cell {self.cell_text(g)} is unreachable from start cell {self.cell_text(s)}"
+            for s, g in pairs[:5]
+        )
+        more = f" (and {len(pairs) - 5} more pairs)" if len(pairs) > 5 else ""
+        how = "the one-way doors in force" if doors else "the doors off"
+        terminal = (
+            "; a goal ends the trial, so paths through another goal do not count"
+            if goals_terminal and len(set(int(g) for g in goals)) > 1
+            else ""
+        )
+        raise LayoutError(f"{shown}{more} with doors={bool(doors)} ({how}{terminal})")
 
     def cell_index_grid(self) -> np.ndarray:
         """(R, C) int64: index into ``free_cells`` per grid cell, -1 on walls."""
@@ -202,14 +281,20 @@ class GridLayout:
         nxt = np.where(passable, target, np.arange(self.num_free_cells)[:, None])
         return nxt.astype(np.int64), passable
 
-    def reachable_from(self, cell: int, doors: bool = True) -> np.ndarray:
-        """(n,) bool: cells reachable from ``cell`` (breadth-first search over passable moves)."""
+    def reachable_from(self, cell: int, doors: bool = True, stop=None) -> np.ndarray:
+        """(n,) bool: cells reachable from ``cell`` (breadth-first search over passable moves); the
+        walk enters but does not leave the cells in ``stop`` (terminal cells; ``cell`` itself excepted)."""
         nxt, ok = self.transitions(doors)
+        halt = np.zeros(self.num_free_cells, dtype=bool)
+        if stop is not None:
+            halt[np.asarray(list(stop), dtype=np.int64)] = True
         seen = np.zeros(self.num_free_cells, dtype=bool)
         seen[cell] = True
         queue = deque([cell])
         while queue:
             u = queue.popleft()
+            if halt[u] and u != cell:
+                continue
             for a in range(4):
                 v = int(nxt[u, a])
                 if ok[u, a] and not seen[v]:

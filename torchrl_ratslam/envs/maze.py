@@ -21,21 +21,24 @@ Example::
 
 from __future__ import annotations
 
+import numbers
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
-from torchrl_ratslam.config_fields import check_fields, choice_field, config_field
+from torchrl_ratslam.config_fields import check_field, check_fields, choice_field, config_field
 
 from .exploration import exploration_actions, exploration_order
-from .layouts import ACTION_DELTAS, LAYOUTS, GridLayout
+from .layouts import ACTION_DELTAS, LAYOUTS, GridLayout, LayoutError
 from .noise import SensorNoise
 from .renderer import PanoramaRenderer
+from .run_state import RunState
 from .world import World
 
-__all__ = ["MazeConfig", "MazeCore", "MazeOptionError", "TURN_ANGLES"]
+__all__ = ["MazeCells", "MazeConfig", "MazeCore", "MazeOptionError", "TURN_ANGLES"]
 
 #: signed shortest turn for (target - current) heading index mod 4; 180 degrees turns go +pi
 TURN_ANGLES = np.array([0.0, np.pi / 2, np.pi, -np.pi / 2])
@@ -49,24 +52,135 @@ class MazeOptionError(ValueError, TypeError):
 _field = config_field  # the package's one declaration style (torchrl_ratslam.config_fields)
 _choice = choice_field
 
+#: SensorNoise fields as MazeConfig.noise checks them (each a finite number >= 0)
+_NOISE_DOCS = {
+    "image_std": "image noise std (grey levels)",
+    "range_std": "range noise std (metres)",
+    "vtrans_std": "vtrans noise std (m/s)",
+    "vrot_std": "vrot noise std (rad/s)",
+}
+_CELLS_TEXT = "a non-empty list of cells, each a free-cell index or a [row, col] pair"
+
+
+class MazeCells(NamedTuple):
+    """A config's maze: the parsed layout, start and goal cells as (k,) / (g,) free-cell indices."""
+
+    layout: GridLayout
+    starts: np.ndarray
+    goals: np.ndarray
+
+
+def _check_noise(value) -> SensorNoise:
+    """``MazeConfig.noise`` as a :class:`SensorNoise`: known keys only, each a finite number >= 0."""
+    names = tuple(_NOISE_DOCS)
+    if isinstance(value, SensorNoise):
+        items = {n: getattr(value, n) for n in names}
+    elif isinstance(value, Mapping):
+        items = dict(value)
+        unknown = [k for k in items if k not in names]
+        if unknown:
+            raise ValueError(
+                f"MazeConfig.noise: unknown key(s) {', '.join(map(repr, unknown))}; "
+                f"expected some of {list(names)}"
+            )
+    else:
+        raise ValueError(
+            f"MazeConfig.noise = {value!r}: expected a SensorNoise or a dict with keys from {list(names)}"
+        )
+    for name, v in items.items():
+        meta = config_field(0.0, _NOISE_DOCS[name], lo=0.0).metadata
+        check_field("MazeConfig.noise", name, "float", meta, v, coerce=False)
+    return value if isinstance(value, SensorNoise) else SensorNoise(**items)
+
+
+def _layout_shown(layout: str) -> str:
+    """How messages show ``MazeConfig.layout``: a name or short text as is, a longer layout by its size."""
+    if "\n" not in layout and len(layout) <= 40:
+        return repr(layout)
+    return f"<ASCII layout of {layout.count(chr(10)) + 1} lines>"
+
+
+def _parse_layout(cfg: MazeConfig) -> GridLayout:
+    """The config's layout (a name in LAYOUTS or ASCII text); a LayoutError names ``MazeConfig.layout``."""
+    text = LAYOUTS.get(cfg.layout, cfg.layout)
+    try:
+        return GridLayout.parse(
+            text, require_goal=cfg.goal_cells is None, require_start=cfg.start_cells is None, doors=None
+        )
+    except LayoutError as e:
+        name_like = cfg.layout not in LAYOUTS and "\n" not in cfg.layout
+        hint = f"not a layout name {sorted(LAYOUTS)}, and as an ASCII layout: " if name_like else ""
+        raise LayoutError(f"MazeConfig.layout = {_layout_shown(cfg.layout)}: {hint}{e}") from None
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_))
+
+
+def check_seed(name: str, seed) -> int | None:
+    """``seed`` for ``numpy.random.default_rng``: None or an integer >= 0 (not a bool or a float)."""
+    if seed is not None and not (_is_int(seed) and seed >= 0):
+        raise ValueError(f"{name} = {seed!r}: expected null or an integer >= 0")
+    return None if seed is None else int(seed)
+
+
+def _cell_index(name: str, i: int, v, lay: GridLayout) -> int:
+    """Element ``i`` of ``MazeConfig.<name>``: a free-cell index or a [row, col] pair, as an index."""
+    where = f"MazeConfig.{name}[{i}] = {v!r}"
+    n = lay.num_free_cells
+    if _is_int(v):
+        if not 0 <= int(v) < n:
+            raise ValueError(f"{where}: expected a free-cell index in [0, {n}) or a [row, col] pair")
+        return int(v)
+    pair = isinstance(v, (Sequence, np.ndarray)) and not isinstance(v, (str, bytes)) and len(v) == 2
+    if not (pair and _is_int(v[0]) and _is_int(v[1])):
+        raise ValueError(f"{where}: expected a free-cell index (an integer) or a [row, col] pair of integers")
+    r, c = int(v[0]), int(v[1])
+    rows, cols = lay.shape
+    if not (0 <= r < rows and 0 <= c < cols):
+        raise ValueError(f"{where}: (row {r}, col {c}) lies outside the {rows} x {cols} grid")
+    if lay.wall[r, c]:
+        raise ValueError(f"{where}: (row {r}, col {c}) is a wall, not a free cell")
+    return int(lay.cell_index_grid()[r, c])
+
+
+def _cell_list(name: str, value, default: np.ndarray, lay: GridLayout) -> np.ndarray:
+    """``MazeConfig.start_cells`` / ``goal_cells`` as (k,) free-cell indices (``default`` for None)."""
+    if value is None:
+        return np.asarray(default, dtype=np.int64)
+    listlike = isinstance(value, (Sequence, np.ndarray)) and not isinstance(value, (str, bytes))
+    if not listlike or len(value) == 0:
+        raise ValueError(f"MazeConfig.{name} = {value!r}: expected null or {_CELLS_TEXT}")
+    return np.array([_cell_index(name, i, v, lay) for i, v in enumerate(value)], dtype=np.int64)
+
 
 @dataclass
 class MazeConfig:
     """Maze environment configuration: every field is documented (``metadata["doc"]`` of its dataclass
-    field) and checked on construction; a bad value raises ``ValueError`` naming the field and its range.
+    field) and checked on construction; a bad value raises ``ValueError`` naming the field and what it
+    expects (types are strict: ``"true"`` or ``1`` is not a bool, ``2.0`` not an integer, NaN not a number).
 
     Steps: a step into a goal cell earns ``goal_reward``, every other step ``step_reward``. Modes:
     ``'single_trial'`` (goal terminal, fixed start ``start_cells[0]``) or ``'time_fixed'`` (goal not
-    terminal, the starts cycle). ``start_cells`` / ``goal_cells`` are checked against the layout by
-    :class:`MazeCore`.
+    terminal, the starts cycle). ``start_cells`` / ``goal_cells`` hold free-cell indices (row-major order
+    of the free cells, see :class:`~torchrl_ratslam.envs.layouts.GridLayout`) or ``[row, col]`` pairs;
+    every goal must be reachable from every start with the doors the config chooses (``doors``; in
+    ``'single_trial'`` a goal ends the trial, so a path through another goal does not count), and no start
+    may be a goal (:meth:`cells`). A layout's one-way door that can never be passed is refused.
 
     Example:
         >>> MazeConfig(layout="blodgett").max_steps
         1000
+        >>> MazeConfig(layout="blodgett", start_cells=[[1, 5]]).cells().starts.tolist()  # (row, col) -> index
+        [0]
         >>> MazeConfig(frames_per_step=0)
         Traceback (most recent call last):
         ...
         ValueError: MazeConfig.frames_per_step = 0: expected an integer >= 1 (frames per step: ...)
+        >>> MazeConfig(layout="blodgett", doors=True, start_cells=[3], goal_cells=[0])
+        Traceback (most recent call last):
+        ...
+        torchrl_ratslam.envs.layouts.LayoutError: MazeConfig: goal cell 0 (row 1, col 5) is unreachable ...
     """
 
     layout: str = _field(
@@ -88,8 +202,12 @@ class MazeConfig:
     mode: str = _choice(
         "single_trial", "'single_trial' (goal terminal, fixed start) or 'time_fixed' (starts cycle)", _MODES
     )
-    start_cells: list[int] | None = _field(None, "free-cell indices used as starts (None: the layout's 'S')")
-    goal_cells: list[int] | None = _field(None, "free-cell indices of goals (None: the layout's 'G' cells)")
+    start_cells: list[int | list[int]] | None = _field(
+        None, "starts: free-cell indices or [row, col] pairs, may repeat (None: the layout's 'S' cells)"
+    )
+    goal_cells: list[int | list[int]] | None = _field(
+        None, "goals: free-cell indices or [row, col] pairs, each once (None: the layout's 'G' cells)"
+    )
     max_steps: int = _field(1000, "truncation limit per trial (steps)", lo=1)
     seed: int = _field(0, "texture seed of the world (rendering is a pure function of the pose)", lo=0)
     noise: SensorNoise | dict = _field(doc="SensorNoise or a dict of its fields", default_factory=SensorNoise)
@@ -101,21 +219,49 @@ class MazeConfig:
     )
 
     def __post_init__(self) -> None:
-        if isinstance(self.noise, Mapping):
-            self.noise = SensorNoise(**dict(self.noise))
-        if not isinstance(self.noise, SensorNoise):
-            raise ValueError(
-                f"MazeConfig.noise: expected a SensorNoise or dict, got {type(self.noise).__name__}"
-            )
+        self.check()
+
+    def check(self) -> MazeCells:
+        """Check every field (again: :class:`MazeCore` calls this, so a field assigned after construction
+        is checked too) and return the maze's :class:`MazeCells`; raises ``ValueError`` naming the field."""
         if not isinstance(self.layout, str):
             raise ValueError(
                 f"MazeConfig.layout = {self.layout!r}: expected a layout name {sorted(LAYOUTS)} or an ASCII "
                 "layout string"
             )
         check_fields(self, "MazeConfig", coerce=False)
+        self.noise = _check_noise(self.noise)
+        return self.cells()
+
+    def cells(self) -> MazeCells:
+        """The parsed layout and the start / goal cells as free-cell indices, checked: cells inside the
+        grid and free, goals distinct, no start a goal, every goal reachable from every start with the
+        doors in force (``doors``; in ``'single_trial'`` goals are terminal)."""
+        lay = _parse_layout(self)
+        starts = _cell_list("start_cells", self.start_cells, lay.start_cells, lay)
+        goals = _cell_list("goal_cells", self.goal_cells, lay.goal_cells, lay)
+        repeated = sorted({int(g) for g in goals if np.count_nonzero(goals == g) > 1})
+        if repeated:
+            raise ValueError(
+                f"MazeConfig.goal_cells = {self.goal_cells!r}: expected each goal once, got "
+                f"{', '.join(lay.cell_text(g) for g in repeated)} more than once"
+            )
+        both = sorted(set(starts.tolist()) & set(goals.tolist()))
+        if both:
+            raise ValueError(
+                f"MazeConfig.start_cells / goal_cells: start cell(s) {', '.join(map(lay.cell_text, both))} "
+                "also goal cell(s); expected starts that are not goals"
+            )
+        try:
+            lay.check_connected(starts, goals, doors=self.doors, goals_terminal=self.mode == "single_trial")
+        except LayoutError as e:
+            which = [k for k in ("start_cells", "goal_cells") if getattr(self, k) is not None]
+            raise LayoutError(f"MazeConfig: {e}; check {', '.join([*which, 'doors', 'layout'])}") from None
+        return MazeCells(lay, starts, goals)
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> MazeConfig:
+        """Build from keyword arguments; an unknown one raises :class:`MazeOptionError` naming it."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(kwargs) - names)
         if unknown:
@@ -125,25 +271,46 @@ class MazeConfig:
             )
         return cls(**kwargs)
 
+    @classmethod
+    def from_dict(cls, options: Mapping) -> MazeConfig:
+        """Build from a mapping of field values (a hydra ``env`` group without its ``make_maze_env`` keys),
+        strictly: unknown keys raise :class:`MazeOptionError`, bad values ``ValueError`` naming the field.
 
-class MazeCore:
+        Example:
+            >>> MazeConfig.from_dict({"layout": "blodgett", "rewarded": False}).rewarded
+            False
+        """
+        if not isinstance(options, Mapping):
+            raise ValueError(f"MazeConfig.from_dict: expected a mapping of maze options, got {options!r}")
+        bad = [k for k in options if not isinstance(k, str)]
+        if bad:
+            raise MazeOptionError(f"MazeConfig.from_dict: option names must be strings, got {bad}")
+        return cls.from_kwargs(**dict(options))
+
+
+class MazeCore(RunState):
     """B independent maze streams advanced together (see module docstring).
 
     Attributes:
         layout, world, renderer; free_cells (n, 2); centers (n, 2) metres (the envs' ``cell_centres``);
         next_cell / passable (n, 4); range_table (n, 4); state arrays cell (B,), heading (B,) index 0..3,
-        steps (B,), start_ptr (B,).
+        steps (B,), start_ptr (B,). ``run_state()`` / ``load_run_state()`` copy and restore the state
+        arrays, the last observation and the noise generator (what an exact resume needs, see
+        :class:`~torchrl_ratslam.envs.run_state.RunState`; the render cache is a cache, not state).
     """
 
+    RUN_STATE = ("rng", "cell", "heading", "steps", "start_ptr", "last_obs", "last_blocked")
+
     def __init__(self, config: MazeConfig, batch_size: int = 1, rng_seed: int | None = None) -> None:
-        if not (isinstance(batch_size, int) and batch_size >= 1):
-            raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        if not isinstance(config, MazeConfig):
+            raise TypeError(f"config: expected a MazeConfig, got {type(config).__name__}")
+        if not (_is_int(batch_size) and batch_size >= 1):
+            raise ValueError(f"batch_size = {batch_size!r}: expected an integer >= 1")
+        check_seed("rng_seed", rng_seed)
         self.cfg = cfg = config
-        text = LAYOUTS.get(cfg.layout, cfg.layout)
-        self.layout = GridLayout.parse(text)
+        self.layout, self.starts, self.goals = cfg.check()
         n = self.layout.num_free_cells
-        self.starts = self._cells_arg("start_cells", cfg.start_cells, self.layout.start_cells, n)
-        self.goals = self._cells_arg("goal_cells", cfg.goal_cells, self.layout.goal_cells, n)
+        batch_size = int(batch_size)
         self.max_range = float(cfg.max_range if cfg.max_range is not None else 10.0 * cfg.cell_size)
         self.world = World.from_layout(self.layout, cell_size=cfg.cell_size, seed=cfg.seed)
         self.renderer = PanoramaRenderer(
@@ -166,18 +333,6 @@ class MazeCore:
         self.last_blocked = np.zeros(batch_size, dtype=bool)
 
     # ------------------------------------------------------------------ static maze facts
-    @staticmethod
-    def _cells_arg(name, value, default, n) -> np.ndarray:
-        """``MazeConfig.start_cells`` / ``goal_cells`` checked against the ``n`` free cells."""
-        if value is None:
-            return np.asarray(default, dtype=np.int64)
-        arr = np.asarray(list(value), dtype=np.int64)
-        if arr.ndim != 1 or arr.size == 0 or np.any(arr < 0) or np.any(arr >= n):
-            raise ValueError(
-                f"MazeConfig.{name} = {value!r}: expected a non-empty list of free-cell indices in [0, {n})"
-            )
-        return arr
-
     def _ranges_table(self) -> np.ndarray:
         """(n, 4) metres from each cell centre to the nearest wall along each action direction."""
         wall = self.layout.wall
@@ -222,16 +377,18 @@ class MazeCore:
 
     # ------------------------------------------------------------------ dynamics
     def validate_actions(self, actions) -> np.ndarray:
+        """``actions`` as (B,) int64, or ``ValueError`` naming them and the expected shape and range (no
+        state changes): integers (not floats, bools or strings) in 0..3, shape (B,)."""
+        expected = f"integer actions in 0..3 (0 right, 1 up, 2 left, 3 down) of shape ({self.batch_size},)"
+        if actions is None:
+            raise ValueError(f"actions = None: missing; expected {expected}")
         a = np.asarray(actions)
         if a.shape != (self.batch_size,):
-            raise ValueError(f"actions must have shape ({self.batch_size},), got {a.shape}")
-        if not np.issubdtype(a.dtype, np.integer):
-            if np.issubdtype(a.dtype, np.floating) and np.all(a == np.round(a)):
-                a = a.astype(np.int64)
-            else:
-                raise ValueError(f"actions must be integers in 0..3, got dtype {a.dtype}")
+            raise ValueError(f"actions: expected {expected}, got shape {a.shape}")
+        if a.dtype == np.bool_ or not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"actions = {a.tolist()}: expected {expected}, got dtype {a.dtype}")
         if np.any((a < 0) | (a > 3)):
-            raise ValueError(f"actions must lie in 0..3 (0 right, 1 up, 2 left, 3 down), got {a.tolist()}")
+            raise ValueError(f"actions = {a.tolist()}: expected {expected}")
         return a.astype(np.int64)
 
     def motion(self, cell, heading, action) -> dict[str, np.ndarray]:
@@ -317,14 +474,36 @@ class MazeCore:
             cache.move_to_end(k)
         return out
 
+    def _reset_mask(self, mask) -> np.ndarray:
+        m = np.asarray(mask)
+        if m.dtype != np.bool_ or m.size != self.batch_size:
+            raise ValueError(f"mask: expected {self.batch_size} bools, got {m.dtype} of shape {m.shape}")
+        return m.reshape(self.batch_size)
+
+    def check_start_cell(self, cell) -> int:
+        """A reset's ``start_cell``: held to the rules of ``MazeConfig.start_cells`` (a free-cell index
+        that is not a goal and reaches every goal with the doors in force)."""
+        n = self.num_free_cells
+        if not (_is_int(cell) and 0 <= int(cell) < n):
+            raise ValueError(f"start_cell = {cell!r}: expected a free-cell index (an integer) in [0, {n})")
+        cell = int(cell)
+        if self.is_goal[cell]:
+            raise ValueError(f"start_cell = {cell}: cell {self.layout.cell_text(cell)} is a goal cell")
+        try:
+            self.layout.check_connected(
+                [cell], self.goals, doors=self.cfg.doors, goals_terminal=self.cfg.mode == "single_trial"
+            )
+        except LayoutError as e:
+            raise ValueError(f"start_cell = {cell}: {e}") from None
+        return cell
+
     def reset(self, mask: np.ndarray | None = None, start_cell: int | None = None) -> dict[str, np.ndarray]:
-        """Reset streams where ``mask`` (B,) is True (all by default)."""
+        """Reset streams where ``mask`` (B,) bool is True (all by default), at their starts or at
+        ``start_cell`` (a free-cell index, checked like ``MazeConfig.start_cells``)."""
         b = self.batch_size
-        mask = np.ones(b, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(b)
+        mask = np.ones(b, dtype=bool) if mask is None else self._reset_mask(mask)
         if start_cell is not None:
-            if not 0 <= int(start_cell) < self.num_free_cells:
-                raise ValueError(f"start_cell must be a free-cell index in [0, {self.num_free_cells})")
-            start = np.full(b, int(start_cell))
+            start = np.full(b, self.check_start_cell(start_cell))
         elif self.cfg.mode == "time_fixed":
             start = self.starts[self.start_ptr % len(self.starts)]
         else:
@@ -388,6 +567,14 @@ class MazeFacts:
 
     core: MazeCore
 
+    def run_state(self) -> dict:
+        """The streams' positions, step counters, last observation and noise generator (for checkpoints)."""
+        return self.core.run_state()
+
+    def load_run_state(self, state: dict) -> None:
+        """Restore :meth:`run_state` (checked first: a mismatch changes nothing)."""
+        self.core.load_run_state(state)
+
     @property
     def free_cells(self) -> np.ndarray:
         """(n, 2) row/col of the free cells, row-major (the ``true_cell`` index)."""
@@ -433,5 +620,8 @@ class MazeFacts:
         return self.core.exploration_order()
 
     def set_rewarded(self, rewarded: bool) -> None:
-        """Switch the goal reward on/off for every stream (unrewarded pre-exposure)."""
-        self.core.cfg.rewarded = bool(rewarded)
+        """Switch the goal reward on/off for every stream (unrewarded pre-exposure); ``rewarded`` must
+        be a bool (``"false"`` or ``0`` raise ``ValueError``)."""
+        if not isinstance(rewarded, bool):
+            raise ValueError(f"set_rewarded: rewarded = {rewarded!r}: expected a bool (True or False)")
+        self.core.cfg.rewarded = rewarded
