@@ -97,6 +97,13 @@ class RatSLAMConfig:
         "experience map integrates odometry in) or 'translate_rotate' (OpenRatSLAM's pose cells)",
         ("rotate_translate", "translate_rotate"),
     )
+    pc_max_cells_per_frame: float | None = _field(
+        None,
+        "most cells path integration translates the packet in one frame (null: pc_dim_xy); a faster "
+        "frame (a sensor glitch) is clipped to it, with a one-time warning",
+        lo=0.0,
+        lo_open=True,
+    )
     exp_delta_pc_threshold: float = _field(2.0, "pose-cell distance that makes a new experience", lo=0.0)
     # --- experience map ---------------------------------------------------------------------------
     exp_view_angle: str = _choice(

@@ -13,7 +13,11 @@ One :meth:`PoseCellNetwork.step` is, in this order:
 3. path integration: rotation along theta, then translation of each theta layer along its heading
    (rotate-then-translate is the order OpenRatSLAM's experience map integrates odometry in; a maze step
    that turns and drives in one frame is then integrated correctly); with
-   ``pc_path_integration_order="translate_rotate"`` OpenRatSLAM's pose-cell order, translation first,
+   ``pc_path_integration_order="translate_rotate"`` OpenRatSLAM's pose-cell order, translation first.
+   Both moves cost constant time per frame whatever the odometry: the translation is clipped to
+   ``pc_max_cells_per_frame`` cells (default ``pc_dim_xy``, one lap of the torus; a faster frame is a
+   sensor glitch and warns once per network), and the rotation is reduced modulo ``pc_dim_th`` (whole
+   turns, an exact reduction),
 4. packet centre: argmax, wrapped +-``pc_cells_to_avg`` window, circular mean per axis in OpenRatSLAM's
    form (cell ``k`` at angle ``(k + 1) 2 pi / n``, one cell subtracted after ``atan2``).
 
@@ -40,6 +44,7 @@ Example:
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -77,12 +82,14 @@ def circulant(kernel: torch.Tensor, n: int) -> torch.Tensor:
 STATE_SPEC = StateSpec(
     "PoseCellNetwork",
     {
-        "activity": Field(("B", "X", "Y", "TH"), cast=False, doc="pose-cell activity, sums to 1 per stream"),
+        "activity": Field(
+            ("B", "X", "Y", "TH"), cast=False, low=0.0, doc="pose-cell activity, sums to 1 per stream"
+        ),
         "centre": Field(("B", 3), cast=False, doc="packet centre (x, y, th) in cells after the last step"),
         "vt_cell": Field(
             ("B", "T", 3), cast=False, doc="packet centre stored when each view template was new"
         ),
-        "vt_decay": Field(("B", "T"), cast=False, doc="decay of each view template's injection"),
+        "vt_decay": Field(("B", "T"), cast=False, low=0.0, doc="decay of each view template's injection"),
         "num_vt": Field(("B",), "int64", count_of="T", doc="view templates registered per stream"),
         "current_vt": Field(
             ("B",), "int64", fill=-1, minimum=-1, index_of="num_vt", doc="the last template seen (-1: none)"
@@ -157,6 +164,8 @@ class PoseCellNetwork:
         self._consts: dict | None = None
         self._centre_stale = False  # only inside step_many: the centre is read out after its last frame
         self._translate_first = config.pc_path_integration_order == "translate_rotate"
+        self._max_cells = _translation_cap(config)
+        self._clip_warned = False  # the one-time warning of a clipped translation (:meth:`_cells`)
         sizes = {"X": X, "Y": X, "TH": TH, "T": max(1, int(capacity))}
         self.state = STATE_SPEC.allocate(self.num_streams, sizes, dtype, self.device)
         self.reset()
@@ -294,7 +303,9 @@ class PoseCellNetwork:
     ) -> torch.Tensor:
         """Attractor dynamics then path integration for speeds ``vtrans`` (m/s), ``vrot`` (rad/s)
         over ``dt`` (s), each (B,). Streams with ``active`` (B,) False keep their state.
-        Returns the packet centre ``(B, 3)`` in cells."""
+        Returns the packet centre ``(B, 3)`` in cells. A translation of more than
+        ``pc_max_cells_per_frame`` cells (default ``pc_dim_xy``) is clipped to it, with a one-time
+        warning (:meth:`_cells`): a frame costs constant time whatever the odometry."""
         trans, rot = self._cells(vtrans, vrot, dt)
         if active is not None and not bool(active.all()):
             old_a, old_c = self.activity, self.centre
@@ -345,13 +356,31 @@ class PoseCellNetwork:
         return self._advance(self.activity, trans, rot, self._tables()["th_index"], allow_reseed=True)
 
     def _cells(self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor):
-        """Translation and rotation in cells (float64, same shape as the inputs)."""
+        """Translation and rotation in cells (float64, same shape as the inputs), bounded so that a frame
+        costs constant time on both backends:
+
+        * the translation is clipped to ``[-cap, cap]``, ``cap = pc_max_cells_per_frame`` (default
+          ``pc_dim_xy``), with a one-time ``RuntimeWarning`` per network; a speed within the cap is
+          returned bit for bit (a frame then takes ``ceil(|trans|) <= ceil(cap)`` one-cell sub-steps);
+        * the rotation is reduced modulo ``pc_dim_th`` by ``fmod`` (exact: it subtracts whole turns, so
+          the floor and the fraction that :meth:`_rotate` and the kernels use shift by whole turns only);
+          rotations below one turn are unchanged."""
         cfg = self.config
         dt64 = dt.to(self.device, torch.float64)
         # out of place: ``.to`` returns the caller's own tensor when it already is float64 on this device
         trans = vtrans.to(self.device, torch.float64) * dt64 / cfg.pc_cell_x_size
         rot = vrot.to(self.device, torch.float64) * dt64 / cfg.pc_c_size_th
-        return trans, rot
+        cap = self._max_cells
+        if not self._clip_warned and trans.numel() and float(trans.abs().max()) > cap:
+            self._clip_warned = True
+            warnings.warn(
+                f"PoseCellNetwork: a translation of {float(trans.abs().max()):.6g} cells in one frame "
+                f"exceeds pc_max_cells_per_frame = {cap:g} cells; clipped to {cap:g} (an implausible "
+                "odometry value; this warning is shown once per network)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        return trans.clamp(-cap, cap), torch.fmod(rot, self.shape[2])
 
     def _use_sparse(self) -> bool:
         X, Y, TH = self.shape
@@ -516,7 +545,8 @@ class PoseCellNetwork:
         return torch.bmm(P.reshape(B, nx * ny, nt), R).reshape(B, nx, ny, nt)
 
     def _translate(self, P: torch.Tensor, trans: torch.Tensor, th_index: torch.Tensor) -> torch.Tensor:
-        """Move each theta layer by ``trans (B,)`` cells along its heading (sub-stepped to <= 1 cell).
+        """Move each theta layer by ``trans (B,)`` cells along its heading (sub-stepped to <= 1 cell; at
+        most ``ceil(pc_max_cells_per_frame)`` sub-steps, since :meth:`_cells` clips ``trans`` to the cap).
 
         ``th_index (B, th)``: which layer each theta slot of ``P`` holds (all layers on the full grid).
         Each sub-step moves a layer by ``d = v * (cos, sin)(heading)`` cells, ``v = |trans| / n_sub``
@@ -748,6 +778,13 @@ class _NumbaEngine(_TensorEngine):
             active.contiguous().numpy(),
             self._injection,
         )
+
+
+def _translation_cap(config: RatSLAMConfig) -> float:
+    """Cells per frame that path integration translates at most: ``pc_max_cells_per_frame``, or
+    ``pc_dim_xy`` (one lap of the torus) when it is null."""
+    cap = config.pc_max_cells_per_frame
+    return float(config.pc_dim_xy if cap is None else cap)
 
 
 def _heading_weights(cs: torch.Tensor, dim: int) -> torch.Tensor:

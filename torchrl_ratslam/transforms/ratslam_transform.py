@@ -23,9 +23,12 @@ Example:
 from __future__ import annotations
 
 import json
+import math
+import numbers
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
@@ -38,6 +41,18 @@ from torchrl_ratslam.transforms.topology_graph import MaxNodesExceeded, Topology
 __all__ = ["MaxNodesExceeded", "RatSLAMTransform"]
 
 _OUT = ("node", "num_nodes", "known_action_mask", "possible_action_mask", "action_mask", "node_pose")
+_PIXEL_DTYPES = (torch.uint8, torch.float32, torch.float64)
+_FLOAT_PIXEL_SLACK = 1e-6  # float images may exceed [0, 1] by this much (RatSLAM.step's tolerance)
+
+
+class _StepInputs(NamedTuple):
+    """One step's inputs, all checked, streams flattened: what :meth:`RatSLAMTransform._inputs` returns."""
+
+    frames: torch.Tensor  # (B, F, H, W[, 3]) uint8 or float in [0, 1]
+    odo: torch.Tensor | None  # (B, F, 2) float64 (vtrans m/s, vrot rad/s), finite
+    dt: torch.Tensor | None  # (B, F) float64 seconds, finite, >= 0
+    ranges: torch.Tensor | None  # (B, A), no NaN, >= 0 (inf: nothing in range)
+    env_mask: torch.Tensor | None  # (B, A) bool
 
 
 class RatSLAMTransform(Transform):
@@ -50,15 +65,18 @@ class RatSLAMTransform(Transform):
         grow: let the graph grow past ``max_nodes`` (incompatible with ``one_hot``, whose spec is fixed).
         one_hot: also write a float one-hot ``observation`` of size ``max_nodes``.
         pixels_key: image key: ``(..., H, W)``, ``(..., H, W, 3)``, ``(..., F, H, W)`` or
-            ``(..., F, H, W, 3)``,
-            uint8 or float in [0, 1].
-        odometry_key, dt_key: optional ``(..., F, 2)`` (vtrans m/s, vrot rad/s) and ``(..., F)`` seconds.
-            Missing odometry: RatSLAM's visual odometry (every frame is then matched, see ``view_frames``).
-        ranges_key: optional ``(..., A)`` distances in the action directions. Missing: every action not yet
-            taken counts as possible.
-        action_key: the env's action (categorical or one-hot).
-        env_mask_key: an env-provided action mask with this key is intersected with ours.
-        num_actions: A (4: right, up, left, down).
+            ``(..., F, H, W, 3)``, uint8 (0..255) or float32 / float64 in [0, 1] (other dtypes, float16
+            included, are refused).
+        odometry_key, dt_key: optional ``(..., F, 2)`` (vtrans m/s, vrot rad/s) and ``(..., F)`` seconds
+            (or one ``dt`` for all frames: ``(..., 1)``, ``(...)`` or a scalar; ``dt >= 0``, as
+            :meth:`RatSLAM.step <torchrl_ratslam.ratslam.RatSLAM.step>` accepts). Missing odometry:
+            RatSLAM's visual odometry (every frame is then matched, see ``view_frames``).
+        ranges_key: optional ``(..., A)`` distances in the action directions, ``>= 0``; ``inf`` means
+            nothing in range. Missing: every action not yet taken counts as possible.
+        action_key: the env's action: categorical ``(...)`` or ``(..., 1)`` indices in ``[0, A)``
+            (integers, or floats holding whole numbers) or one-hot ``(..., A)`` with exactly one 1.
+        env_mask_key: an env-provided bool action mask ``(..., A)`` with this key is intersected with ours.
+        num_actions: A (4: right, up, left, down), an integer >= 1.
         min_range: a direction is possible when its range exceeds this (thesis ``min_d``).
         min_move: with odometry, a step whose frames travel more than this (metres) counts as a move even
             if the node did not change; without odometry a move is a change of node.
@@ -68,7 +86,14 @@ class RatSLAMTransform(Transform):
         clear_on_reset: forget the map at every reset (default: the map persists across resets; a reset is
             a teleport, no link is made across it and RatSLAM re-localises by view matching).
         frozen: localise only; the map never grows.
-        device, dtype: of the RatSLAM state.
+        device, dtype: of the RatSLAM state (dtype float32 or float64).
+
+    Every input of a step (all F frames of the pixels, odometry and ``dt``, the ranges, the env mask
+    and the action) is checked before any state changes: a bad value raises ``ValueError`` (wrong
+    Python types in the constructor: ``TypeError``) naming the key and what was expected, and the
+    transform is left exactly as it was, so the next good step gives what it would have given without
+    the refused one. A step that would take the map past ``max_nodes`` (``grow=False``) raises
+    :class:`~torchrl_ratslam.transforms.MaxNodesExceeded` and leaves the map as it was too.
 
     Output keys (declared in :meth:`transform_observation_spec`): ``node`` (int64), ``num_nodes``,
     ``known_action_mask`` / ``possible_action_mask`` / ``action_mask`` (bool, A), ``node_pose``
@@ -111,16 +136,29 @@ class RatSLAMTransform(Transform):
             raise ValueError(
                 f"RatSLAMTransform: config must be a RatSLAMConfig or preset name, got {config!r}"
             )
-        if int(max_nodes) < 1:
-            raise ValueError(f"RatSLAMTransform: max_nodes={max_nodes}, expected >= 1")
+        max_nodes = _int_arg("max_nodes", max_nodes, 1)
+        num_actions = _int_arg("num_actions", num_actions, 1)
+        flags = {"grow": grow, "one_hot": one_hot, "clear_on_reset": clear_on_reset, "frozen": frozen}
+        grow, one_hot, clear_on_reset, frozen = (_bool_arg(k, v) for k, v in flags.items())
+        keys = dict(
+            pixels_key=pixels_key, odometry_key=odometry_key, dt_key=dt_key, ranges_key=ranges_key,
+            action_key=action_key, env_mask_key=env_mask_key,
+        )  # fmt: skip
+        for name, key in keys.items():
+            _key_arg(name, key)
+        min_range, min_move = _distance_arg("min_range", min_range), _distance_arg("min_move", min_move)
         if grow and one_hot:
             raise ValueError(
                 "RatSLAMTransform: grow=True cannot be combined with one_hot=True (fixed spec size)"
             )
         if view_frames not in ("last", "all"):
             raise ValueError(f"RatSLAMTransform: view_frames={view_frames!r}, expected 'last' or 'all'")
-        if not min_range >= 0 or not min_move >= 0:
-            raise ValueError("RatSLAMTransform: min_range and min_move must be >= 0")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"RatSLAMTransform: dtype={dtype}, expected torch.float32 or torch.float64")
+        try:
+            slam_device = torch.device(device) if device is not None else torch.device("cpu")
+        except (RuntimeError, TypeError) as e:
+            raise ValueError(f"RatSLAMTransform: device={device!r} is not a torch device ({e})") from None
         out_keys = list(_OUT) + (["observation"] if one_hot else [])
         super().__init__(in_keys=[pixels_key], out_keys=out_keys)
         self.config = config
@@ -134,7 +172,7 @@ class RatSLAMTransform(Transform):
         self.view_frames = view_frames
         self.clear_on_reset = bool(clear_on_reset)
         self.frozen = bool(frozen)
-        self.slam_device = torch.device(device) if device is not None else torch.device("cpu")
+        self.slam_device = slam_device
         self.slam_dtype = dtype
         self.slam: RatSLAM | None = None
         self.graph: TopologyGraph | None = None
@@ -182,71 +220,219 @@ class RatSLAMTransform(Transform):
         return observation_spec
 
     # ---------------------------------------------------------------------------------- inputs
+    def _inputs(self, td: TensorDictBase) -> _StepInputs:
+        """Every input of one step (all its frames), checked before anything is run: pixels, odometry and
+        ``dt``, ranges and the env mask. Raises ``KeyError`` for missing pixels and ``ValueError`` naming
+        the key otherwise; changes nothing."""
+        frames = self._frames(td)
+        odo, dt = self._odometry(td, frames.shape[1])
+        self._check_frame_size(frames, visual_odometry=odo is None)
+        return _StepInputs(frames, odo, dt, self._ranges(td), self._env_mask(td))
+
+    def _get(self, td: TensorDictBase, key, arg: str, required: bool = False) -> torch.Tensor | None:
+        """The tensor under ``key`` (``None`` if absent and not ``required``)."""
+        value = td.get(key, None)
+        if value is None:
+            if required:
+                raise KeyError(f"RatSLAMTransform: the env output has no {key!r} key ({arg})")
+            return None
+        if not isinstance(value, torch.Tensor):
+            raise ValueError(f"{key}: a {type(value).__name__}, expected a tensor ({arg})")
+        return value
+
     def _frames(self, td: TensorDictBase) -> torch.Tensor:
-        """Pixels as ``(B, F, H, W[, 3])``."""
-        if self.pixels_key not in td.keys(include_nested=True):
-            raise KeyError(f"RatSLAMTransform: the env output has no {self.pixels_key!r} key (pixels_key)")
-        px = td.get(self.pixels_key)
-        nb = len(self._bs)
+        """Pixels as ``(B, F, H, W[, 3])``: dtype, shape and, for float images, finite values in [0, 1]
+        in every frame."""
+        key = self.pixels_key
+        px = self._get(td, key, "pixels_key", required=True)
+        if px.dtype not in _PIXEL_DTYPES:
+            raise ValueError(
+                f"{key}: dtype {px.dtype}, expected uint8 (0..255) or float32 / float64 (0..1) images "
+                "(pixels_key)"
+            )
+        bs = tuple(self._bs)
+        nb = len(bs)
         B = self.slam.num_streams
-        if px.dtype != torch.uint8 and not px.dtype.is_floating_point:
-            raise ValueError(f"{self.pixels_key}: dtype {px.dtype}, expected uint8 or float images")
         extra = px.dim() - nb
-        if extra == 2:
-            return px.reshape(B, 1, *px.shape[nb:])
-        if extra == 3:
-            if px.shape[-1] == 3:
-                return px.reshape(B, 1, *px.shape[nb:])
-            return px.reshape(B, *px.shape[nb:])
-        if extra == 4 and px.shape[-1] == 3:
-            return px.reshape(B, *px.shape[nb:])
-        raise ValueError(
-            f"{self.pixels_key}: shape {tuple(px.shape)} for batch {tuple(self._bs)}, expected (..., H, W), "
-            "(..., H, W, 3), (..., F, H, W) or (..., F, H, W, 3)"
-        )
+        frames = None
+        if tuple(px.shape[:nb]) == bs:
+            if extra == 2 or (extra == 3 and px.shape[-1] == 3):
+                frames = px.reshape(B, 1, *px.shape[nb:])
+            elif extra == 3 or (extra == 4 and px.shape[-1] == 3):
+                frames = px.reshape(B, *px.shape[nb:])
+        if frames is None or frames.shape[1] < 1 or min(frames.shape[2:4]) < 1:
+            raise ValueError(
+                f"{key}: shape {tuple(px.shape)} for batch {bs}, expected (*{bs}, H, W), (*{bs}, H, W, 3), "
+                f"(*{bs}, F, H, W) or (*{bs}, F, H, W, 3) with F, H, W >= 1 (pixels_key)"
+            )
+        if frames.dtype.is_floating_point:
+            lo, hi = _bounds(frames)  # NaN propagates: one pass decides, the search runs on failure only
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                ok = torch.isfinite(frames).reshape(B, frames.shape[1], -1).all(dim=2)
+                b, f = _first_false(ok)
+                raise ValueError(
+                    f"{key}: frame {f} of stream {b} contains NaN or inf, expected finite values in [0, 1] "
+                    "(pixels_key)"
+                )
+            if lo < -_FLOAT_PIXEL_SLACK or hi > 1 + _FLOAT_PIXEL_SLACK:
+                raise ValueError(
+                    f"{key}: float images must lie in [0, 1], got values in [{lo:.3g}, {hi:.3g}] "
+                    "(pass uint8 for 0..255 images; pixels_key)"
+                )
+        return frames
+
+    def _check_frame_size(self, frames: torch.Tensor, visual_odometry: bool) -> None:
+        """The frame size RatSLAM will check on its first frame (template and, without odometry, visual
+        odometry crops) or the size of the frames it has seen, checked here for the whole step."""
+        key, slam = self.pixels_key, self.slam
+        frame_shape = tuple(frames.shape[2:])
+        if slam.image_shape is not None:
+            if frame_shape != tuple(slam.image_shape):
+                raise ValueError(
+                    f"{key}: frame shape {frame_shape} differs from the map's {tuple(slam.image_shape)} "
+                    "(pixels_key)"
+                )
+            return
+        H, W = frame_shape[0], frame_shape[1]
+        try:
+            slam.local_view.check_image_size(H, W)
+            if visual_odometry:
+                slam.visual_odometry.check_image_size(H, W)
+        except ValueError as e:
+            raise ValueError(f"{key}: {e} (pixels_key)") from None
+
+    def _numbers(self, td: TensorDictBase, key, arg: str) -> torch.Tensor | None:
+        """A real-valued tensor under ``key`` (no bool or complex dtype), or ``None`` if absent."""
+        t = self._get(td, key, arg)
+        if t is not None and (t.dtype == torch.bool or t.dtype.is_complex):
+            raise ValueError(f"{key}: dtype {t.dtype}, expected real numbers ({arg})")
+        return t
 
     def _odometry(self, td: TensorDictBase, F: int) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """``(odometry (B, F, 2), dt (B, F))`` or ``(None, None)``."""
-        keys = td.keys(include_nested=True)
-        if self.odometry_key not in keys:
+        """``(odometry (B, F, 2), dt (B, F))`` float64, finite, ``dt >= 0``; or ``(None, None)``."""
+        key = self.odometry_key
+        odo = self._numbers(td, key, "odometry_key")
+        if odo is None:
             return None, None
+        bs = tuple(self._bs)
         B = self.slam.num_streams
-        odo = td.get(self.odometry_key).to(self.slam_device, torch.float64)
-        try:
-            odo = odo.reshape(B, F, 2)
-        except RuntimeError:
+        if tuple(odo.shape) != bs + (F, 2) and not (F == 1 and tuple(odo.shape) == bs + (2,)):
             raise ValueError(
-                f"{self.odometry_key}: shape {tuple(odo.shape)}, expected (..., {F}, 2) for {F} frames"
-            ) from None
-        if self.dt_key in keys:
-            dt = td.get(self.dt_key).to(self.slam_device, torch.float64)
-            dt = dt.reshape(B, -1)
-            if dt.shape[1] == 1:
-                dt = dt.expand(B, F)
-            if dt.shape[1] != F:
-                raise ValueError(f"{self.dt_key}: shape {tuple(dt.shape)}, expected (..., {F}) or (..., 1)")
+                f"{key}: shape {tuple(odo.shape)}, expected (*{bs}, {F}, 2) (vtrans m/s, vrot rad/s for "
+                f"each of the {F} frames; odometry_key)"
+            )
+        odo = odo.to(self.slam_device, torch.float64).reshape(B, F, 2)
+        lo, hi = _bounds(odo)
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            b, f = _first_false(torch.isfinite(odo).all(dim=2))
+            raise ValueError(
+                f"{key}: frame {f} of stream {b} is {odo[b, f].tolist()}, expected finite numbers "
+                "(odometry_key)"
+            )
+        return odo, self._dt(td, F)
+
+    def _dt(self, td: TensorDictBase, F: int) -> torch.Tensor:
+        """``dt (B, F)`` float64 seconds (default ``1 / camera_hz``), finite and ``>= 0`` (RatSLAM's rule:
+        a zero time step is an instant, a negative one an error)."""
+        key = self.dt_key
+        B = self.slam.num_streams
+        d = self._numbers(td, key, "dt_key")
+        if d is None:
+            hz = self.config.camera_hz
+            return torch.full((B, F), 1.0 / hz, dtype=torch.float64, device=self.slam_device)
+        bs = tuple(self._bs)
+        shape = tuple(d.shape)
+        d = d.to(self.slam_device, torch.float64)
+        if shape == bs + (F,):
+            d = d.reshape(B, F)
+        elif shape in (bs + (1,), bs, ()):
+            d = d.reshape(-1, 1).expand(B, F) if shape else d.expand(B, F)
         else:
-            dt = torch.full((B, F), 1.0 / self.config.camera_hz, dtype=torch.float64, device=self.slam_device)
-        return odo, dt
+            raise ValueError(
+                f"{key}: shape {shape}, expected (*{bs}, {F}), (*{bs}, 1), {bs} or a scalar (seconds; dt_key)"
+            )
+        lo, hi = _bounds(d)
+        if not (lo >= 0 and hi < math.inf):  # NaN fails both
+            b, f = _first_false(torch.isfinite(d) & (d >= 0))
+            raise ValueError(
+                f"{key}: frame {f} of stream {b} has dt = {float(d[b, f])}, expected a finite time step "
+                ">= 0 seconds (dt_key)"
+            )
+        return d
 
     def _ranges(self, td: TensorDictBase) -> torch.Tensor | None:
-        if self.ranges_key not in td.keys(include_nested=True):
+        """Ranges ``(B, A)``: no NaN, none negative (``inf``: nothing in range in that direction)."""
+        key = self.ranges_key
+        r = self._numbers(td, key, "ranges_key")
+        if r is None:
             return None
-        r = td.get(self.ranges_key).to(self.slam_device)
-        return r.reshape(self.slam.num_streams, self.num_actions)
+        bs, A = tuple(self._bs), self.num_actions
+        if tuple(r.shape) != bs + (A,):
+            raise ValueError(
+                f"{key}: shape {tuple(r.shape)}, expected (*{bs}, {A}): one distance per action (ranges_key)"
+            )
+        r = r.to(self.slam_device).reshape(self.slam.num_streams, A)
+        if not _bounds(r)[0] >= 0:  # NaN fails too
+            b, a = _first_false(r >= 0)
+            raise ValueError(
+                f"{key}: stream {b}, action {a} has range {float(r[b, a])}, expected a distance >= 0 "
+                "(inf: nothing in range; ranges_key)"
+            )
+        return r
+
+    def _env_mask(self, td: TensorDictBase) -> torch.Tensor | None:
+        """The env's own action mask ``(B, A)`` bool, or ``None`` when it provides none."""
+        key = self.env_mask_key
+        m = self._get(td, key, "env_mask_key")
+        if m is None:
+            return None
+        bs, A = tuple(self._bs), self.num_actions
+        if m.dtype != torch.bool:
+            raise ValueError(f"{key}: dtype {m.dtype}, expected a bool action mask (env_mask_key)")
+        if tuple(m.shape) != bs + (A,):
+            raise ValueError(f"{key}: shape {tuple(m.shape)}, expected (*{bs}, {A}) (env_mask_key)")
+        return m.to(self.slam_device).reshape(self.slam.num_streams, A)
 
     def _actions(self, td: TensorDictBase) -> torch.Tensor:
-        if self.action_key not in td.keys(include_nested=True):
-            raise KeyError(f"RatSLAMTransform: no {self.action_key!r} in the step input (action_key)")
-        a = td.get(self.action_key).to(self.slam_device)
-        B = self.slam.num_streams
-        if (
-            a.numel() == B * self.num_actions
-            and a.dim() == len(self._bs) + 1
-            and a.shape[-1] == self.num_actions
-        ):
-            return a.reshape(B, self.num_actions).float().argmax(-1)  # one-hot
-        return a.reshape(B).long()
+        """The step's action as ``(B,)`` indices in ``[0, A)``: categorical ``(*batch)`` or
+        ``(*batch, 1)`` (integers, or floats holding whole numbers) or one-hot ``(*batch, A)`` (bool or
+        numbers, exactly one 1 and otherwise 0 per stream; with ``A == 1`` a ``(*batch, 1)`` action is
+        read as one-hot)."""
+        key = self.action_key
+        if key not in td.keys(include_nested=True):
+            raise KeyError(f"RatSLAMTransform: no {key!r} in the step input (action_key)")
+        a = self._get(td, key, "action_key")
+        if a.dtype.is_complex:
+            raise ValueError(f"{key}: dtype {a.dtype}, expected integer indices or a one-hot (action_key)")
+        bs, A, B = tuple(self._bs), self.num_actions, self.slam.num_streams
+        shape = tuple(a.shape)
+        a = a.to(self.slam_device)
+        if shape == bs + (A,):
+            return _one_hot_index(a.reshape(B, A), key)
+        if shape not in (bs, bs + (1,)):
+            raise ValueError(
+                f"{key}: shape {shape}, expected {bs} or (*{bs}, 1) action indices in [0, {A}) or a "
+                f"(*{bs}, {A}) one-hot (action_key)"
+            )
+        a = a.reshape(B)
+        if a.dtype == torch.bool:
+            raise ValueError(
+                f"{key}: dtype torch.bool, expected integer action indices in [0, {A}) (action_key)"
+            )
+        if a.dtype.is_floating_point and not bool((a == torch.round(a)).all()):  # NaN fails, inf passes
+            b = int((a != torch.round(a)).nonzero()[0, 0])
+            raise ValueError(
+                f"{key}: stream {b} has action {float(a[b])}, expected a whole number in [0, {A}) "
+                "(action_key)"
+            )
+        lo, hi = _bounds(a)
+        if not (lo >= 0 and hi < A):
+            b = int(((a < 0) | (a >= A)).nonzero()[0, 0])
+            raise ValueError(
+                f"{key}: stream {b} has action {a[b].item()}, expected an index in [0, {A}) (num_actions "
+                f"= {A}; action_key)"
+            )
+        return a.long()
 
     # ---------------------------------------------------------------------------------- core
     def _run(self, frames: torch.Tensor, odo, dt, active: torch.Tensor, teleported: bool):
@@ -325,36 +511,49 @@ class RatSLAMTransform(Transform):
             td.set(k, v.to(dev) if dev is not None else v)
         return td
 
-    def _env_mask(self, td: TensorDictBase) -> torch.Tensor | None:
-        if self.env_mask_key in td.keys(include_nested=True):
-            return (
-                td.get(self.env_mask_key)
-                .to(self.slam_device)
-                .reshape(self.slam.num_streams, self.num_actions)
-                .bool()
-            )
-        return None
-
     def _update(
         self, td: TensorDictBase, active: torch.Tensor, action: torch.Tensor | None
     ) -> TensorDictBase:
-        frames = self._frames(td)
-        odo, dt = self._odometry(td, frames.shape[1])
-        ranges = self._ranges(td)
-        env_mask = self._env_mask(td)
-        teleported = action is None
-        out, dist = self._run(frames, odo, dt, active, teleported)  # out: flat (B, ...) tensors
-        node = torch.where(active, out["exp_id"], self._node)
-        n_exps = self.slam.experience_map.num_exps
-        self.graph.check_capacity(n_exps)
+        """Check every input of ``td`` (:meth:`_inputs`), then run the step (:meth:`_advance`)."""
+        return self._advance(td, self._inputs(td), active, action)
+
+    def _advance(
+        self,
+        td: TensorDictBase,
+        inputs: _StepInputs,
+        active: torch.Tensor,
+        action: torch.Tensor | None,
+        prepare=None,
+    ) -> TensorDictBase:
+        """Run one checked step (``action`` None: a reset; ``prepare``: the reset's clear / teleport) and
+        write its outputs into ``td``.
+
+        A fixed-size graph refuses a map that outgrows it (:class:`MaxNodesExceeded`) only after RatSLAM
+        has stepped; so when the step could create more experiences than the graph has room for
+        (:meth:`_may_overflow`), the state is snapshot first and put back on that error: the refused step
+        leaves no trace. Other steps pay nothing for this."""
+        snapshot = self._snapshot() if self._may_overflow(inputs) else None
+        try:
+            if prepare is not None:
+                prepare()
+            out, dist = self._run(inputs.frames, inputs.odo, inputs.dt, active, action is None)
+            n_exps = self.slam.experience_map.num_exps
+            self.graph.check_capacity(n_exps)
+        except BaseException:
+            if snapshot is not None:
+                self._roll_back(snapshot)
+            raise
+        # ---- the step is accepted: from here on nothing can fail
         self.graph.ensure_nodes(n_exps)
+        prev = self._node if action is not None else torch.where(active, -1, self._node)
+        node = torch.where(active, out["exp_id"], prev)
         if action is not None:
-            moved = node != self._node
-            if odo is not None:
+            moved = node != prev
+            if inputs.odo is not None:
                 moved = moved | (dist > self.min_move)
-            self.graph.record(self._node, action, node, moved, mask=active)
+            self.graph.record(prev, action, node, moved, mask=active)
         self._node = node
-        new = self._outputs(node, out["pose"], ranges, env_mask)
+        new = self._outputs(node, out["pose"], inputs.ranges, inputs.env_mask)
         if self._last:
             new = {
                 k: torch.where(active.reshape(-1, *([1] * (v.dim() - 1))), v, self._last[k])
@@ -363,25 +562,60 @@ class RatSLAMTransform(Transform):
         self._last = {k: v.clone() for k, v in new.items()}
         return self._write(td, new)
 
+    def _may_overflow(self, inputs: _StepInputs) -> bool:
+        """This step could create more experiences than the fixed graph has room for: at most one per
+        full RatSLAM step, i.e. per frame (without odometry or with ``view_frames="all"``) or one (the
+        last frame); none when frozen or when the graph may grow."""
+        if self.grow or self.frozen:
+            return False
+        full = inputs.frames.shape[1] if inputs.odo is None or self.view_frames == "all" else 1
+        return int(self.slam.experience_map.num_exps.max()) + full > self.graph.capacity
+
+    def _snapshot(self) -> tuple:
+        """Independent copies of every state container of RatSLAM and the graph (what a step changes)."""
+        slam = self.slam
+        states = {k: st.clone() for k, st in slam._states().items()}
+        return states, slam.image_shape, slam.pose_cells._centre_stale, self.graph.state.clone()
+
+    def _roll_back(self, snapshot: tuple) -> None:
+        """Put back a :meth:`_snapshot`."""
+        states, image_shape, stale, graph_state = snapshot
+        slam = self.slam
+        for k, module in slam._modules().items():
+            module.state = states[k]
+        slam.state = states["slam"]
+        slam.image_shape = image_shape
+        slam.pose_cells._centre_stale = stale
+        self.graph.state = graph_state
+
     # ---------------------------------------------------------------------------------- hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        first = self.slam is None
         self._ensure(tensordict_reset.batch_size)
         B = self.slam.num_streams
-        mask = None
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(B, -1).any(-1).to(self.slam_device)
-        if mask is None:
-            mask = torch.ones(B, dtype=torch.bool, device=self.slam_device)
-        if not bool(mask.any()):
-            return self._write(tensordict_reset, self._last) if self._last else tensordict_reset
+        try:
+            mask = None
+            if tensordict is not None and "_reset" in tensordict.keys():
+                mask = tensordict.get("_reset").reshape(B, -1).any(-1).to(self.slam_device)
+            if mask is None:
+                mask = torch.ones(B, dtype=torch.bool, device=self.slam_device)
+            if not bool(mask.any()):
+                return self._write(tensordict_reset, self._last) if self._last else tensordict_reset
+            inputs = self._inputs(tensordict_reset)
+        except BaseException:
+            if first:  # refused before anything ran: back to a transform that was never reset
+                self.slam = self.graph = self._bs = self._node = None
+            raise
         bs = tuple(self._bs)
-        if self.clear_on_reset:
-            self.slam.clear(mask.reshape(bs))
-            self.graph.clear(mask)
-        else:
-            self.slam.teleport(mask.reshape(bs))
-        self._node = torch.where(mask, torch.full_like(self._node, -1), self._node)
-        return self._update(tensordict_reset, mask, action=None)
+
+        def prepare() -> None:
+            if self.clear_on_reset:
+                self.slam.clear(mask.reshape(bs))
+                self.graph.clear(mask)
+            else:
+                self.slam.teleport(mask.reshape(bs))
+
+        return self._advance(tensordict_reset, inputs, mask, None, prepare)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.slam is None:
@@ -440,8 +674,9 @@ class RatSLAMTransform(Transform):
         self, slam: RatSLAM, extra: dict[str, torch.Tensor], meta: dict[str, Any], source: str
     ) -> None:
         """The one restore path of :meth:`load` and :meth:`set_extra_state`: check everything (marker,
-        batch size, graph, current nodes, last masks), then replace the state; ``source`` names the
-        file or checkpoint in errors. Nothing changes when a check fails."""
+        batch size, graph, current nodes, that every node is an experience of the map, last masks),
+        then replace the state; ``source`` names the file or checkpoint in errors. Nothing changes when
+        a check fails."""
         if meta.get("transform") != "RatSLAMTransform":
             raise ValueError(f"{source} holds no RatSLAMTransform graph")
         if self._bs is not None and tuple(slam.batch_size) != tuple(self._bs):
@@ -457,6 +692,7 @@ class RatSLAMTransform(Transform):
             raise ValueError(
                 f"{source}: 'extra.node' missing or of the wrong shape (expected ({slam.num_streams},))"
             )
+        _check_nodes_in_map(slam, graph, node, source)
         last = {k[len("extra.last.") :]: v for k, v in extra.items() if k.startswith("extra.last.")}
         for key, v in last.items():
             if not isinstance(v, torch.Tensor) or v.shape[:1] != (slam.num_streams,):
@@ -498,3 +734,102 @@ class RatSLAMTransform(Transform):
     def __repr__(self) -> str:
         n = None if self.graph is None else self.graph.num_nodes.tolist()
         return f"RatSLAMTransform(max_nodes={self.max_nodes}, nodes={n}, view_frames={self.view_frames!r})"
+
+
+def _check_nodes_in_map(slam: RatSLAM, graph: TopologyGraph, node: torch.Tensor, source: str) -> None:
+    """``ValueError`` unless every node of a restored graph is an experience of the restored map (per
+    stream at most ``num_exps`` nodes) and the current node ``node (B,)`` is -1 or one of the nodes."""
+    n_exps = slam.experience_map.num_exps.to(graph.device)
+    nodes = graph.num_nodes
+    over = nodes > n_exps
+    if bool(over.any()):
+        b = int(over.nonzero()[0, 0])
+        raise ValueError(
+            f"{source}: 'extra.graph.num_nodes' = {int(nodes[b])} in stream {b}, but the map has "
+            f"{int(n_exps[b])} experiences there: expected at most one node per experience (a node "
+            "outside the map)"
+        )
+    if node.dtype == torch.bool or node.dtype.is_floating_point or node.dtype.is_complex:
+        raise ValueError(f"{source}: 'extra.node' has dtype {node.dtype}, expected integer node ids")
+    node = node.to(graph.device).long()
+    bad = (node < -1) | (node >= nodes)
+    if bool(bad.any()):
+        b = int(bad.nonzero()[0, 0])
+        raise ValueError(
+            f"{source}: 'extra.node' = {int(node[b])} in stream {b}, expected -1 (none) or one of the "
+            f"stream's {int(nodes[b])} nodes"
+        )
+
+
+# ---------------------------------------------------------------------------------- argument checks
+def _int_arg(name: str, value: Any, lo: int) -> int:
+    """A constructor integer (Python or numpy, not bool) ``>= lo``."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"RatSLAMTransform: {name}={value!r}, expected an integer >= {lo}")
+    if int(value) < lo:
+        raise ValueError(f"RatSLAMTransform: {name}={value!r}, expected an integer >= {lo}")
+    return int(value)
+
+
+def _bool_arg(name: str, value: Any) -> bool:
+    """A constructor flag: ``True`` or ``False`` (numpy bools too)."""
+    if not isinstance(value, bool | np.bool_):
+        raise TypeError(f"RatSLAMTransform: {name}={value!r}, expected True or False")
+    return bool(value)
+
+
+def _key_arg(name: str, value: Any) -> None:
+    """A tensordict key: a non-empty string or a tuple of them (a nested key)."""
+    parts = value if isinstance(value, tuple) else (value,)
+    if not parts or not all(isinstance(p, str) and p for p in parts):
+        raise TypeError(
+            f"RatSLAMTransform: {name}={value!r}, expected a non-empty string or a tuple of them (nested key)"
+        )
+
+
+def _distance_arg(name: str, value: Any) -> float:
+    """A constructor distance in metres: a finite real number ``>= 0``."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise TypeError(f"RatSLAMTransform: {name}={value!r}, expected a number >= 0 (metres)")
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"RatSLAMTransform: {name}={value!r}, expected a finite number >= 0 (metres)")
+    return float(value)
+
+
+# ---------------------------------------------------------------------------------- input checks
+def _bounds(t: torch.Tensor) -> tuple[float, float]:
+    """``(min, max)`` of a non-empty tensor in one pass (NaN if it holds a NaN: the checks test these
+    two numbers and look for the offending entry only when they fail)."""
+    lo, hi = torch.aminmax(t)
+    return lo.item(), hi.item()
+
+
+def _first_false(ok: torch.Tensor) -> tuple[int, int]:
+    """``(row, column)`` of the first False of a 2-D bool tensor (for error messages)."""
+    i, j = (~ok).nonzero()[0].tolist()
+    return int(i), int(j)
+
+
+def _one_hot_index(a: torch.Tensor, key) -> torch.Tensor:
+    """The index of the single 1 in each row of a one-hot ``a (B, A)`` (bool or numbers); ``ValueError``
+    naming ``key`` for entries other than 0 / 1 or a row without exactly one 1."""
+    A = a.shape[1]
+    if a.dtype == torch.bool:
+        ones = a
+    else:
+        binary = (a == 0) | (a == 1)
+        if not bool(binary.all()):
+            b, i = _first_false(binary)
+            raise ValueError(
+                f"{key}: one-hot action of stream {b} has entry {a[b, i].item()} at {i}, expected 0 or 1 "
+                f"(a ({A},) one-hot or an index in [0, {A}); action_key)"
+            )
+        ones = a == 1
+    count = ones.sum(dim=1)
+    if not bool((count == 1).all()):
+        b = int((count != 1).nonzero()[0, 0])
+        raise ValueError(
+            f"{key}: one-hot action of stream {b} has {int(count[b])} ones, expected exactly one "
+            f"(a ({A},) one-hot or an index in [0, {A}); action_key)"
+        )
+    return ones.to(torch.int64).argmax(dim=1)

@@ -27,6 +27,7 @@ pc_vt_restore: 0.05
 pc_cells_to_avg: 3
 pc_vt_recent_exclusion: 10
 pc_path_integration_order: rotate_translate
+pc_max_cells_per_frame: null
 exp_delta_pc_threshold: 4.0
 exp_view_angle: frame
 exp_relaxation: jacobi

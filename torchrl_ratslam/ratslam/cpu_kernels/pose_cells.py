@@ -323,7 +323,11 @@ def _translate(P, flag, trans, heading_w, tmp, f_tmp, w3):
     """Move each theta slot by ``trans`` cells along its heading in ``ceil(|trans|)`` sub-steps of at most
     one cell; ``heading_w (2, 3, 2, nt)`` float64: per direction (forward, backwards) ``max(c, 0)``,
     ``max(-c, 0)``, ``|c|`` of ``c = (cos, sin)(heading)``. Each sub-step shifts along x into ``tmp``
-    and along y back into ``P``; flags in ``flag``. ``w3 (3, nt)``: weight scratch."""
+    and along y back into ``P``; flags in ``flag``. ``w3 (3, nt)``: weight scratch.
+
+    The cost is linear in ``|trans|``: callers bound it. ``PoseCellNetwork._cells`` clips the translation
+    to ``pc_max_cells_per_frame`` cells (and reduces the rotation modulo the theta size) before the
+    frames reach this module, for the tensor path and these kernels alike."""
     speed = abs(trans)
     if speed == 0.0:
         return
@@ -507,7 +511,8 @@ def pose_cell_frames(activity, centre, trans, rot, net, stale):
     Args:
         activity: ``(B, X, Y, TH)`` float32/float64 C-contiguous; replaced by the new activity.
         centre: ``(B, 3)`` packet centres (cells); replaced by the centre after the last frame.
-        trans, rot: ``(B, F)`` float64 translation / rotation in cells per frame.
+        trans, rot: ``(B, F)`` float64 translation / rotation in cells per frame (bounded by the caller,
+            see :func:`_translate`: a frame costs ``ceil(|trans|)`` sub-steps).
         net: :class:`AttractorParams` with ``heading_w (2, 3, 2, TH)`` (see :func:`_translate`).
         stale: the stored centre is out of date (recompute it before it is needed for a re-seed).
 
