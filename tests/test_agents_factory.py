@@ -67,6 +67,9 @@ def test_agent_config_defaults_equal_the_constructors_defaults():
     for cls, names in _AGENT_TARGETS.items():
         own = _defaults(cls.__init__)
         for name in names:
+            if name == "seed":  # null: the run's seed in the main job, the class's 0 when built alone
+                assert cfg.seed is None and own["seed"] == 0, cls.__name__
+                continue
             assert getattr(cfg, name) == own[name], (cls.__name__, name)
     # fields the factory passes under another name, or resolves per class
     assert _defaults(make_fifo_buffer) == {
@@ -96,8 +99,10 @@ def test_policy_config_defaults_equal_the_constructors_defaults():
     for name in ("epsilon", "beta", "inhibition", "decay", "max_nodes"):
         assert getattr(cfg, name) == inhib[name], name
     base = _defaults(ActionPolicy.__init__)
-    assert (cfg.mask_key, cfg.seed) == (base["mask_key"], base["seed"])
+    assert cfg.mask_key == base["mask_key"] and cfg.seed is None and base["seed"] == 0
     assert cfg.tau is None and isinstance(build_policy({}), EpsilonGreedy)
+    assert build_policy({}).seed == 0 and build_policy({"seed": 4}).seed == 4  # null alone: the class's 0
+    assert build_policy({"seed": 4}, seed=9).seed == 9  # the caller's seed (the main job's) wins
 
 
 @pytest.mark.parametrize("group,cls", [("agent", AgentConfig), ("policy", PolicyConfig)])
