@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,6 +77,29 @@ def test_a_save_on_a_full_disk_says_so_and_keeps_the_previous_checkpoint(tmp_pat
     state, _ = read_checkpoint(tmp_path)
     assert state["step"] == 1 and state["w"].tolist() == [1.0, 1.0, 1.0]
     assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["000001"]  # no temporary left
+
+
+def test_a_map_save_on_a_full_disk_says_so_and_keeps_the_old_map(tmp_path, monkeypatch):
+    """What safetensors raises on a full disk (seen on a 64 KiB tmpfs): the old map stays, whole."""
+    from safetensors import SafetensorError
+
+    from torchrl_ratslam.ratslam import RatSLAM
+    from torchrl_ratslam.ratslam import io as map_io
+
+    slam = RatSLAM("irat")
+    slam.step(torch.zeros(120, 160, dtype=torch.uint8), vtrans=0.1, vrot=0.0, dt=0.1)
+    path = slam.save(tmp_path / "map.safetensors")
+    before = path.read_bytes()
+
+    def full_disk(tensors, filename, metadata=None):
+        Path(filename).write_bytes(b"\0" * 64)
+        raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+    monkeypatch.setattr(map_io, "save_file", full_disk)
+    slam.step(torch.full((120, 160), 200, dtype=torch.uint8), vtrans=0.1, vrot=0.0, dt=0.1)
+    with pytest.raises(OSError, match="no space left on the device while writing .*the old file is kept"):
+        slam.save(path)
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["map.safetensors"]
 
 
 def test_leftovers_of_killed_saves_are_removed_by_the_next_save(tmp_path):

@@ -35,6 +35,7 @@ Example:
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
@@ -106,14 +107,23 @@ def atomic_save_tensors(tensors: dict[str, torch.Tensor], path: str | Path, meta
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        try:
+            save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        except SafetensorError as e:  # a full disk reaches us as "... (os error 28)"
+            if "os error 28" not in str(e):
+                raise
+            raise OSError(errno.ENOSPC, "No space left on device") from e
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            kept = "the old file is kept" if path.exists() else "nothing was written"
+            msg = f"no space left on the device while writing {str(path)!r}; {kept}"
+            raise OSError(errno.ENOSPC, msg) from e
         raise
     fsync_dir(path.parent)
     return path
