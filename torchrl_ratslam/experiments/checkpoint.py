@@ -59,6 +59,7 @@ __all__ = [
     "encode_tree",
     "has_checkpoint",
     "read_checkpoint",
+    "read_json",
     "read_pointer",
     "write_checkpoint",
 ]
@@ -309,6 +310,14 @@ def _pointer_or_none(run: Path) -> dict | None:
         return None
 
 
+def read_json(path: Path, what: str) -> Any:
+    """The JSON value of ``path``; :class:`CheckpointError` naming ``what`` and the file if unreadable."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise CheckpointError(f"{what} {str(path)!r} is damaged: {type(e).__name__}: {e}") from None
+
+
 def read_pointer(run_dir: str | os.PathLike) -> dict:
     """The checked ``checkpoint.json`` of ``run_dir``; :class:`CheckpointError` names what is wrong."""
     run = Path(run_dir)
@@ -321,10 +330,7 @@ def read_pointer(run_dir: str | os.PathLike) -> dict:
                 "version neither reads pickles nor can resume such a run exactly; start the run afresh"
             )
         raise CheckpointError(f"{str(run)!r} holds no {POINTER_NAME}")
-    try:
-        pointer = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"checkpoint {str(path)!r} is damaged: {type(e).__name__}: {e}") from None
+    pointer = read_json(path, "checkpoint")
     ok = (
         isinstance(pointer, dict)
         and pointer.get("format") == CHECKPOINT_FORMAT

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_ratslam import __version__
-from torchrl_ratslam.experiments.checkpoint import LEGACY_NAME, atomic_write_text
+from torchrl_ratslam.experiments.checkpoint import LEGACY_NAME, atomic_write_text, read_json
 
 __all__ = [
     "RESUMABLE_CHANGES",
@@ -72,10 +72,7 @@ def read_run_record(out: Path) -> dict:
             f"resume=true: nothing to resume: {why}; pass the run directory of an earlier run "
             "(hydra.run.dir=...) or leave resume=false to start afresh"
         )
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"run record {str(path)!r} is damaged: {type(e).__name__}: {e}") from None
+    record = read_json(path, "run record")
     ok = (
         isinstance(record, dict)
         and record.get("format") == _FORMAT
