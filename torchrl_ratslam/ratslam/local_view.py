@@ -1,7 +1,8 @@
 """Local view cells: image -> template, matching against every stored template, template store.
 
 Batched over B streams; templates live in padded, growable storage ``templates (B, T, ty, tx)`` with
-per-stream counts. Matching is one set of tensor operations over all templates of all streams:
+per-stream counts. Matching is exact (the template, error and offset of an exhaustive search) and its
+working set does not grow with the number of templates:
 
 1. Template of the current frame: crop, grey (mean of RGB), block-mean resize to
    ``template_x_size x template_y_size`` (OpenRatSLAM block sizes: ``crop_width // template_x_size``;
@@ -14,16 +15,28 @@ per-stream counts. Matching is one set of tensor operations over all templates o
 2. Candidates: templates whose mean differs from the current one by at most
    ``vt_match_threshold + 0.005`` (OpenRatSLAM's pre-filter).
 3. A cheap exact lower bound: the mean absolute difference of the column means over the same overlap
-   (triangle inequality per column), for every template and offset at once. Only (template, offset)
-   pairs whose bound is within the threshold can match; the full mean absolute difference is computed
-   for those pairs only. The matched template is therefore the same as an exhaustive search's
-   (ties: lowest template id, then lowest offset).
-4. Panoramic only, before step 3: a coarser bound on blocks of up to 8 columns (``|sum of differences|``
-   per block, again a lower bound) for every pair; the exact error ``e1`` of each stream's pair of least
-   coarse bound bounds that stream's best error from above, so only pairs whose bound is within
-   ``min(e1, threshold)`` are scored. Streams with ``e1`` above the threshold (they may end unmatched
-   and then report the least column bound) or with too many coarse survivors get the column bound of
-   step 3. Results equal steps 1-3 alone.
+   (triangle inequality per column), for every template and offset. Only (template, offset) pairs whose
+   bound is within the threshold, and within an upper bound ``e1`` of the best error (the exact error of
+   some pair, plus a rounding slack), can match or win; the full mean absolute difference is computed
+   for those pairs only. The matched template is therefore the same as an exhaustive search's (ties:
+   lowest template id, then lowest offset).
+4. Tensor path (any device), panoramic only, before step 3: a coarser bound on blocks of up to 8
+   columns (``|sum of differences|`` per block, again a lower bound) for every pair; ``e1`` is the exact
+   error of each stream's pair of least coarse bound, so only pairs whose bound is within ``min(e1,
+   threshold)`` are scored. Streams with ``e1`` above the threshold (they may end unmatched and then
+   report the least column bound) or with too many coarse survivors get the column bound of step 3.
+   Results equal steps 1-3 alone.
+
+The tensor path runs steps 2-4 on chunks of templates holding at most ``_CHUNK_PAIRS`` (stream,
+template, offset) pairs and gathers at most ``_GATHER_CELLS`` compared cells at once; each chunk's best
+pair replaces a stream's best so far only when strictly better. The numba backend runs them in one
+kernel (:func:`~torchrl_ratslam.ratslam.cpu_kernels.local_view.best_matches`) without any array that
+grows with the templates: ``e1`` comes from the last template seen (``current_id``) or, when that does
+not match, from the template of least column bound (a first pass), and the exact errors of a template's
+offsets are summed side by side (in :func:`~torchrl_ratslam.ratslam.cpu_kernels.local_view.exact_errors`'
+order, so the errors are that kernel's bit for bit), stopped once all exceed the limit.
+``tests/test_local_view_scale.py`` checks both against a brute force, ties and chunk edges included,
+and bounds the search's allocations.
 
 Non-panoramic offsets ``o = 0..2S`` (step ``vt_step_match``, ``S = vt_shift_match``) compare current
 columns ``[S, X-S)`` with template columns ``[o, o+X-2S)``. Panoramic offsets ``o = 0..X-1`` (step
@@ -56,6 +69,7 @@ import math
 import warnings
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -68,6 +82,9 @@ __all__ = ["STATE_SPEC", "LocalViewCells", "image_to_grey"]
 
 _LB_SLACK = 1e-5  # float rounding allowance between the lower bound and the exact error
 _DENSE_PAIRS = 4  # tensor path, panoramic: all pairs by cdist once 1 / _DENSE_PAIRS are candidates
+_CHUNK_PAIRS = 1 << 18  # tensor path: (stream, template, offset) pairs whose bounds one chunk holds
+_GATHER_CELLS = 1 << 20  # tensor path: compared cells gathered at once for exact errors
+_NEAR_PAIRS = 16  # numba, coarse panoramic bound: near-least pairs listed per stream (see _near_bounds)
 
 
 def image_to_grey(images: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -82,21 +99,40 @@ def image_to_grey(images: torch.Tensor, dtype: torch.dtype = torch.float32) -> t
     return x
 
 
-class _Bounds(NamedTuple):
-    """The lower bounds of one match and what refining them needs."""
+class _Query(NamedTuple):
+    """What every chunk of a tensor-path match compares against."""
 
-    lb: torch.Tensor  # (B, T, n_off): lower bound of each pair's error, inf where pre-filtered out
-    ok: torch.Tensor  # (B, T) bool: templates that pass the mean pre-filter
+    view: torch.Tensor  # (B, ty, tx)
+    mean: torch.Tensor  # (B,): the view's mean (pre-filter)
+    ext: torch.Tensor | None  # panoramic: the view's column means twice (B, 2 tx)
     q: torch.Tensor  # compared current columns: (B, n_off, tx) panoramic, (B, 1, tx - 2S) otherwise
-    prof: torch.Tensor  # column means (B, T, tx) (panoramic) or compared windows (B, T, n_off, tx - 2S)
-    coarse: bool  # lb is the coarse block bound (panoramic with _block_size(tx) > 1)
+
+
+class _Best:
+    """Each stream's best pair so far in a chunked match: ``error``, ``template`` (-1: none yet) and
+    ``offset`` (offset number), and ``bound``, the least lower bound seen (what an unmatched stream
+    reports); each ``(B,)``."""
+
+    def __init__(self, error, template, offset, bound) -> None:
+        self.error, self.template, self.offset, self.bound = error, template, offset, bound
+
+    @classmethod
+    def empty(cls, num_streams: int, dtype: torch.dtype, device) -> _Best:
+        """No pair yet: errors and bounds ``inf``, templates -1."""
+        inf = torch.full((num_streams,), math.inf, dtype=dtype, device=device)
+        none = torch.full((num_streams,), -1, dtype=torch.long, device=device)
+        return cls(inf, none, torch.zeros_like(none), inf.clone())
 
 
 STATE_SPEC = StateSpec(
     "LocalViewCells",
     {
         "templates": Field(
-            ("B", "T", "ty", "tx"), cast=False, doc="stored view templates, slots [0, num_templates) in use"
+            ("B", "T", "ty", "tx"),
+            cast=False,
+            low=0.0,
+            high=1.0,
+            doc="stored view templates (grey levels), slots [0, num_templates) in use",
         ),
         "means": Field(
             ("B", "T"), saved=False, doc="mean of each template (mean pre-filter); rebuilt on load"
@@ -171,11 +207,7 @@ class LocalViewCells:
         R, w = (1, tx) if config.vt_panoramic else (n_off, tx - 2 * self.shift)
         sizes = {"T": max(1, int(capacity)), "ty": ty, "tx": tx, "R": R, "w": w}
         self.state = STATE_SPEC.allocate(self.num_streams, sizes, dtype, self.device)
-        # per-stream bounds of the numba exact-error kernel (float64, CPU): the threshold, or none
-        self._thr_bound = torch.full(
-            (self.num_streams,), config.vt_match_threshold + _LB_SLACK, dtype=torch.float64
-        )
-        self._no_bound = torch.full((self.num_streams,), math.inf, dtype=torch.float64)
+        self._kernel_setup()
 
     def _panoramic_offsets(self) -> None:
         """Panoramic offsets ``0, step, ..`` below ``tx`` and where each one's compared current columns
@@ -209,6 +241,27 @@ class LocalViewCells:
                 "(OpenRatSLAM behaves the same); an identical image then matches with a non-zero error",
                 stacklevel=3,
             )
+
+    def _kernel_setup(self) -> None:
+        """The constant inputs of the numba match kernel (:class:`~cpu_kernels.local_view.MatchGeometry`,
+        the pre-filter and threshold in the storage dtype, the near-pair tolerance); its working arrays
+        come on first use (:meth:`_kernel_arrays`)."""
+        c = self.config
+        tx = c.template_x_size
+        w = tx if c.vt_panoramic else tx - 2 * self.shift
+        starts = self._starts if c.vt_panoramic else self.offsets
+        self._geometry = tuple(
+            lv_kernels.MatchGeometry(
+                bool(c.vt_panoramic), starts.cpu().numpy().astype(np.int64), self.shift, c.vt_step_match, w
+            )
+        )
+        np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
+        self._limits = np.array([c.vt_match_threshold + 0.005, c.vt_match_threshold], dtype=np_dtype)
+        # two float sums of one column bound differ by at most about 2 (w + 3) rounding units each way
+        self._near_rel = 4.0 * (w + 4) * torch.finfo(self.dtype).eps
+        self._coarse = bool(c.vt_panoramic) and _block_size(tx) > 1
+        self._scratch: tuple | None = None
+        self._near = np.zeros((self.num_streams, 0, 2), np.int64)
 
     # ------------------------------------------------------------------------------ preprocessing
     def crop_bounds(self, height: int, width: int) -> tuple[int, int, int, int]:
@@ -272,18 +325,56 @@ class LocalViewCells:
         within ``vt_match_threshold``; ``best_error`` is then a lower bound of the true best error
         (``inf`` when no template passes the mean pre-filter), otherwise the exact error.
 
-        Stages (module docstring, steps 2-4): :meth:`_prefilter` (the mean pre-filter),
-        :meth:`_lower_bounds` (column or coarse block bounds of every pair), :meth:`_candidates` (the
-        pairs whose bound can still match or win) and :meth:`_exact_best` (their exact errors and the
-        best pair of each stream).
+        The working set does not grow with the number of templates. numba backend: one kernel call
+        (:meth:`_match_numba`). Tensor path: chunks of at most ``_CHUNK_PAIRS`` (stream, template, offset)
+        pairs (:meth:`_match_tensors`), each through the stages of the module docstring, steps 2-4:
+        :meth:`_prefilter` (the mean pre-filter), :meth:`_lower_bounds` (column or coarse block bounds),
+        :meth:`_candidates` (the pairs whose bound can still match or win) and :meth:`_score_chunk` (their
+        exact errors and each stream's best pair so far).
+
+        ``view`` must be a floating tensor of shape ``(num_streams, template_y_size, template_x_size)``
+        without NaN or inf (``TypeError`` / ``ValueError`` naming ``view`` otherwise).
         """
+        return self._match_checked(self._check_view(view, "LocalViewCells.match"))
+
+    def _match_checked(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`match` of a view that passed :meth:`_check_view`."""
         T = int(self.num_templates.max())
-        ok = self._prefilter(view, T) if T else None
-        if ok is None:
+        if not T:
             return self._no_match()
-        bounds = self._lower_bounds(view, ok)
-        pairs, err_bound = self._candidates(view, bounds)
-        return self._exact_best(view, bounds.lb, pairs, err_bound)
+        if self.backend == "numba":
+            return self._match_numba(view)
+        return self._match_tensors(view, T)
+
+    def _check_view(self, view, where: str) -> torch.Tensor:
+        """``view`` on this module's device and in its dtype, or ``TypeError`` / ``ValueError`` naming it."""
+        if not isinstance(view, torch.Tensor):
+            raise TypeError(f"{where}: view must be a torch.Tensor, got {type(view).__name__}")
+        if not view.is_floating_point():
+            raise TypeError(f"{where}: view has dtype {view.dtype}, expected a floating dtype ({self.dtype})")
+        want = (self.num_streams, self.config.template_y_size, self.config.template_x_size)
+        if tuple(view.shape) != want:
+            raise ValueError(
+                f"{where}: view has shape {tuple(view.shape)}, expected {want} "
+                "(num_streams, template_y_size, template_x_size)"
+            )
+        view = view.detach().to(self.device, self.dtype)
+        finite = np.isfinite(view.numpy()).all() if view.device.type == "cpu" else torch.isfinite(view).all()
+        if not bool(finite):
+            raise ValueError(f"{where}: view contains NaN or inf")
+        return view
+
+    def _check_mask(self, mask, name: str, where: str) -> torch.Tensor | None:
+        """``mask`` (``None`` or a ``(B,)`` bool tensor) on this module's device, or ``TypeError`` /
+        ``ValueError`` naming ``name``."""
+        if mask is None:
+            return None
+        if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool:
+            got = mask.dtype if isinstance(mask, torch.Tensor) else type(mask).__name__
+            raise TypeError(f"{where}: {name} must be a bool tensor, got {got}")
+        if tuple(mask.shape) != (self.num_streams,):
+            raise ValueError(f"{where}: {name} has shape {tuple(mask.shape)}, expected ({self.num_streams},)")
+        return mask.to(self.device)
 
     def _no_match(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The result of a match without any candidate: id -1, error ``inf``, angle 0."""
@@ -292,188 +383,278 @@ class LocalViewCells:
         inf = torch.full((B,), math.inf, dtype=self.dtype, device=dev)
         return none, inf, torch.zeros(B, dtype=self.dtype, device=dev)
 
-    def _prefilter(self, view: torch.Tensor, T: int) -> torch.Tensor | None:
-        """Templates ``(B, T)`` whose mean is within ``vt_match_threshold + 0.005`` of the view's
-        (OpenRatSLAM's pre-filter); ``None`` when no stream has one."""
-        valid = torch.arange(T, device=self.device)[None, :] < self.num_templates[:, None]  # (B, T)
-        cur_mean = view.mean(dim=(1, 2))
-        ok = valid & ((self.means[:, :T] - cur_mean[:, None]).abs() <= self.config.vt_match_threshold + 0.005)
-        return ok if bool(ok.any()) else None
-
-    def _lower_bounds(self, view: torch.Tensor, ok: torch.Tensor) -> _Bounds:
-        """Lower bounds ``(B, T, n_off)`` of every pair's error from the column profiles, ``inf`` where
-        ``ok`` is False: the coarse block bound (panoramic, :func:`_block_size` > 1), else the column
-        bound (by the numba kernel :func:`cpu_kernels.l1_bounds` or ``cdist``)."""
-        c = self.config
-        B, T = ok.shape
-        tx = c.template_x_size
-        n_off = self.offsets.numel()
-        prof = self.profiles[:, :T]  # (B, T, R, w)
-        cur_prof = view.mean(dim=1)  # (B, tx)
-        numba = self.backend == "numba"
-        coarse = False
-        if c.vt_panoramic:
-            # the compared current columns at each offset: windows of the column profile repeated twice
-            ext = torch.cat([cur_prof, cur_prof], dim=1)  # (B, 2 tx)
-            q = ext.unfold(1, tx, 1)[:, self._start_sel]  # (B, n_off, tx)
-            k = _block_size(tx)
-            coarse = k > 1
-            if coarse:
-                lb = _block_l1(ext, prof[:, :, 0], k, self._start_sel)
-            elif numba:
-                lb = self._column_l1_numba(q, prof, ok, n_off)
-            else:
-                lb = _column_l1(q, prof[:, :, 0])
-            prof = prof[:, :, 0]
-        else:
-            S = self.shift
-            w = tx - 2 * S
-            q = cur_prof[:, None, S : tx - S]  # (B, 1, w)
-            if numba:
-                lb = self._column_l1_numba(q, prof, ok, n_off)
-            else:
-                lb = torch.cdist(q, prof.reshape(B, T * n_off, w), p=1).reshape(B, T, n_off) / w
-        if coarse or not numba:  # the numba kernel writes the inf itself
-            lb = lb.masked_fill_(~ok[:, :, None], math.inf)
-        return _Bounds(lb, ok, q, prof, coarse)
-
-    def _candidates(self, view: torch.Tensor, bounds: _Bounds):
-        """The pairs ``(b_idx, t_idx, o_idx)`` (lexicographic: stream, template, offset; ``None`` for
-        none) whose lower bound is within the threshold, and the per-stream bound ``(B,)`` above which
-        an exact error may stop early (:meth:`_errors`)."""
-        if bounds.coarse:
-            return self._coarse_candidates(view, bounds)
-        cand = bounds.lb <= self.config.vt_match_threshold + _LB_SLACK  # (B, T, n_off)
-        pairs = cand.nonzero(as_tuple=True) if bool(cand.any()) else None
-        return pairs, self._thr_bound
-
-    def _coarse_candidates(self, view: torch.Tensor, bounds: _Bounds):
-        """:meth:`_candidates` from the coarse bound. The pair of least bound of each stream gives an
-        exact error e1, an upper bound of that stream's best error; a pair whose lower bound exceeds it
-        (plus slack) can neither win nor tie. Streams whose best error may exceed the threshold (they
-        then report the column bound), or whose coarse bound leaves more exact errors to compute than a
-        column bound costs, get the column bound (written into ``bounds.lb``)."""
-        thr = self.config.vt_match_threshold
-        lb, ok = bounds.lb, bounds.ok
-        _, T, n_off = lb.shape
-        e1 = self._least_bound_error(view, lb)
-        bnd = (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)[:, None, None]  # (B, 1, 1)
-        cand = lb <= bnd  # (B, T, n_off)
-        pairs = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
-        n_c = torch.bincount(pairs[0], minlength=self.num_streams)
-        hard = ok.any(dim=1) & ((e1 > thr) | (n_c * self.config.template_y_size > T * n_off))
-        hard = hard.nonzero(as_tuple=True)[0]
-        if hard.numel():
-            lbf = _column_l1(bounds.q[hard], bounds.prof[hard]).masked_fill_(~ok[hard][:, :, None], math.inf)
-            lb[hard] = lbf
-            cand[hard] = lbf <= bnd[hard]
-            pairs = cand.nonzero(as_tuple=True)
-        return pairs, bnd[:, 0, 0]
-
-    def _exact_best(self, view: torch.Tensor, lb: torch.Tensor, pairs, err_bound: torch.Tensor):
-        """The exact errors of the candidate ``pairs`` and each stream's best one (ties: the first pair,
-        i.e. lowest template id, then lowest offset) as ``(best_id, best_error, vt_rad)``; streams with
-        no pair within the threshold report id -1, angle 0 and their least lower bound in ``lb``."""
-        thr = self.config.vt_match_threshold
-        if pairs is not None and pairs[0].numel():
-            b_idx, t_idx, o_idx = pairs
-            err = self._errors(view, b_idx, t_idx, o_idx, err_bound)
-            best = torch.full((self.num_streams,), math.inf, dtype=err.dtype, device=self.device)
-            best = best.scatter_reduce(0, b_idx, err, reduce="amin")
-            K = err.numel()
-            pos = torch.arange(K, device=self.device)
-            first = torch.full((self.num_streams,), K, dtype=torch.long, device=self.device)
-            first = first.scatter_reduce(0, b_idx, torch.where(err == best[b_idx], pos, K), reduce="amin")
-            matched = (best <= thr) & (first < K)
-            sel = first.clamp(max=K - 1)
-            best_id = torch.where(matched, t_idx[sel], -1)
-            if self.config.vt_panoramic:
-                rad = self._relative_rad(o_idx[sel], matched)
-            else:
-                rad = torch.zeros(self.num_streams, dtype=self.dtype, device=self.device)
-        else:
-            best_id, best, rad = self._no_match()
-            matched = torch.zeros(self.num_streams, dtype=torch.bool, device=self.device)
-        # unmatched streams report the least column bound (coarse-only streams matched their e1 pair)
-        lb_best = lb.flatten(1).amin(dim=1)
-        return best_id, torch.where(matched, best, lb_best), rad
-
     def _relative_rad(self, o_idx: torch.Tensor, matched: torch.Tensor) -> torch.Tensor:
-        """``vt_relative_rad (B,)`` of panoramic offset numbers ``o_idx (B,)`` (0 where not ``matched``):
-        float64 in OpenRatSLAM's order of operations (bit-equal), then the storage dtype."""
+        """``vt_relative_rad (B,)`` of offset numbers ``o_idx (B,)`` (0 where not ``matched``, and for
+        non-panoramic matching): float64 in OpenRatSLAM's order of operations (bit-equal), then the
+        storage dtype."""
+        if not self.config.vt_panoramic:
+            return torch.zeros(self.num_streams, dtype=self.dtype, device=self.device)
         rad = self.offsets[o_idx].to(torch.float64) / self.config.template_x_size * 2.0 * math.pi
         rad = torch.where(rad > math.pi, rad - 2.0 * math.pi, rad)
         return torch.where(matched, rad.to(self.dtype), torch.zeros_like(rad, dtype=self.dtype))
 
-    def _column_l1_numba(self, q: torch.Tensor, prof: torch.Tensor, ok: torch.Tensor, n_off: int):
-        """The column bound (``inf`` where ``ok`` is False) by :func:`cpu_kernels.l1_bounds`; ``q (B, Q, w)``,
-        ``prof (B, T, R, w)``."""
-        out = torch.empty(self.num_streams, prof.shape[1], n_off, dtype=self.dtype)
-        cpu_kernels.l1_bounds(q.numpy(), prof.numpy(), ok.contiguous().numpy(), out.numpy())
+    # ------------------------------------------------------------------------- match: numba kernel
+    def _match_numba(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`match` by :func:`cpu_kernels.local_view.best_matches`: the last template seen
+        (``current_id``) or, when it does not match, one pass over the templates for the least column
+        bound gives an upper bound of the best error; a second pass computes the exact errors of the
+        templates whose bound allows a match or a win. The working arrays are sized by the template
+        geometry (:meth:`_kernel_arrays`)."""
+        B = self.num_streams
+        scratch, near, state = self._kernel_arrays()
+        ints = np.empty((3, B), np.int64)
+        reals = np.empty((2, B), self._limits.dtype)
+        cur_prof = view.mean(dim=1)  # (B, tx): the column means, as in the lower-bound bank
+        cur_mean = view.mean(dim=(1, 2))
+        unmatched = lv_kernels.best_matches(
+            view.numpy(),
+            *state,
+            cur_prof.numpy(),
+            cur_mean.numpy(),
+            self.num_templates.numpy(),
+            self.current_id.numpy(),
+            self._geometry,
+            self._limits,
+            _LB_SLACK,
+            self._near_rel,
+            scratch,
+            (ints, reals, near),
+        )
+        tmpl, err, rad = torch.from_numpy(ints[0]), torch.from_numpy(reals[0]), torch.from_numpy(reals[1])
+        if unmatched and near.shape[1]:
+            self._near_bounds(view, err, tmpl >= 0, torch.from_numpy(near), torch.from_numpy(ints[2]))
+        return tmpl, err, rad
+
+    def _kernel_arrays(self) -> tuple[tuple, np.ndarray, tuple]:
+        """The working arrays of :func:`~cpu_kernels.local_view.best_matches` (a
+        :class:`~cpu_kernels.local_view.MatchScratch`, as a tuple; allocated on first use), its near-least
+        pair list ``(B, M, 2)`` (``M = _NEAR_PAIRS`` with the coarse panoramic bound, else 0), both sized
+        by the template geometry and the number of streams only, and the numpy views of ``templates``,
+        ``means`` and ``profiles``."""
+        if self._scratch is None:
+            c = self.config
+            ty, tx, n_off = c.template_y_size, c.template_x_size, self.offsets.numel()
+            w = self._geometry[4]
+            pano = c.vt_panoramic
+            self._scratch = tuple(
+                lv_kernels.MatchScratch(
+                    np.empty((ty, tx, n_off) if pano else (1, 1, 1), self._limits.dtype),
+                    np.empty((w, n_off), self._limits.dtype),
+                    np.empty(tx, self._limits.dtype),
+                    np.empty(n_off, self._limits.dtype),
+                    np.empty(n_off),
+                )
+            )
+            self._near = np.zeros((self.num_streams, _NEAR_PAIRS if self._coarse else 0, 2), np.int64)
+        return self._scratch, self._near, (self.templates.numpy(), self.means.numpy(), self.profiles.numpy())
+
+    def _near_bounds(self, view, err, matched, near, count) -> None:
+        """Coarse panoramic bound: an unmatched stream reports its least column bound as the tensor path
+        computes it (:func:`_column_l1`), written into ``err``. The kernel listed the pairs whose own
+        column bound is within a relative ``_near_rel`` of its least one (which covers the rounding of
+        both sums), so the least of those is the least of all; a stream whose list overflowed gets
+        :meth:`_least_column_bound`."""
+        need = ~matched & torch.isfinite(err)
+        if not bool(need.any()):
+            return
+        query = self._query(view)
+        listed = need & (count <= near.shape[1])
+        sel = listed[:, None] & (torch.arange(near.shape[1])[None, :] < count[:, None])  # (B, M)
+        b_idx = sel.nonzero(as_tuple=True)[0]
+        pairs = near[sel]
+        rows = self.profiles[b_idx, pairs[:, 0], 0][:, None]
+        vals = _column_l1(query.q[b_idx, pairs[:, 1]][:, None], rows)[:, 0, 0]
+        least = torch.full_like(err, math.inf).scatter_reduce(0, b_idx, vals, reduce="amin")
+        err.copy_(torch.where(listed, least, err))
+        for b in (need & ~listed).nonzero(as_tuple=True)[0].tolist():
+            err[b] = self._least_column_bound(query, b)
+
+    # ------------------------------------------------------------------------ match: tensor chunks
+    def _match_tensors(self, view: torch.Tensor, T: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`match` as tensor operations over the chunks of :meth:`_chunks`. With the coarse
+        panoramic bound a first pass (:meth:`_coarse_limit`) finds each stream's ``e1``; the second scores
+        each chunk's candidates and keeps each stream's best pair (:class:`_Best`)."""
+        query = self._query(view)
+        coarse = self.config.vt_panoramic and _block_size(self.config.template_x_size) > 1
+        e1 = bnd = None
+        if coarse:
+            e1, bnd = self._coarse_limit(query, T)
+        best = _Best.empty(self.num_streams, self.dtype, self.device)
+        for t0, t1 in self._chunks(T):
+            ok = self._prefilter(query, t0, t1)
+            if not bool(ok.any()):
+                continue
+            lb = self._lower_bounds(query, ok, t0, t1, coarse)
+            cand = self._candidates(query, lb, ok, t0, t1, e1, bnd)
+            best.bound = torch.minimum(best.bound, lb.flatten(1).amin(dim=1))
+            self._score_chunk(view, cand, t0, t1, best)
+        matched = (best.error <= self.config.vt_match_threshold) & (best.template >= 0)
+        best_id = torch.where(matched, best.template, -1)
+        return best_id, torch.where(matched, best.error, best.bound), self._relative_rad(best.offset, matched)
+
+    def _query(self, view: torch.Tensor) -> _Query:
+        """What every chunk compares against (:class:`_Query`)."""
+        tx = self.config.template_x_size
+        cur_prof = view.mean(dim=1)  # (B, tx)
+        if self.config.vt_panoramic:
+            # the compared current columns at each offset: windows of the column profile repeated twice
+            ext = torch.cat([cur_prof, cur_prof], dim=1)  # (B, 2 tx)
+            q = ext.unfold(1, tx, 1)[:, self._start_sel]  # (B, n_off, tx)
+        else:
+            ext = None
+            q = cur_prof[:, None, self.shift : tx - self.shift]  # (B, 1, w)
+        return _Query(view, view.mean(dim=(1, 2)), ext, q)
+
+    def _chunks(self, T: int) -> list[tuple[int, int]]:
+        """Template ranges ``[t0, t1)`` covering ``[0, T)``, each of at most ``_CHUNK_PAIRS`` (stream,
+        template, offset) pairs (at least one template)."""
+        step = max(1, _CHUNK_PAIRS // (self.num_streams * self.offsets.numel()))
+        return [(t0, min(T, t0 + step)) for t0 in range(0, T, step)]
+
+    def _prefilter(self, query: _Query, t0: int, t1: int) -> torch.Tensor:
+        """Templates ``(B, t1 - t0)`` of ``[t0, t1)`` in use whose mean is within ``vt_match_threshold +
+        0.005`` of the view's (OpenRatSLAM's pre-filter)."""
+        valid = torch.arange(t0, t1, device=self.device)[None, :] < self.num_templates[:, None]
+        near = (self.means[:, t0:t1] - query.mean[:, None]).abs() <= self.config.vt_match_threshold + 0.005
+        return valid & near
+
+    def _lower_bounds(self, query: _Query, ok: torch.Tensor, t0: int, t1: int, coarse: bool) -> torch.Tensor:
+        """Lower bounds ``(B, t1 - t0, n_off)`` of every pair's error in the chunk, ``inf`` where ``ok`` is
+        False: the coarse block bound (``coarse``) or the column bound."""
+        if coarse:
+            k = _block_size(self.config.template_x_size)
+            lb = _block_l1(query.ext, self.profiles[:, t0:t1, 0], k, self._start_sel)
+        else:
+            lb = self._column_bounds(query, slice(None), t0, t1)
+        return lb.masked_fill_(~ok[:, :, None], math.inf)
+
+    def _column_bounds(self, query: _Query, streams, t0: int, t1: int) -> torch.Tensor:
+        """Column bound ``(b, t1 - t0, n_off)`` of the ``streams`` (an index or slice) by ``cdist``."""
+        prof = self.profiles[streams, t0:t1]  # (b, C, R, w)
+        if self.config.vt_panoramic:
+            return _column_l1(query.q[streams], prof[:, :, 0])
+        b, C, n_off, w = prof.shape
+        return torch.cdist(query.q[streams], prof.reshape(b, C * n_off, w), p=1).reshape(b, C, n_off) / w
+
+    def _coarse_limit(self, query: _Query, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Coarse panoramic bound, first pass: the exact error ``e1 (B,)`` of each stream's pair of least
+        coarse bound over all templates (an upper bound of its best error) and the candidate limit
+        ``min(e1, threshold) + slack (B,)``; chunk by chunk."""
+        B = self.num_streams
+        ar = torch.arange(B, device=self.device)
+        least = torch.full((B,), math.inf, dtype=self.dtype, device=self.device)
+        t_best = torch.zeros(B, dtype=torch.long, device=self.device)
+        o_best = torch.zeros_like(t_best)
+        for t0, t1 in self._chunks(T):
+            lb = self._lower_bounds(query, self._prefilter(query, t0, t1), t0, t1, True)
+            t = lb.amin(dim=2).argmin(dim=1)  # (B,) (cheaper than one argmin over C * n_off)
+            o = lb[ar, t].argmin(dim=1)
+            value = lb[ar, t, o]
+            better = value < least
+            least = torch.where(better, value, least)
+            t_best = torch.where(better, t + t0, t_best)
+            o_best = torch.where(better, o, o_best)
+        e1 = self._errors(query.view, ar, t_best, o_best)
+        thr = self.config.vt_match_threshold
+        return e1, (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)
+
+    def _candidates(self, query: _Query, lb, ok, t0: int, t1: int, e1, bnd) -> torch.Tensor:
+        """The chunk's pairs ``(B, C, n_off)`` bool whose lower bound ``lb`` is within the threshold (plus
+        slack), or, with the coarse bound (``e1`` and ``bnd`` given), within ``bnd``: a pair whose bound
+        exceeds ``e1`` (plus slack) can neither win nor tie. Streams whose best error may exceed the
+        threshold (they then report the column bound), or whose coarse bound leaves more exact errors to
+        compute than a column bound costs, get the column bound, written into ``lb``."""
+        thr = self.config.vt_match_threshold
+        if bnd is None:
+            return lb <= thr + _LB_SLACK
+        cand = lb <= bnd[:, None, None]
+        n_c = cand.sum(dim=(1, 2))
+        hard = ok.any(dim=1) & ((e1 > thr) | (n_c * self.config.template_y_size > cand[0].numel()))
+        hard = hard.nonzero(as_tuple=True)[0]
+        if hard.numel():
+            lbf = self._column_bounds(query, hard, t0, t1).masked_fill_(~ok[hard][:, :, None], math.inf)
+            lb[hard] = lbf
+            cand[hard] = lbf <= bnd[hard][:, None, None]
+        return cand
+
+    def _score_chunk(self, view: torch.Tensor, cand: torch.Tensor, t0: int, t1: int, best: _Best) -> None:
+        """Exact errors of the chunk's candidate pairs ``cand (B, C, n_off)``; a stream's best pair of the
+        chunk (ties: the first, i.e. lowest template id, then lowest offset) replaces its best so far when
+        strictly better, so ties keep the lower template id across chunks too."""
+        b_idx, t_idx, o_idx = cand.nonzero(as_tuple=True)  # lexicographic: stream, template, offset
+        K = b_idx.numel()
+        if not K:
+            return
+        t_idx = t_idx + t0
+        err = self._errors(view, b_idx, t_idx, o_idx, (t0, t1))
+        B = self.num_streams
+        low = torch.full((B,), math.inf, dtype=err.dtype, device=self.device)
+        low = low.scatter_reduce(0, b_idx, err, reduce="amin")
+        pos = torch.arange(K, device=self.device)
+        first = torch.full((B,), K, dtype=torch.long, device=self.device)
+        first = first.scatter_reduce(0, b_idx, torch.where(err == low[b_idx], pos, K), reduce="amin")
+        better = (low < best.error) & (first < K)
+        sel = first.clamp(max=K - 1)
+        best.error = torch.where(better, low, best.error)
+        best.template = torch.where(better, t_idx[sel], best.template)
+        best.offset = torch.where(better, o_idx[sel], best.offset)
+
+    def _least_column_bound(self, query: _Query, b: int) -> torch.Tensor:
+        """Least column bound (:meth:`_column_bounds`) of stream ``b`` over its pre-filtered templates,
+        chunk by chunk (``inf`` without one)."""
+        least = torch.tensor(math.inf, dtype=self.dtype, device=self.device)
+        for t0, t1 in self._chunks(int(self.num_templates[b])):
+            ok = self._prefilter(query, t0, t1)[b]
+            lb = self._column_bounds(query, slice(b, b + 1), t0, t1)[0]
+            least = torch.minimum(least, lb.masked_fill_(~ok[:, None], math.inf).amin())
+        return least
+
+    def _errors(self, view, b_idx, t_idx, o_idx, chunk: tuple[int, int] | None = None) -> torch.Tensor:
+        """Exact mean absolute errors ``(K,)`` of ``view (B, ty, tx)`` of stream ``b_idx (K,)`` against
+        template ``t_idx (K,)`` at offset number ``o_idx (K,)`` (see the module docstring), as tensor
+        operations. Panoramic pairs of one ``chunk`` ``[t0, t1)`` are scored all at once by one batched
+        ``cdist`` when at least ``1 / _DENSE_PAIRS`` of its pairs are candidates (far cheaper per pair
+        than gathering each pair's columns); otherwise the pairs' compared cells are gathered, at most
+        ``_GATHER_CELLS`` of them at a time."""
+        K = b_idx.numel()
+        if self.config.vt_panoramic and chunk is not None:
+            t0, t1 = chunk
+            if _DENSE_PAIRS * K >= self.num_streams * (t1 - t0) * self.offsets.numel():
+                return self._dense_errors(view, t0, t1)[b_idx, o_idx, t_idx - t0]
+        n = max(1, _GATHER_CELLS // (self.config.template_y_size * self.config.template_x_size))
+        if K <= n:
+            return self._gathered_errors(view, b_idx, t_idx, o_idx)
+        # one output written batch by batch: small results kept between the large temporaries would
+        # fragment the heap and keep resident memory growing within the call
+        out = torch.empty(K, dtype=self.dtype, device=self.device)
+        for i in range(0, K, n):
+            out[i : i + n] = self._gathered_errors(view, b_idx[i : i + n], t_idx[i : i + n], o_idx[i : i + n])
         return out
 
-    def _least_bound_error(self, view: torch.Tensor, lb: torch.Tensor) -> torch.Tensor:
-        """Exact error ``(B,)`` of a pair of least bound ``lb (B, T, n_off)`` of each stream."""
-        ar = torch.arange(self.num_streams, device=self.device)
-        t = lb.amin(dim=2).argmin(dim=1)  # (B,) (cheaper than one argmin over T * n_off)
-        return self._errors(view, ar, t, lb[ar, t].argmin(dim=1))
+    def _dense_errors(self, view: torch.Tensor, t0: int, t1: int) -> torch.Tensor:
+        """Panoramic errors ``(B, n_off, t1 - t0)`` of every offset and template of the chunk by one
+        batched ``cdist``."""
+        ty, tx = self.config.template_y_size, self.config.template_x_size
+        n_off = self.offsets.numel()
+        ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx): compared columns [start, start + tx)
+        q = ext.unfold(2, tx, 1)[:, :, self._start_sel]  # (B, ty, n_off, tx)
+        q = q.permute(0, 2, 1, 3).reshape(self.num_streams, n_off, ty * tx)
+        tm = self.templates[:, t0:t1].reshape(self.num_streams, t1 - t0, ty * tx)
+        return torch.cdist(q, tm, p=1) / (ty * tx)
 
-    def _errors(
-        self,
-        view: torch.Tensor,
-        b_idx: torch.Tensor,
-        t_idx: torch.Tensor,
-        o_idx: torch.Tensor,
-        bound: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Exact mean absolute errors ``(K,)`` of ``view (B, ty, tx)`` of stream ``b_idx (K,)`` against
-        template ``t_idx (K,)`` at offset number ``o_idx (K,)`` (see the module docstring).
-
-        ``bound (B,)`` float64: the numba kernel may stop a pair once its partial error exceeds its stream's
-        bound (OpenRatSLAM's fast break) and report that partial error: still above the bound, so such a
-        pair can neither win nor tie a pair within it. The tensor path gives every error in full."""
-        if self.backend == "numba":
-            return self._errors_numba(view, b_idx, t_idx, o_idx, bound)
-        if self.config.vt_panoramic:
-            return self._panoramic_errors(view, b_idx, t_idx, o_idx)
+    def _gathered_errors(self, view, b_idx, t_idx, o_idx) -> torch.Tensor:
+        """:meth:`_errors` of the given pairs by gathering their compared cells."""
         tx = self.config.template_x_size
         tmpl = self.templates[b_idx, t_idx]  # (K, ty, tx)
+        if self.config.vt_panoramic:
+            ext = torch.cat([view, view], dim=2)
+            shifted = ext.unfold(2, tx, 1)[b_idx, :, self._starts[o_idx]]  # (K, ty, tx)
+            return (shifted - tmpl).abs().mean(dim=(1, 2))
         o = self.offsets[o_idx]
         S = self.shift
         w = tx - 2 * S
         part = tmpl.unfold(2, w, 1)[torch.arange(o.numel(), device=self.device), :, o]  # (K, ty, w)
         return (view[b_idx, :, S : tx - S] - part).abs().mean(dim=(1, 2))
-
-    def _errors_numba(self, view, b_idx, t_idx, o_idx, bound) -> torch.Tensor:
-        """:meth:`_errors` by the kernel :func:`cpu_kernels.local_view.exact_errors`."""
-        tx = self.config.template_x_size
-        if self.config.vt_panoramic:
-            cur_start, tmpl_start, w = self._starts[o_idx], torch.zeros_like(o_idx), tx
-        else:
-            cur_start, tmpl_start = torch.full_like(o_idx, self.shift), self.offsets[o_idx]
-            w = tx - 2 * self.shift
-        pairs = (b_idx.numpy(), t_idx.numpy(), cur_start.numpy(), tmpl_start.numpy())  # MatchPairs
-        bound = self._no_bound if bound is None else bound.to(torch.float64)
-        out = torch.empty(b_idx.shape[0], dtype=self.dtype)
-        lv_kernels.exact_errors(view.numpy(), self.templates.numpy(), pairs, w, bound.numpy(), out.numpy())
-        return out
-
-    def _panoramic_errors(self, view, b_idx, t_idx, o_idx) -> torch.Tensor:
-        """:meth:`_errors` of a panoramic match as tensor operations: all pairs by one batched ``cdist``
-        when at least ``1 / _DENSE_PAIRS`` of them are candidates, else the gathered pairs."""
-        ty, tx = self.config.template_y_size, self.config.template_x_size
-        T = int(self.num_templates.max())
-        n_off = self.offsets.numel()
-        ext = torch.cat([view, view], dim=2)  # (B, ty, 2 tx): compared columns [start, start + tx)
-        if _DENSE_PAIRS * b_idx.numel() >= self.num_streams * T * n_off:
-            # many candidates: every (offset, template) error of every stream by one batched cdist
-            # (far cheaper per pair than gathering each pair's columns)
-            q = ext.unfold(2, tx, 1)[:, :, self._start_sel]  # (B, ty, n_off, tx)
-            q = q.permute(0, 2, 1, 3).reshape(self.num_streams, n_off, ty * tx)
-            tm = self.templates[:, :T].reshape(self.num_streams, T, ty * tx)
-            return torch.cdist(q, tm, p=1)[b_idx, o_idx, t_idx] / (ty * tx)
-        shifted = ext.unfold(2, tx, 1)[b_idx, :, self._starts[o_idx]]  # (K, ty, tx)
-        return (shifted - self.templates[b_idx, t_idx]).abs().mean(dim=(1, 2))
 
     # -------------------------------------------------------------------------------------- step
     def step(
@@ -498,13 +679,18 @@ class LocalViewCells:
         active: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """:meth:`step` on an already preprocessed ``view (B, ty, tx)``. Streams with ``active`` False
-        are left untouched and report ``template_id`` -1."""
-        best_id, err, rad = self.match(view)
+        are left untouched and report ``template_id`` -1. ``view`` as in :meth:`match`; ``allow_create``
+        and ``active`` must be ``(B,)`` bool tensors (``TypeError`` / ``ValueError`` naming them; nothing
+        changes then)."""
+        where = "LocalViewCells.step_view"
+        view = self._check_view(view, where)
+        allow_create = self._check_mask(allow_create, "allow_create", where)
+        active = self._check_mask(active, "active", where)
+        best_id, err, rad = self._match_checked(view)
         create = best_id < 0
         if allow_create is not None:
-            create = create & allow_create.to(self.device)
+            create = create & allow_create
         if active is not None:
-            active = active.to(self.device)
             create = create & active
             best_id = torch.where(active, best_id, torch.full_like(best_id, -1))
         new_id = self.num_templates.clone()
