@@ -170,11 +170,12 @@ def plot_study(result: dict, out_dir: Path = FIGURES) -> list[Path]:
     steps = [r["step"] for r in rec]
     cfg = result["config"]
     title = (
-        f"RatSLAM, {cfg['preset']} preset, {cfg['backend']} backend, a new frame every {cfg['novel_every']}"
+        f"RatSLAM, {cfg['preset']} preset, {cfg['backend']} backend, {cfg.get('texture', 'smooth')} frames, "
+        f"a new place every {cfg['novel_every']} steps"
     )
     fig, ax = plt.subplots(figsize=(7, 3.6))
     ax.plot(steps, [r["ms_mean"] for r in rec], label="mean step (window)")
-    ax.plot(steps, [r["ms_novel"] for r in rec], label="mean step with a new frame")
+    ax.plot(steps, [r["ms_novel"] for r in rec], label="mean step showing a new place")
     ax.set_xlabel("step")
     ax.set_ylabel("ms per step")
     ax.set_title(title, fontsize=9)
