@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -34,30 +35,8 @@ from tqdm.auto import tqdm
 from torchrl_ratslam.ratslam import RatSLAM, RatSLAMConfig
 
 FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"
-
-
-def rss_mb(key: str = "VmRSS") -> float:
-    """This process's resident memory (``VmRSS``) or its peak (``VmHWM``) in MB, from /proc (nan
-    elsewhere)."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return float("nan")
-
-
-def reset_peak_rss() -> None:
-    """Restart the ``VmHWM`` peak from the current resident memory (Linux ``clear_refs``; no-op
-    elsewhere)."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-    except OSError:
-        pass
-
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_ratslam import reset_peak_rss, rss_mb  # noqa: E402  (the one RSS reader of the benchmarks)
 
 TEXTURES = {"smooth": 0.3, "noise": 1.0}  # the share of pixel noise in a frame
 
