@@ -10,6 +10,7 @@ Example:
 """
 
 from torchrl_ratslam.ratslam.config import OPENRATSLAM_SEMANTICS, PRESETS, RatSLAMConfig
+from torchrl_ratslam.ratslam.examples import example_config_path
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap, MapAction
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
 from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
@@ -26,4 +27,5 @@ __all__ = [
     "RatSLAM",
     "RatSLAMConfig",
     "VisualOdometry",
+    "example_config_path",
 ]
