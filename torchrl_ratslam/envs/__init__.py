@@ -1,7 +1,7 @@
 """torchrl_ratslam.envs: worlds, renderer, maze and tour environments, dataset readers.
 
-Gymnasium ids (registered on import): ``torchrl_ratslam/TolmanMaze-v0``, ``torchrl_ratslam/BlodgettMaze-v0``,
-``torchrl_ratslam/OpenField-v0``.
+Gymnasium ids (registered by ``import torchrl_ratslam``): ``torchrl_ratslam/TolmanMaze-v0``,
+``torchrl_ratslam/BlodgettMaze-v0``, ``torchrl_ratslam/OpenField-v0``.
 
 Example::
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
+from torchrl_ratslam.registration import ENV_IDS, register_envs
 
 from .batched_env import BatchedMazeEnv
 from .datasets import DatasetError, RosBagDataset, VideoOdometryDataset, read_odometry_csv
@@ -42,6 +42,7 @@ from .tours import FIGURE_EIGHT_LOOPS, Tour, rat_data_path
 from .world import PoseError, World
 
 __all__ = [
+    "ENV_IDS",
     "ACTION_DELTAS",
     "BLODGETT_LAYOUT",
     "BatchedMazeEnv",
@@ -77,11 +78,6 @@ __all__ = [
     "wrap_angle",
 ]
 
-ENV_IDS = {
-    "torchrl_ratslam/TolmanMaze-v0": {"layout": "tolman", "max_steps": 1000},
-    "torchrl_ratslam/BlodgettMaze-v0": {"layout": "blodgett", "max_steps": 500},
-    "torchrl_ratslam/OpenField-v0": {"layout": "open_field", "max_steps": 500},
-}
 
 
 def make_maze_env(
@@ -103,6 +99,4 @@ def make_maze_env(
     raise ValueError(f"backend must be 'gym', 'torchrl' or 'gymenv', got {backend!r}")
 
 
-for _id, _kw in ENV_IDS.items():
-    if _id not in gym.registry:
-        gym.register(id=_id, entry_point="torchrl_ratslam.envs.gym_env:MazeEnv", kwargs=_kw)
+register_envs()  # also done by ``import torchrl_ratslam``
