@@ -212,7 +212,7 @@ CASES = {
     "pixels-rgb-after-grey": (
         _replace("pixels", lambda n: n["pixels"][..., None].expand(-1, -1, -1, -1, 3).clone()),
         ValueError,
-        "pixels: frame shape",
+        r"pixels: shape \(2, 8, 64, 256, 3\) for batch \(2,\), expected \(\*\(2,\), F, H, W\) \(layout 'FHW'",
     ),
     "pixels-0-to-255-floats": (
         _replace("pixels", lambda n: n["pixels"].float()),

@@ -567,6 +567,17 @@ class MazeFacts:
 
     core: MazeCore
 
+    #: How :class:`~torchrl_ratslam.transforms.RatSLAMTransform` reads ``pixels``: ``F`` grey frames per
+    #: step (so ``frames_per_step`` 3 or 4 is not mistaken for RGB or RGBA channels).
+    pixel_layouts = {"pixels": "FHW"}
+
+    @property
+    def ratslam_preset(self) -> str | None:
+        """The RatSLAM preset for these images that :class:`~torchrl_ratslam.transforms.RatSLAMTransform`
+        takes when it is given none: ``"maze"`` (tuned to these renders) for 360-degree panoramas, else
+        ``None`` (its ``auto`` preset, sized from the frames)."""
+        return "maze" if self.core.cfg.fov_deg == 360.0 else None
+
     def run_state(self) -> dict:
         """The streams' positions, step counters, last observation and noise generator (for checkpoints)."""
         return self.core.run_state()

@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -35,7 +36,16 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_ratslam.ratslam import RatSLAM, RatSLAMConfig
+from torchrl_ratslam.ratslam.auto_config import auto_config
 from torchrl_ratslam.ratslam.io import save_ratslam
+from torchrl_ratslam.transforms.env_specs import (
+    action_count,
+    check_layout,
+    declared_layout,
+    env_preset,
+    infer_layout,
+    to_frames,
+)
 from torchrl_ratslam.transforms.topology_graph import MaxNodesExceeded, TopologyGraph
 
 __all__ = ["MaxNodesExceeded", "RatSLAMTransform"]
@@ -110,7 +120,7 @@ class RatSLAMTransform(Transform):
 
     def __init__(
         self,
-        config: RatSLAMConfig | str = "maze",
+        config: RatSLAMConfig | str = "auto",
         *,
         max_nodes: int = 1024,
         grow: bool = False,
@@ -121,7 +131,9 @@ class RatSLAMTransform(Transform):
         ranges_key: str = "ranges",
         action_key: str = "action",
         env_mask_key: str = "action_mask",
-        num_actions: int = 4,
+        num_actions: int | None = None,
+        pixel_layout: str | None = None,
+        action_odometry: Mapping[int, Sequence[float]] | None = None,
         min_range: float = 0.5,
         min_move: float = 0.25,
         view_frames: str = "last",
@@ -130,14 +142,17 @@ class RatSLAMTransform(Transform):
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
-        if isinstance(config, str):
+        if isinstance(config, str) and config != "auto":
             config = RatSLAMConfig.from_preset(config)
-        if not isinstance(config, RatSLAMConfig):
+        if not isinstance(config, RatSLAMConfig) and config != "auto":
             raise ValueError(
-                f"RatSLAMTransform: config must be a RatSLAMConfig or preset name, got {config!r}"
+                f"RatSLAMTransform: config must be a RatSLAMConfig, 'auto' or a preset name, got {config!r}"
             )
         max_nodes = _int_arg("max_nodes", max_nodes, 1)
-        num_actions = _int_arg("num_actions", num_actions, 1)
+        if num_actions is not None:
+            num_actions = _int_arg("num_actions", num_actions, 1)
+        pixel_layout = check_layout(pixel_layout)
+        motion = None if action_odometry is None else _motion_table(action_odometry, num_actions)
         flags = {"grow": grow, "one_hot": one_hot, "clear_on_reset": clear_on_reset, "frozen": frozen}
         grow, one_hot, clear_on_reset, frozen = (_bool_arg(k, v) for k, v in flags.items())
         keys = dict(
@@ -167,7 +182,17 @@ class RatSLAMTransform(Transform):
         self.one_hot = bool(one_hot)
         self.pixels_key, self.odometry_key, self.dt_key = pixels_key, odometry_key, dt_key
         self.ranges_key, self.action_key, self.env_mask_key = ranges_key, action_key, env_mask_key
-        self.num_actions = int(num_actions)
+        self._num_actions_arg = num_actions  # None: read from the env's action spec
+        self.num_actions = num_actions if num_actions is not None else (
+            len(motion) if motion is not None else 4
+        )
+        self.pixel_layout = pixel_layout  # None: read from the env (spec, transforms, declaration)
+        self._layout: str | None = pixel_layout
+        self.action_odometry = motion  # (A, 2) float64 (metres, radians) per action, or None
+        self._motion: torch.Tensor | None = None  # action_odometry as (A, 2), built with the RatSLAM state
+        self._agent_action: torch.Tensor | None = None  # kept by _inv_call for the _step that follows
+        self._auto = config == "auto"
+        self._specs_read = False
         self.min_range, self.min_move = float(min_range), float(min_move)
         self.view_frames = view_frames
         self.clear_on_reset = bool(clear_on_reset)
@@ -181,7 +206,74 @@ class RatSLAMTransform(Transform):
         self._last: dict[str, torch.Tensor] = {}
 
     # ---------------------------------------------------------------------------------- setup
-    def _ensure(self, batch_size: torch.Size) -> None:
+    def _parent_env(self):
+        """The env up to this transform, or ``None`` when there is none (yet)."""
+        try:
+            return self.parent
+        except (AttributeError, ValueError, RuntimeError):
+            return None
+
+    def _read_actions(self, action_spec=None) -> None:
+        """The number of actions from the env's action spec (``action_spec`` or the parent's), once.
+
+        A ``Categorical(n)`` or ``OneHot(n)`` spec gives ``n``: it must equal an explicit ``num_actions``
+        and cover the ``action_odometry`` table. A continuous or other spec raises ``ValueError``."""
+        if self._specs_read:
+            return
+        if action_spec is None:
+            parent = self._parent_env()
+            if parent is None:
+                return
+            action_spec = parent.full_action_spec
+        spec = action_spec.get(self.action_key, None) if isinstance(action_spec, Composite) else action_spec
+        n = action_count(spec, self.action_key)
+        self._specs_read = True
+        if n is None:
+            return
+        given = self._num_actions_arg
+        if given is not None and given != n:
+            raise ValueError(
+                f"RatSLAMTransform: num_actions={given}, but the env's action spec {self.action_key!r} has "
+                f"{n} actions; leave num_actions out to take it from the spec (num_actions)"
+            )
+        if self.action_odometry is not None and max(self.action_odometry) >= n:
+            raise ValueError(
+                f"RatSLAMTransform: action_odometry has action {max(self.action_odometry)}, but the env's "
+                f"action spec {self.action_key!r} has {n} actions (indices 0..{n - 1}; action_odometry)"
+            )
+        self.num_actions = n
+
+    def _read_layout(self, shape: tuple[int, ...]) -> None:
+        """The pixel layout for one stream's image ``shape``: ``pixel_layout``, else what the env's
+        transforms or the env declare, else the shape (``ValueError`` when ambiguous)."""
+        if self._layout is not None and self.pixel_layout is None and len(self._layout) != len(shape):
+            self._layout = None  # read from another env than the one it was inferred on
+        if self._layout is None or self.pixel_layout is not None:
+            declared = self.pixel_layout or declared_layout(self._parent_env(), self.pixels_key, len(shape))
+            self._layout = infer_layout(shape, self.pixels_key, declared)
+
+    def _resolve_config(self, td: TensorDictBase) -> None:
+        """With ``config="auto"``: the preset the env recommends (``ratslam_preset``), else
+        :func:`~torchrl_ratslam.ratslam.auto_config.auto_config` for the first frame's size and the kind of
+        odometry (an ``action_odometry`` table, the env's, or visual)."""
+        if not self._auto:
+            return
+        preset = env_preset(self._parent_env())
+        if preset is not None:
+            self.config = RatSLAMConfig.from_preset(preset)
+            return
+        px = td.get(self.pixels_key, None)
+        if not isinstance(px, torch.Tensor):
+            return  # _frames raises the missing-key error
+        H, W = to_frames(px[(0,) * len(self._bs)][None], 1, self._layout).shape[2:4]
+        if self.action_odometry is not None:
+            step = max(abs(m[0]) for m in self.action_odometry.values()) or 1.0
+            self.config = auto_config(int(H), int(W), odometry="action", step_length=step)
+        else:
+            kind = "env" if td.get(self.odometry_key, None) is not None else "visual"
+            self.config = auto_config(int(H), int(W), odometry=kind)
+
+    def _ensure(self, batch_size: torch.Size, td: TensorDictBase | None = None) -> None:
         bs = torch.Size(batch_size)
         if self.slam is not None:
             if bs != self._bs:
@@ -189,7 +281,22 @@ class RatSLAMTransform(Transform):
                     f"RatSLAMTransform: batch size changed from {tuple(self._bs)} to {tuple(bs)}"
                 )
             return
+        self._read_actions()
+        if td is not None:
+            px = td.get(self.pixels_key, None)
+            if isinstance(px, torch.Tensor) and px.dim() >= len(bs):
+                self._read_layout(tuple(px.shape[len(bs) :]))
+            self._bs = bs
+            self._resolve_config(td)
+        if not isinstance(self.config, RatSLAMConfig):
+            self._bs = None
+            raise ValueError(
+                "RatSLAMTransform: config='auto' needs the env's first frame to size the templates; the "
+                f"reset output has no {self.pixels_key!r} tensor (pixels_key)"
+            )
         self._bs = bs
+        if self.action_odometry is not None:
+            self._motion = _motion_tensor(self.action_odometry, self.num_actions, self.slam_device)
         self.slam = RatSLAM(self.config, batch_size=tuple(bs), device=self.slam_device, dtype=self.slam_dtype)
         self.graph = TopologyGraph(
             self.slam.num_streams, self.max_nodes, self.num_actions, self.grow, self.slam_device
@@ -204,9 +311,23 @@ class RatSLAMTransform(Transform):
         return self.graph.num_nodes.reshape(self._bs)
 
     # ---------------------------------------------------------------------------------- specs
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        """Reads the number of actions from the env's action spec (see :meth:`_read_actions`); the spec is
+        returned as it is (not cloned: torchrl's ``MultiCategorical.clone`` loses ``remove_singleton``,
+        which breaks the ``ActionDiscretizer`` in front of this transform)."""
+        full = input_spec.get("full_action_spec", None)
+        if full is not None and self.slam is None:
+            self._read_actions(full)
+        return input_spec
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         shape = observation_spec.shape
         dev = observation_spec.device
+        if self.slam is None:
+            self._read_actions()
+            px = observation_spec.get(self.pixels_key, None)
+            if px is not None and len(px.shape) >= len(shape):
+                self._read_layout(tuple(px.shape[len(shape) :]))
         A = self.num_actions
         observation_spec["node"] = Unbounded(shape=shape, dtype=torch.int64, device=dev)
         observation_spec["num_nodes"] = Unbounded(shape=shape, dtype=torch.int64, device=dev)
@@ -226,6 +347,11 @@ class RatSLAMTransform(Transform):
         the key otherwise; changes nothing."""
         frames = self._frames(td)
         odo, dt = self._odometry(td, frames.shape[1])
+        if odo is not None and self._motion is not None:
+            raise ValueError(
+                f"{self.odometry_key}: the env gives odometry and action_odometry was given too; use one "
+                "(drop action_odometry, or pass odometry_key='none' to ignore the env's; action_odometry)"
+            )
         self._check_frame_size(frames, visual_odometry=odo is None)
         return _StepInputs(frames, odo, dt, self._ranges(td), self._env_mask(td))
 
@@ -253,18 +379,20 @@ class RatSLAMTransform(Transform):
         bs = tuple(self._bs)
         nb = len(bs)
         B = self.slam.num_streams
-        extra = px.dim() - nb
+        layout = self._layout
+        if layout is None and tuple(px.shape[:nb]) == bs:
+            layout = infer_layout(tuple(px.shape[nb:]), key)
         frames = None
-        if tuple(px.shape[:nb]) == bs:
-            if extra == 2 or (extra == 3 and px.shape[-1] == 3):
-                frames = px.reshape(B, 1, *px.shape[nb:])
-            elif extra == 3 or (extra == 4 and px.shape[-1] == 3):
-                frames = px.reshape(B, *px.shape[nb:])
+        if layout is not None and tuple(px.shape[:nb]) == bs and px.dim() - nb == len(layout):
+            if "C" not in layout or px.shape[nb + layout.index("C")] in (1, 3, 4):
+                frames = to_frames(px, nb, layout)
         if frames is None or frames.shape[1] < 1 or min(frames.shape[2:4]) < 1:
+            dims = ", ".join(layout) if layout is not None else "H, W"
             raise ValueError(
-                f"{key}: shape {tuple(px.shape)} for batch {bs}, expected (*{bs}, H, W), (*{bs}, H, W, 3), "
-                f"(*{bs}, F, H, W) or (*{bs}, F, H, W, 3) with F, H, W >= 1 (pixels_key)"
+                f"{key}: shape {tuple(px.shape)} for batch {bs}, expected (*{bs}, {dims}) (layout "
+                f"{layout!r}; C = 1, 3 or 4 channels) with F, H, W >= 1 (pixels_key, pixel_layout)"
             )
+        self._layout = layout
         if frames.dtype.is_floating_point:
             lo, hi = _bounds(frames)  # NaN propagates: one pass decides, the search runs on failure only
             if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -435,15 +563,35 @@ class RatSLAMTransform(Transform):
         return a.long()
 
     # ---------------------------------------------------------------------------------- core
-    def _run(self, frames: torch.Tensor, odo, dt, active: torch.Tensor, teleported: bool):
+    def _run(self, frames: torch.Tensor, odo, dt, active: torch.Tensor, teleported: bool, motion=None):
         """Feed every frame of this step to RatSLAM; returns the last frame's (flat) output and the
         distance travelled ``(B,)``. With odometry and ``view_frames="last"`` the motion frames go to
         :meth:`~torchrl_ratslam.ratslam.RatSLAM.step_odometry` in one call, then the last frame is a full
-        step; otherwise every frame is a :meth:`~torchrl_ratslam.ratslam.RatSLAM.step`."""
+        step; otherwise every frame is a :meth:`~torchrl_ratslam.ratslam.RatSLAM.step`.
+
+        ``motion (B, 2)`` (the ``action_odometry`` of the step's actions: metres, radians) is
+        path-integrated first as one odometry-only frame, then the view (the last frame, or every frame
+        with ``view_frames="all"``) is a full step without motion: the image shows the pose after the
+        move, so it must be matched, and its energy injected, where the move ended."""
         slam = self.slam
         F = frames.shape[1]
         bs = tuple(self._bs)
         act = active.reshape(bs)
+        if motion is not None:
+            B = slam.num_streams
+            zero = torch.zeros(B, dtype=torch.float64, device=self.slam_device)
+            one = torch.ones(B, dtype=torch.float64, device=self.slam_device)
+            if not teleported and bool((motion != 0).any()):
+                vt, vr = motion[:, 0].reshape(*bs, 1), motion[:, 1].reshape(*bs, 1)
+                slam.step_odometry(vt, vr, one.reshape(*bs, 1), active=act)
+            views = range(F) if self.view_frames == "all" else [F - 1]
+            out = None
+            for f in views:
+                out = slam.step_flat(
+                    frames[:, f].reshape(*bs, *frames.shape[2:]), zero.reshape(bs), zero.reshape(bs),
+                    one.reshape(bs), frozen=self.frozen, active=act,
+                )  # fmt: skip
+            return out, zero
 
         def full_step(f: int, vt, vr, d):
             return slam.step_flat(
@@ -536,7 +684,11 @@ class RatSLAMTransform(Transform):
         try:
             if prepare is not None:
                 prepare()
-            out, dist = self._run(inputs.frames, inputs.odo, inputs.dt, active, action is None)
+            motion = None
+            if self._motion is not None:
+                motion = self._motion[action] if action is not None else torch.zeros_like(self._motion[:1])
+                motion = motion.expand(self.slam.num_streams, 2)
+            out, dist = self._run(inputs.frames, inputs.odo, inputs.dt, active, action is None, motion)
             n_exps = self.slam.experience_map.num_exps
             self.graph.check_capacity(n_exps)
         except BaseException:
@@ -591,7 +743,15 @@ class RatSLAMTransform(Transform):
     # ---------------------------------------------------------------------------------- hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         first = self.slam is None
-        self._ensure(tensordict_reset.batch_size)
+        if first:
+            config, layout = self.config, self._layout
+        try:
+            self._ensure(tensordict_reset.batch_size, tensordict_reset)
+        except BaseException:
+            if first:
+                self.slam = self.graph = self._bs = self._node = None
+                self.config, self._layout = config, layout
+            raise
         B = self.slam.num_streams
         try:
             mask = None
@@ -605,6 +765,7 @@ class RatSLAMTransform(Transform):
         except BaseException:
             if first:  # refused before anything ran: back to a transform that was never reset
                 self.slam = self.graph = self._bs = self._node = None
+                self.config, self._layout = config, layout
             raise
         bs = tuple(self._bs)
 
@@ -620,9 +781,20 @@ class RatSLAMTransform(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.slam is None:
             raise RuntimeError("RatSLAMTransform: step before reset; call env.reset() first")
+        agent_action, self._agent_action = self._agent_action, None
+        if agent_action is not None:  # the action as the agent chose it (see _inv_call)
+            tensordict = tensordict.empty().set(self.action_key, agent_action)
         action = self._actions(tensordict)
         active = torch.ones(self.slam.num_streams, dtype=torch.bool, device=self.slam_device)
         return self._update(next_tensordict, active, action)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Keeps the agent's action before the transforms in front of this one map it for the env (e.g.
+        torchrl's ``ActionDiscretizer``, which turns the action index into a torque in place): nodes and
+        masks are indexed by the agent's actions."""
+        action = tensordict.get(self.action_key, None)
+        self._agent_action = action.clone() if isinstance(action, torch.Tensor) else None
+        return tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         raise RuntimeError("RatSLAMTransform needs the env's action: use it inside a TransformedEnv")
@@ -762,6 +934,46 @@ def _check_nodes_in_map(slam: RatSLAM, graph: TopologyGraph, node: torch.Tensor,
 
 
 # ---------------------------------------------------------------------------------- argument checks
+def _motion_table(table: Any, num_actions: int | None) -> dict[int, tuple[float, float]]:
+    """``action_odometry`` as ``{action: (metres forward, radians counter-clockwise)}``: integer actions
+    ``>= 0`` (below ``num_actions`` when given), each a pair of finite numbers."""
+    if not isinstance(table, Mapping) or not table:
+        raise TypeError(
+            f"RatSLAMTransform: action_odometry={table!r}, expected a non-empty dict "
+            "{action: (metres, radians)}"
+        )
+    out = {}
+    for a, m in table.items():
+        if isinstance(a, bool | np.bool_) or not isinstance(a, numbers.Integral) or a < 0:
+            raise ValueError(f"RatSLAMTransform: action_odometry key {a!r}, expected an action index >= 0")
+        if num_actions is not None and a >= num_actions:
+            raise ValueError(
+                f"RatSLAMTransform: action_odometry key {a}, expected an action index below "
+                f"num_actions={num_actions}"
+            )
+        ok = isinstance(m, Sequence) and not isinstance(m, str) and len(m) == 2
+        ok = ok and all(_finite_real(v) for v in m)
+        if not ok:
+            raise ValueError(
+                f"RatSLAMTransform: action_odometry[{a}] = {m!r}, expected (metres forward, radians "
+                "counter-clockwise): two finite numbers"
+            )
+        out[int(a)] = (float(m[0]), float(m[1]))
+    return out
+
+
+def _finite_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_) and math.isfinite(v)
+
+
+def _motion_tensor(table: dict[int, tuple[float, float]], num_actions: int, device) -> torch.Tensor:
+    """``(num_actions, 2)`` float64 motion per action (actions not in the table do not move)."""
+    t = torch.zeros(num_actions, 2, dtype=torch.float64, device=device)
+    for a, m in table.items():
+        t[a] = torch.tensor(m, dtype=torch.float64)
+    return t
+
+
 def _int_arg(name: str, value: Any, lo: int) -> int:
     """A constructor integer (Python or numpy, not bool) ``>= lo``."""
     if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
