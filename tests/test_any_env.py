@@ -267,3 +267,54 @@ def test_minigrid_fourrooms_node_count_levels_off():
         assert r["consistency"] >= 0.90, (seed, r)
         assert r["nodes_per_state"] <= 1.0, (seed, r)
         assert r["new_nodes_last_quarter"] <= max(10, 2 * r["new_states_last_quarter"]), (seed, r)
+
+
+FROZEN_LAKE_MOVES = {0: (1.0, math.pi), 1: (1.0, -math.pi / 2), 2: (1.0, 0.0), 3: (1.0, math.pi / 2)}
+
+
+def _lake_with_compass_moves(**kw):
+    lake = GymWrapper(_frozen_lake(size=(64, 64)), categorical_action_encoding=True)
+    return TransformedEnv(
+        lake, RatSLAMTransform(action_odometry=FROZEN_LAKE_MOVES, action_frame="allocentric", **kw)
+    )
+
+
+def test_allocentric_table_turns_to_the_compass_heading_then_moves():
+    """FrozenLake from the top-left cell: right, right, down, down, left. The map's x axis is heading 0
+    (auto preset), so the nodes sit at (1, 0), (2, 0), (2, -1), (2, -2), (1, -2) with the move's heading."""
+    env = _lake_with_compass_moves()
+    td = env.reset()
+    want = [(1, 0, 0.0), (2, 0, 0.0), (2, -1, -math.pi / 2), (2, -2, -math.pi / 2), (1, -2, math.pi)]
+    for a, (x, y, th) in zip([2, 2, 1, 1, 0], want):
+        td = env.step(td.set("action", torch.tensor(a)))["next"]
+        p = td["node_pose"].double()
+        assert abs(float(p[0]) - x) < 1e-5 and abs(float(p[1]) - y) < 1e-5
+        assert abs(math.remainder(float(p[2]) - th, 2 * math.pi)) < 1e-5
+    with pytest.raises(ValueError, match="action_frame='world'"):
+        RatSLAMTransform(action_odometry=FROZEN_LAKE_MOVES, action_frame="world")
+
+
+def test_the_heading_of_an_allocentric_table_survives_save_and_load(tmp_path):
+    """Continuing from a saved map gives the same nodes and poses as going on without saving (a lost
+    heading would turn the next move by the wrong angle)."""
+    actions = [2, 2, 1, 1, 0, 3, 2, 1]
+    env = _lake_with_compass_moves()
+    td = env.reset()
+    for a in actions[:3]:
+        td = env.step(td.set("action", torch.tensor(a)))["next"]
+    env.transform.save(tmp_path / "lake.safetensors")
+    ref = []
+    for a in actions[3:]:
+        td = env.step(td.set("action", torch.tensor(a)))["next"]
+        ref.append((int(td["node"]), td["node_pose"].tolist()))
+    other = _lake_with_compass_moves()
+    td = other.reset()
+    for a in actions[:3]:  # the same world state as when the map was saved
+        td = other.step(td.set("action", torch.tensor(a)))["next"]
+    other.transform._heading.fill_(1.0)  # garbage, to be replaced by the file's
+    other.transform.load(tmp_path / "lake.safetensors")
+    got = []
+    for a in actions[3:]:
+        td = other.step(td.set("action", torch.tensor(a)))["next"]
+        got.append((int(td["node"]), td["node_pose"].tolist()))
+    assert got == ref

@@ -19,6 +19,8 @@ preset: it reads the env's frame size and builds a config for it. The derivation
   pulls the packet back within a step or two after a move that the odometry reports but that did not
   happen (a move into a wall), and ``exp_delta_pc_threshold`` 3 cells, so such a move does not split a
   place into two experiences. Measured on MiniGrid FourRooms (README, "Your own environment").
+- **Map frame**: ``exp_initial_em_deg`` 0, so the map's x axis is heading 0 of the odometry (and of an
+  allocentric action table); OpenRatSLAM starts its maps facing 90 degrees.
 
 These values suit rendered worlds whose views repeat exactly (grid worlds, simulators). For a real
 camera, start from the dataset preset closest to it (``irat``, ``stlucia``, ``newcollege``) and tune.
@@ -95,6 +97,7 @@ def auto_config(
         pc_cell_x_size=float(step_length),
         pc_vt_inject_energy=0.3,
         exp_delta_pc_threshold=3.0,
+        exp_initial_em_deg=0.0,
     )
     values.update(overrides)
     return RatSLAMConfig.from_dict(values)

@@ -69,7 +69,10 @@ class RatSLAMTransform(Transform):
     """Run RatSLAM inside a TorchRL env and expose topology-node states and action masks.
 
     Args:
-        config: a :class:`~torchrl_ratslam.ratslam.RatSLAMConfig` or a preset name (default ``"maze"``).
+        config: a :class:`~torchrl_ratslam.ratslam.RatSLAMConfig`, a preset name, or ``"auto"`` (the
+            default): the preset the env recommends for its images (the maze envs of this package:
+            ``"maze"``), else :func:`~torchrl_ratslam.ratslam.auto_config.auto_config` sized from the
+            env's first frame (templates, crops) and the kind of odometry.
         max_nodes: node capacity (size of the one-hot ``observation``). Exceeding it raises
             :class:`~torchrl_ratslam.transforms.MaxNodesExceeded` unless ``grow=True``.
         grow: let the graph grow past ``max_nodes`` (incompatible with ``one_hot``, whose spec is fixed).
@@ -86,7 +89,24 @@ class RatSLAMTransform(Transform):
         action_key: the env's action: categorical ``(...)`` or ``(..., 1)`` indices in ``[0, A)``
             (integers, or floats holding whole numbers) or one-hot ``(..., A)`` with exactly one 1.
         env_mask_key: an env-provided bool action mask ``(..., A)`` with this key is intersected with ours.
-        num_actions: A (4: right, up, left, down), an integer >= 1.
+        num_actions: A, an integer >= 1; default: read from the env's action spec (``Categorical(n)`` or
+            ``OneHot(n)``; an explicit value must agree with it), 4 without one. Continuous action specs are
+            refused: put torchrl's ``ActionDiscretizer`` in front of this transform.
+        pixel_layout: the image axes after the batch, one of ``"HW"``, ``"HWC"``, ``"CHW"``, ``"FHW"``,
+            ``"FHWC"``, ``"FCHW"`` (F frames, C = 1, 3 or 4 channels; alpha is dropped). Default: a
+            ``ToTensorImage`` on the pixels means channels first, else what the env declares
+            (``pixel_layouts``), else the shape; a shape such as ``(3, H, W)`` (RGB channels first, or 3
+            grey frames?) then raises ``ValueError`` asking for it.
+        action_odometry: for envs without odometry whose actions are known moves, ``{action: (metres
+            forward, radians counter-clockwise)}`` (actions not listed do not move), e.g. MiniGrid's
+            ``{0: (0, pi/2), 1: (0, -pi/2), 2: (1, 0)}``. Each step path-integrates its action's move as one
+            odometry-only frame, then matches the view where the move ended. A move the world blocked (into
+            a wall) is corrected by the views, as RatSLAM corrects odometry. Cannot be combined with the
+            env's own odometry.
+        action_frame: ``"egocentric"`` (the table's second number is a turn) or ``"allocentric"`` (it is the
+            map heading the move goes in: the agent turns from its current heading to it, then moves; for
+            worlds whose actions are compass moves, e.g. FrozenLake's ``{0: (1, pi), 1: (1, -pi/2),
+            2: (1, 0), 3: (1, pi/2)}``). The heading starts at 0 and is kept in checkpoints and map files.
         min_range: a direction is possible when its range exceeds this (thesis ``min_d``).
         min_move: with odometry, a step whose frames travel more than this (metres) counts as a move even
             if the node did not change; without odometry a move is a change of node.
@@ -134,6 +154,7 @@ class RatSLAMTransform(Transform):
         num_actions: int | None = None,
         pixel_layout: str | None = None,
         action_odometry: Mapping[int, Sequence[float]] | None = None,
+        action_frame: str = "egocentric",
         min_range: float = 0.5,
         min_move: float = 0.25,
         view_frames: str = "last",
@@ -153,6 +174,10 @@ class RatSLAMTransform(Transform):
             num_actions = _int_arg("num_actions", num_actions, 1)
         pixel_layout = check_layout(pixel_layout)
         motion = None if action_odometry is None else _motion_table(action_odometry, num_actions)
+        if action_frame not in ("egocentric", "allocentric"):
+            raise ValueError(
+                f"RatSLAMTransform: action_frame={action_frame!r}, expected 'egocentric' or 'allocentric'"
+            )
         flags = {"grow": grow, "one_hot": one_hot, "clear_on_reset": clear_on_reset, "frozen": frozen}
         grow, one_hot, clear_on_reset, frozen = (_bool_arg(k, v) for k, v in flags.items())
         keys = dict(
@@ -190,6 +215,8 @@ class RatSLAMTransform(Transform):
         self._layout: str | None = pixel_layout
         self.action_odometry = motion  # (A, 2) float64 (metres, radians) per action, or None
         self._motion: torch.Tensor | None = None  # action_odometry as (A, 2), built with the RatSLAM state
+        self.action_frame = action_frame
+        self._heading: torch.Tensor | None = None  # (B,) float64 map heading (allocentric tables)
         self._agent_action: torch.Tensor | None = None  # kept by _inv_call for the _step that follows
         self._auto = config == "auto"
         self._specs_read = False
@@ -297,6 +324,7 @@ class RatSLAMTransform(Transform):
         self._bs = bs
         if self.action_odometry is not None:
             self._motion = _motion_tensor(self.action_odometry, self.num_actions, self.slam_device)
+        self._heading = torch.zeros(math.prod(bs), dtype=torch.float64, device=self.slam_device)
         self.slam = RatSLAM(self.config, batch_size=tuple(bs), device=self.slam_device, dtype=self.slam_dtype)
         self.graph = TopologyGraph(
             self.slam.num_streams, self.max_nodes, self.num_actions, self.grow, self.slam_device
@@ -350,7 +378,7 @@ class RatSLAMTransform(Transform):
         if odo is not None and self._motion is not None:
             raise ValueError(
                 f"{self.odometry_key}: the env gives odometry and action_odometry was given too; use one "
-                "(drop action_odometry, or pass odometry_key='none' to ignore the env's; action_odometry)"
+                "(drop action_odometry: the env's odometry is measured, the table is not; action_odometry)"
             )
         self._check_frame_size(frames, visual_odometry=odo is None)
         return _StepInputs(frames, odo, dt, self._ranges(td), self._env_mask(td))
@@ -684,10 +712,7 @@ class RatSLAMTransform(Transform):
         try:
             if prepare is not None:
                 prepare()
-            motion = None
-            if self._motion is not None:
-                motion = self._motion[action] if action is not None else torch.zeros_like(self._motion[:1])
-                motion = motion.expand(self.slam.num_streams, 2)
+            motion, heading = self._step_motion(action, active)
             out, dist = self._run(inputs.frames, inputs.odo, inputs.dt, active, action is None, motion)
             n_exps = self.slam.experience_map.num_exps
             self.graph.check_capacity(n_exps)
@@ -696,6 +721,8 @@ class RatSLAMTransform(Transform):
                 self._roll_back(snapshot)
             raise
         # ---- the step is accepted: from here on nothing can fail
+        if heading is not None:
+            self._heading = heading
         self.graph.ensure_nodes(n_exps)
         prev = self._node if action is not None else torch.where(active, -1, self._node)
         node = torch.where(active, out["exp_id"], prev)
@@ -713,6 +740,23 @@ class RatSLAMTransform(Transform):
             }
         self._last = {k: v.clone() for k, v in new.items()}
         return self._write(td, new)
+
+    def _step_motion(self, action: torch.Tensor | None, active: torch.Tensor):
+        """The ``action_odometry`` move of each stream ``(B, 2)`` (metres, radians turned) and, for an
+        allocentric table, the heading after it ``(B,)``; ``(None, None)`` without a table. An allocentric
+        entry ``(metres, heading)`` turns from the current heading to ``heading``, then moves. A reset
+        (``action`` None) does not move."""
+        if self._motion is None:
+            return None, None
+        B = self.slam.num_streams
+        if action is None:
+            return torch.zeros(B, 2, dtype=torch.float64, device=self.slam_device), None
+        m = self._motion[action]
+        if self.action_frame == "egocentric":
+            return m, None
+        turn = torch.remainder(m[:, 1] - self._heading + math.pi, 2 * math.pi) - math.pi
+        motion = torch.stack([m[:, 0], torch.where(active, turn, torch.zeros_like(turn))], dim=1)
+        return motion, torch.where(active, m[:, 1], self._heading)
 
     def _may_overflow(self, inputs: _StepInputs) -> bool:
         """This step could create more experiences than the fixed graph has room for: at most one per
@@ -825,6 +869,8 @@ class RatSLAMTransform(Transform):
     def _extra(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         tensors = {f"extra.graph.{k}": v for k, v in self.graph.state_dict().items()}
         tensors["extra.node"] = self._node.clone()
+        if self._heading is not None:
+            tensors["extra.heading"] = self._heading.clone()
         for k, v in self._last.items():
             tensors[f"extra.last.{k}"] = v.clone()
         meta = {"transform": "RatSLAMTransform", "max_nodes": self.max_nodes, "batch_size": list(self._bs)}
@@ -865,6 +911,16 @@ class RatSLAMTransform(Transform):
                 f"{source}: 'extra.node' missing or of the wrong shape (expected ({slam.num_streams},))"
             )
         _check_nodes_in_map(slam, graph, node, source)
+        heading = extra.get("extra.heading")
+        if heading is None:  # files written before headings were kept: the map frame's 0
+            heading = torch.zeros(slam.num_streams, dtype=torch.float64)
+        if not isinstance(heading, torch.Tensor) or tuple(heading.shape) != (slam.num_streams,):
+            raise ValueError(f"{source}: 'extra.heading' has the wrong shape, expected ({slam.num_streams},)")
+        if not bool(torch.isfinite(heading).all()):
+            raise ValueError(f"{source}: 'extra.heading' holds NaN or inf, expected finite radians")
+        heading = heading.to(self.slam_device, torch.float64)
+        if self.action_odometry is not None:
+            self._motion = _motion_tensor(self.action_odometry, self.num_actions, self.slam_device)
         last = {k[len("extra.last.") :]: v for k, v in extra.items() if k.startswith("extra.last.")}
         for key, v in last.items():
             if not isinstance(v, torch.Tensor) or v.shape[:1] != (slam.num_streams,):
@@ -875,6 +931,7 @@ class RatSLAMTransform(Transform):
         self.slam, self.graph, self._bs = slam, graph, torch.Size(slam.batch_size)
         self._node = node.to(self.slam_device).long()
         self._last = {k: v.to(self.slam_device) for k, v in last.items()}
+        self._heading = heading
 
     def get_extra_state(self) -> dict[str, Any]:
         """Checkpoint support through ``state_dict()``: all tensors plus the config."""
