@@ -8,7 +8,8 @@ of 100 steps, the same four rooms at every reset) is scored against the true sta
 - nodes per true state visited (one node per state is ideal; identical views of different states can
   only be told apart by odometry, so a purely visual map has at most as many nodes as distinct images);
 - consistency: the fraction of steps whose node is the node most often seen at their true state;
-- whether the node count levels off: nodes created in the last quarter of the run.
+- whether the node count levels off: nodes created in the last quarter of the run, and how many of
+  them at states already visited before it (new states explain the others).
 
 Run: ``python benchmarks/study_minigrid.py [--steps 20000] [--seeds 0 1 2] [--figure PATH]``. Prints a
 table (markdown) and draws nodes, states and distinct views against steps.
@@ -95,8 +96,14 @@ def score(run: dict) -> dict:
     n = len(nodes)
     q = n * 3 // 4
     n_nodes = len(set(nodes))
+    seen_states, seen_nodes, splits = set(states[:q]), set(nodes[:q]), 0
+    for s, node in zip(states[q:], nodes[q:]):
+        if node not in seen_nodes and s in seen_states:
+            splits += 1  # a new node at a state already visited before the last quarter
+        seen_nodes.add(node)
     return dict(
         steps=run["steps"],
+        new_nodes_at_known_states_last_quarter=splits,
         states=len(by_state),
         views=len(set(views)),
         nodes=n_nodes,
@@ -167,14 +174,15 @@ def main() -> None:
     print(f"\nMiniGrid FourRooms, random walks, torch {torch.__version__}\n")
     print(
         "| seed | setting | steps | states | views | nodes | nodes/state | consistency "
-        "| new nodes, last quarter | new states, last quarter | steps/s |"
+        "| new nodes, last quarter | of them at states seen before | new states, last quarter | steps/s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for seed, label, r in rows:
         print(
             f"| {seed} | {label} | {r['steps']} | {r['states']} | {r['views']} | {r['nodes']} "
             f"| {r['nodes_per_state']:.2f} "
-            f"| {100 * r['consistency']:.1f} % | {r['new_nodes_last_quarter']} | "
+            f"| {100 * r['consistency']:.1f} % | {r['new_nodes_last_quarter']} "
+            f"| {r['new_nodes_at_known_states_last_quarter']} | "
             f"{r['new_states_last_quarter']} | {r['steps_per_s']:.0f} |"
         )
     if args.figure:
