@@ -294,27 +294,27 @@ def test_allocentric_table_turns_to_the_compass_heading_then_moves():
         RatSLAMTransform(action_odometry=FROZEN_LAKE_MOVES, action_frame="world")
 
 
-def test_the_heading_of_an_allocentric_table_survives_save_and_load(tmp_path):
-    """Continuing from a saved map gives the same nodes and poses as going on without saving (a lost
-    heading would turn the next move by the wrong angle)."""
-    actions = [2, 2, 1, 1, 0, 3, 2, 1]
+def test_allocentric_turns_start_from_the_maps_facing_after_a_reset_and_a_reload(tmp_path):
+    """After right, down the robot faces -pi/2; a reset teleports it to the start, where the map
+    re-localises on the start view (stored facing 0), so the next 'right' must not turn at all: the map's
+    facing is 0 after it (a heading kept by the transform would have turned it by +pi/2). A map saved and
+    loaded in between gives the same nodes and facing."""
     env = _lake_with_compass_moves()
     td = env.reset()
-    for a in actions[:3]:
+    for a in (2, 1):
         td = env.step(td.set("action", torch.tensor(a)))["next"]
+    em = env.transform.slam.experience_map
+    assert abs(float(em.accum_facing[0]) + math.pi / 2) < 1e-6
     env.transform.save(tmp_path / "lake.safetensors")
-    ref = []
-    for a in actions[3:]:
-        td = env.step(td.set("action", torch.tensor(a)))["next"]
-        ref.append((int(td["node"]), td["node_pose"].tolist()))
+    td = env.reset()
+    assert int(td["node"]) == 0
+    td = env.step(td.set("action", torch.tensor(2)))["next"]
+    assert int(td["node"]) == 1  # the node of the first 'right'
+    assert abs(float(env.transform.slam.experience_map.accum_facing[0])) < 1e-6
     other = _lake_with_compass_moves()
     td = other.reset()
-    for a in actions[:3]:  # the same world state as when the map was saved
-        td = other.step(td.set("action", torch.tensor(a)))["next"]
-    other.transform._heading.fill_(1.0)  # garbage, to be replaced by the file's
     other.transform.load(tmp_path / "lake.safetensors")
-    got = []
-    for a in actions[3:]:
-        td = other.step(td.set("action", torch.tensor(a)))["next"]
-        got.append((int(td["node"]), td["node_pose"].tolist()))
-    assert got == ref
+    td = other.reset()
+    td = other.step(td.set("action", torch.tensor(2)))["next"]
+    assert int(td["node"]) == 1
+    assert abs(float(other.transform.slam.experience_map.accum_facing[0])) < 1e-6

@@ -67,6 +67,7 @@ def test_thesis_table_2_presets():
         "virtual_tour",
         "lab_tour",
         "maze",
+        "rat_room",
     }
 
 

@@ -106,7 +106,8 @@ class RatSLAMTransform(Transform):
         action_frame: ``"egocentric"`` (the table's second number is a turn) or ``"allocentric"`` (it is the
             map heading the move goes in: the agent turns from its current heading to it, then moves; for
             worlds whose actions are compass moves, e.g. FrozenLake's ``{0: (1, pi), 1: (1, -pi/2),
-            2: (1, 0), 3: (1, pi/2)}``). The heading starts at 0 and is kept in checkpoints and map files.
+            2: (1, 0), 3: (1, pi/2)}``). The turn starts from the map's belief of the robot's facing, so
+            it needs no state of its own and follows the map through resets and loop closures.
         min_range: a direction is possible when its range exceeds this (thesis ``min_d``).
         min_move: with odometry, a step whose frames travel more than this (metres) counts as a move even
             if the node did not change; without odometry a move is a change of node.
@@ -216,7 +217,6 @@ class RatSLAMTransform(Transform):
         self.action_odometry = motion  # (A, 2) float64 (metres, radians) per action, or None
         self._motion: torch.Tensor | None = None  # action_odometry as (A, 2), built with the RatSLAM state
         self.action_frame = action_frame
-        self._heading: torch.Tensor | None = None  # (B,) float64 map heading (allocentric tables)
         self._agent_action: torch.Tensor | None = None  # kept by _inv_call for the _step that follows
         self._auto = config == "auto"
         self._specs_read = False
@@ -324,7 +324,6 @@ class RatSLAMTransform(Transform):
         self._bs = bs
         if self.action_odometry is not None:
             self._motion = _motion_tensor(self.action_odometry, self.num_actions, self.slam_device)
-        self._heading = torch.zeros(math.prod(bs), dtype=torch.float64, device=self.slam_device)
         self.slam = RatSLAM(self.config, batch_size=tuple(bs), device=self.slam_device, dtype=self.slam_dtype)
         self.graph = TopologyGraph(
             self.slam.num_streams, self.max_nodes, self.num_actions, self.grow, self.slam_device
@@ -712,7 +711,7 @@ class RatSLAMTransform(Transform):
         try:
             if prepare is not None:
                 prepare()
-            motion, heading = self._step_motion(action, active)
+            motion = self._step_motion(action, active)
             out, dist = self._run(inputs.frames, inputs.odo, inputs.dt, active, action is None, motion)
             n_exps = self.slam.experience_map.num_exps
             self.graph.check_capacity(n_exps)
@@ -721,8 +720,6 @@ class RatSLAMTransform(Transform):
                 self._roll_back(snapshot)
             raise
         # ---- the step is accepted: from here on nothing can fail
-        if heading is not None:
-            self._heading = heading
         self.graph.ensure_nodes(n_exps)
         prev = self._node if action is not None else torch.where(active, -1, self._node)
         node = torch.where(active, out["exp_id"], prev)
@@ -741,22 +738,24 @@ class RatSLAMTransform(Transform):
         self._last = {k: v.clone() for k, v in new.items()}
         return self._write(td, new)
 
-    def _step_motion(self, action: torch.Tensor | None, active: torch.Tensor):
-        """The ``action_odometry`` move of each stream ``(B, 2)`` (metres, radians turned) and, for an
-        allocentric table, the heading after it ``(B,)``; ``(None, None)`` without a table. An allocentric
-        entry ``(metres, heading)`` turns from the current heading to ``heading``, then moves. A reset
-        (``action`` None) does not move."""
+    def _step_motion(self, action: torch.Tensor | None, active: torch.Tensor) -> torch.Tensor | None:
+        """The ``action_odometry`` move of each stream ``(B, 2)`` (metres, radians turned); ``None`` without
+        a table. An allocentric entry ``(metres, heading)`` turns from the map's belief of the robot's
+        facing (the experience map's ``accum_facing``, less its starting ``exp_initial_em_deg``) to
+        ``heading``, then moves: after a reset, where the map re-localises on a known view, the turn starts
+        from the facing stored with that view. A reset (``action`` None) does not move."""
         if self._motion is None:
-            return None, None
+            return None
         B = self.slam.num_streams
         if action is None:
-            return torch.zeros(B, 2, dtype=torch.float64, device=self.slam_device), None
+            return torch.zeros(B, 2, dtype=torch.float64, device=self.slam_device)
         m = self._motion[action]
         if self.action_frame == "egocentric":
-            return m, None
-        turn = torch.remainder(m[:, 1] - self._heading + math.pi, 2 * math.pi) - math.pi
-        motion = torch.stack([m[:, 0], torch.where(active, turn, torch.zeros_like(turn))], dim=1)
-        return motion, torch.where(active, m[:, 1], self._heading)
+            return m
+        em = self.slam.experience_map
+        facing = em.accum_facing.to(torch.float64) - math.radians(self.slam.config.exp_initial_em_deg)
+        turn = torch.remainder(m[:, 1] - facing + math.pi, 2 * math.pi) - math.pi
+        return torch.stack([m[:, 0], torch.where(active, turn, torch.zeros_like(turn))], dim=1)
 
     def _may_overflow(self, inputs: _StepInputs) -> bool:
         """This step could create more experiences than the fixed graph has room for: at most one per
@@ -869,8 +868,6 @@ class RatSLAMTransform(Transform):
     def _extra(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         tensors = {f"extra.graph.{k}": v for k, v in self.graph.state_dict().items()}
         tensors["extra.node"] = self._node.clone()
-        if self._heading is not None:
-            tensors["extra.heading"] = self._heading.clone()
         for k, v in self._last.items():
             tensors[f"extra.last.{k}"] = v.clone()
         meta = {"transform": "RatSLAMTransform", "max_nodes": self.max_nodes, "batch_size": list(self._bs)}
@@ -911,14 +908,6 @@ class RatSLAMTransform(Transform):
                 f"{source}: 'extra.node' missing or of the wrong shape (expected ({slam.num_streams},))"
             )
         _check_nodes_in_map(slam, graph, node, source)
-        heading = extra.get("extra.heading")
-        if heading is None:  # files written before headings were kept: the map frame's 0
-            heading = torch.zeros(slam.num_streams, dtype=torch.float64)
-        if not isinstance(heading, torch.Tensor) or tuple(heading.shape) != (slam.num_streams,):
-            raise ValueError(f"{source}: 'extra.heading' has the wrong shape, expected ({slam.num_streams},)")
-        if not bool(torch.isfinite(heading).all()):
-            raise ValueError(f"{source}: 'extra.heading' holds NaN or inf, expected finite radians")
-        heading = heading.to(self.slam_device, torch.float64)
         if self.action_odometry is not None:
             self._motion = _motion_tensor(self.action_odometry, self.num_actions, self.slam_device)
         last = {k[len("extra.last.") :]: v for k, v in extra.items() if k.startswith("extra.last.")}
@@ -931,7 +920,6 @@ class RatSLAMTransform(Transform):
         self.slam, self.graph, self._bs = slam, graph, torch.Size(slam.batch_size)
         self._node = node.to(self.slam_device).long()
         self._last = {k: v.to(self.slam_device) for k, v in last.items()}
-        self._heading = heading
 
     def get_extra_state(self) -> dict[str, Any]:
         """Checkpoint support through ``state_dict()``: all tensors plus the config."""
