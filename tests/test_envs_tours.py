@@ -21,7 +21,11 @@ def test_ellipse_geometry_speed_and_turning():
     od = tour.odometry
     assert od["dt"][0] == 0 and od["vtrans"][0] == 0
     np.testing.assert_allclose(od["vtrans"][1:], speed, rtol=2e-3)
-    assert np.sum(od["vrot"] * od["dt"]) == pytest.approx(2 * np.pi, abs=0.05)
+    # frame 0 faces the tangent, the last frame its arriving chord and it falls up to one step short of the
+    # lap: one lap minus between 0.5 and 1.5 steps' turn (curvature at (a, 0) is a / b^2, a step speed / fps)
+    step_turn = (a / b**2) * speed / fps
+    deficit = 2 * np.pi - np.sum(od["vrot"] * od["dt"])
+    assert 0.5 * step_turn - 1e-3 <= deficit <= 1.5 * step_turn
     cw = Tour.ellipse(a=a, b=b, laps=1.0, speed=speed, fps=fps, clockwise=True, start_angle=1.0, **SMALL)
     assert np.sum(cw.odometry["vrot"] * cw.odometry["dt"]) == pytest.approx(-2 * np.pi, abs=0.05)
     np.testing.assert_allclose(cw.poses[0, :2], [cx + a * np.cos(1.0), cy + b * np.sin(1.0)], atol=1e-6)
@@ -31,7 +35,10 @@ def test_ellipse_geometry_speed_and_turning():
 def test_lab_loops_turn_two_full_circles(loop, direction, sign):
     tour = Tour.rectangle_loop(loop, direction, laps=2.0, fps=4.0, **SMALL)
     total = np.sum(tour.odometry["vrot"] * tour.odometry["dt"])
-    assert total == pytest.approx(sign * 4 * np.pi, abs=0.1)
+    # frame 0 faces the tangent in the rounded start corner, the last frame its arriving chord (lags by
+    # about half a step's turn in the corner: 0.075 m steps on a ~0.3 m radius)
+    assert total == pytest.approx(sign * 4 * np.pi, abs=0.2)
+    assert total == pytest.approx(np.unwrap(tour.poses[:, 2])[-1] - tour.poses[0, 2], abs=1e-9)
     np.testing.assert_allclose(tour.odometry["vtrans"][1:], 0.3, rtol=0.02)
 
 
@@ -39,8 +46,9 @@ def test_heading_follows_motion_and_sessions():
     tour = Tour.ellipse(laps=0.5, fps=5.0, **SMALL)
     step = np.diff(tour.poses[:, :2], axis=0)
     ang = np.arctan2(step[:, 1], step[:, 0])
-    mid = np.angle(np.exp(1j * tour.poses[1:, 2]) + np.exp(1j * tour.poses[:-1, 2]))  # circular mean
-    assert np.max(np.abs(np.angle(np.exp(1j * (ang - mid))))) < 0.02
+    # each frame faces the displacement that brought it there (exact odometry), frame 0 the tangent
+    assert np.max(np.abs(np.angle(np.exp(1j * (ang - tour.poses[1:, 2]))))) < 1e-12
+    assert tour.poses[0, 2] == pytest.approx(np.pi / 2)  # start (a, 0) counter-clockwise: facing +y
     parts = tour.sessions([5.0, 10.0])
     assert [len(p) for p in parts] == [25, 25, len(tour) - 50]
     assert all(p.odometry["dt"][0] == 0 for p in parts)

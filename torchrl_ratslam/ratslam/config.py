@@ -8,6 +8,7 @@ with OpenRatSLAM's code default. Presets:
   ``config_stlucia.txt.in``, ``config_oxford_newcollege.txt.in``).
 * ``virtual_tour``, ``lab_tour``: thesis Table 2.
 * ``maze``: ours, tuned so that one cell of our rendered mazes becomes one experience.
+* ``rat_room``: ours, tuned to a 1 m rat room (the Sargolini box of ``Tour.rat``; docs/tours.md).
 
 Example:
     >>> cfg = RatSLAMConfig.from_preset("irat")
@@ -205,7 +206,7 @@ class RatSLAMConfig:
     @classmethod
     def from_preset(cls, name: str, **overrides: Any) -> RatSLAMConfig:
         """One of :data:`PRESETS` (``openratslam``, ``irat``, ``stlucia``, ``newcollege``,
-        ``virtual_tour``, ``lab_tour``, ``maze``), optionally with overrides."""
+        ``virtual_tour``, ``lab_tour``, ``maze``, ``rat_room``), optionally with overrides."""
         if name not in PRESETS:
             raise ValueError(
                 f"RatSLAMConfig.from_preset: unknown preset {name!r}; expected one of {sorted(PRESETS)}"
@@ -410,9 +411,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         exp_loops=250,
         exp_initial_em_deg=90.0,
     ),
-    # ours: rendered 64x256 panoramic maze frames, one maze cell = one experience. The maze's views are
-    # unique (smallest distinct-cell distance 0.131 after normalisation), so the pose cells only carry the
-    # packet between views: a 16 x 16 x 24 torus at 1 m/cell is enough and ~5x cheaper than 24 x 24 x 36.
+    # ours: rendered 64x256 panoramic maze frames, one maze cell = one experience; why each value:
+    # docs/maze_preset.md. The maze's views are unique (smallest distinct-cell distance after normalisation
+    # 0.131 Tolman, 0.083 open field), so the pose cells only carry the packet between views: a 16 x 16 x 24
+    # torus at 1 m/cell is enough and ~5x cheaper than 24 x 24 x 36. Every known view injects (each step is
+    # another place, so the newest templates are not the frames just seen), a view seen again after a
+    # blocked move keeps injecting (small decay), and a revisit counts as a new place only past 4 cells.
     "maze": dict(
         vt_panoramic=True,
         vt_panoramic_column_order="cw",  # our renderer's columns run clockwise (docs/local_view.md)
@@ -422,19 +426,46 @@ PRESETS: dict[str, dict[str, Any]] = {
         vt_shift_match=0,
         vt_match_threshold=0.06,
         vt_normalisation=0.5,
-        vt_active_decay=1.0,
+        vt_active_decay=0.1,
         pc_dim_xy=16,
         pc_dim_th=24,
         pc_cell_x_size=1.0,
         pc_vt_inject_energy=0.3,
         pc_vt_restore=0.05,
-        exp_delta_pc_threshold=3.0,
+        pc_vt_recent_exclusion=0,
+        exp_delta_pc_threshold=4.0,
         exp_loops=20,
         exp_initial_em_deg=0.0,
         vtrans_scaling=10.0,
         vtrans_max=1.0,
         camera_fov_deg=360.0,
         camera_hz=1.0,
+    ),
+    # ours: a 1 m rat room (Sargolini box, Tour.rat) seen through 64x256 panoramas, odometry given; why each
+    # value: docs/tours.md. 2 cm cells (the rat moves ~1 cm a frame at 10 fps, at most ~3.5 cm) on a 64-cell
+    # torus (1.28 m > the room: no wrap inside it); experiences every 2 cells (4 cm); 64x16 rotation-
+    # invariant templates matching under 0.01 (measured: such views lie 1.4 cm apart, at most ~9 cm).
+    "rat_room": dict(
+        vt_panoramic=True,
+        vt_panoramic_column_order="cw",  # our renderer's columns run clockwise (docs/local_view.md)
+        template_x_size=64,
+        template_y_size=16,
+        vt_step_match=1,
+        vt_shift_match=0,
+        vt_match_threshold=0.01,
+        vt_normalisation=0.5,
+        vt_active_decay=1.0,
+        pc_dim_xy=64,
+        pc_dim_th=36,
+        pc_cell_x_size=0.02,
+        pc_vt_inject_energy=0.1,
+        pc_vt_restore=0.05,
+        exp_delta_pc_threshold=2.0,
+        exp_loops=20,
+        exp_initial_em_deg=0.0,
+        camera_fov_deg=360.0,
+        camera_hz=10.0,
+        vtrans_max=1.0,
     ),
 }
 

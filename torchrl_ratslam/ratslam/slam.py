@@ -296,13 +296,12 @@ class RatSLAM:
         em_vt = torch.where(seen, tid, em.prev_vt)
         em_active = act & (seen | (em.prev_vt >= 0))
         em_rad = torch.where(seen, rad, torch.zeros_like(rad)).to(em.dtype)
+        em_centre = centre.to(em.dtype)
         if self.config.exp_view_angle == "injection":  # OpenRatSLAM's vt_delta_pc_th
             pc_rad = self.pose_cells.vt_delta_rad.to(em.dtype)
         else:
-            pc_rad = em_rad
-        em_out = em.update_validated(
-            centre.to(em.dtype), em_vt.clamp(min=0), em_rad, ~frozen_mask, em_active, pc_rad
-        )
+            em_centre, pc_rad = self._template_frame_centre(em_centre, em_rad), torch.zeros_like(em_rad)
+        em_out = em.update_validated(em_centre, em_vt.clamp(min=0), em_rad, ~frozen_mask, em_active, pc_rad)
         self.frame = self.frame + act.long()
         return self._output(
             template_id=tid,
@@ -314,6 +313,30 @@ class RatSLAM:
             vtrans=vtrans_t,
             vrot=vrot_t,
         )
+
+    def _template_frame_centre(self, centre: torch.Tensor, vt_rad: torch.Tensor) -> torch.Tensor:
+        """The packet centre ``(B, 3)`` with its theta turned back by the view's angle ``vt_rad (B,)``:
+        ``th - vt_rad / (2 pi) * pc_dim_th`` (mod ``pc_dim_th``), the heading the view's template was
+        stored at (``exp_view_angle="frame"``).
+
+        The experience map compares experiences with this corrected theta, so it must also store it: a
+        second experience of a known template, made while the robot faces another way (``vt_rad != 0``),
+        would otherwise keep the raw theta and lie ``vt_rad`` away from every later corrected packet (6
+        theta cells after a quarter turn on 24 cells, over ``exp_delta_pc_threshold``): it could never be
+        matched again, and each later drift past the threshold at that place made yet another experience.
+        The experience map is given this centre with a zero correction angle, which decides exactly as
+        before and stores the corrected theta.
+
+        Example:
+            >>> import math, torch
+            >>> slam = RatSLAM("maze")  # 24 theta cells: a quarter turn is 6 cells
+            >>> c = torch.tensor([[3.0, 4.0, 2.0]], dtype=torch.float64)
+            >>> slam._template_frame_centre(c, torch.tensor([math.pi / 2], dtype=torch.float64)).tolist()
+            [[3.0, 4.0, 20.0]]
+        """
+        dth = float(self.config.pc_dim_th)
+        th = torch.remainder(centre[:, 2] - vt_rad / (2 * math.pi) * dth, dth)
+        return torch.stack([centre[:, 0], centre[:, 1], th], 1)
 
     def step_odometry(self, vtrans: Any, vrot: Any, dt: Any = None, *, active: Any = None) -> torch.Tensor:
         """``F`` odometry-only frames at once: the same state as ``F`` calls of

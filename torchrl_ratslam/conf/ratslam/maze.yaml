@@ -8,7 +8,7 @@ template_y_size: 16
 vt_shift_match: 0
 vt_step_match: 1
 vt_match_threshold: 0.06
-vt_active_decay: 1.0
+vt_active_decay: 0.1
 vt_normalisation: 0.5
 vt_patch_normalise: 0
 vt_min_patch_normalisation_std: 0.0
@@ -25,10 +25,10 @@ pc_vt_inject_energy: 0.3
 pc_cell_x_size: 1.0
 pc_vt_restore: 0.05
 pc_cells_to_avg: 3
-pc_vt_recent_exclusion: 10
+pc_vt_recent_exclusion: 0
 pc_path_integration_order: rotate_translate
 pc_max_cells_per_frame: null
-exp_delta_pc_threshold: 3.0
+exp_delta_pc_threshold: 4.0
 exp_view_angle: frame
 exp_relaxation: jacobi
 exp_first_experience: origin
