@@ -38,11 +38,14 @@ from .raycast import cast_grid, cast_segments
 from .renderer import PanoramaRenderer
 from .stream import StreamItem, odometry_from_poses, wrap_angle
 from .topdown import plot_world
-from .tours import FIGURE_EIGHT_LOOPS, Tour, rat_data_path
+from .tours import FIGURE_EIGHT_LOOPS, OdometryNoise, Tour, integrate_odometry, motion_headings, rat_data_path
 from .world import PoseError, World
 
 __all__ = [
     "ENV_IDS",
+    "OdometryNoise",
+    "integrate_odometry",
+    "motion_headings",
     "ACTION_DELTAS",
     "BLODGETT_LAYOUT",
     "BatchedMazeEnv",
@@ -77,7 +80,6 @@ __all__ = [
     "read_odometry_csv",
     "wrap_angle",
 ]
-
 
 
 def make_maze_env(
