@@ -149,8 +149,9 @@ def test_number_of_actions_comes_from_the_action_spec():
     assert t.config.image_crop_x_max == 600
     pixels_only = GymEnv("CartPole-v1", from_pixels=True, pixels_only=True)
     wrong = TransformedEnv(pixels_only, RatSLAMTransform(num_actions=4))
-    with pytest.raises(ValueError, match=r"num_actions=4, but the env's action spec 'action' has 2 actions"):
-        wrong.reset()
+    for _ in range(2):  # refused, and refused again (nothing half-set by the first refusal)
+        with pytest.raises(ValueError, match=r"num_actions=4, but the env's action spec 'action' has 2"):
+            wrong.reset()
 
 
 def test_continuous_actions_are_refused_with_the_way_out_and_the_way_out_works():

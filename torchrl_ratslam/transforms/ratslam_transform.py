@@ -210,11 +210,11 @@ class RatSLAMTransform(Transform):
         self.ranges_key, self.action_key, self.env_mask_key = ranges_key, action_key, env_mask_key
         self._num_actions_arg = num_actions  # None: read from the env's action spec
         self.num_actions = num_actions if num_actions is not None else (
-            len(motion) if motion is not None else 4
-        )
+            max(motion) + 1 if motion is not None else 4
+        )  # until the env's action spec says
         self.pixel_layout = pixel_layout  # None: read from the env (spec, transforms, declaration)
         self._layout: str | None = pixel_layout
-        self.action_odometry = motion  # (A, 2) float64 (metres, radians) per action, or None
+        self.action_odometry = motion  # {action: (metres, radians)}, or None
         self._motion: torch.Tensor | None = None  # action_odometry as (A, 2), built with the RatSLAM state
         self.action_frame = action_frame
         self._agent_action: torch.Tensor | None = None  # kept by _inv_call for the _step that follows
@@ -254,8 +254,8 @@ class RatSLAMTransform(Transform):
             action_spec = parent.full_action_spec
         spec = action_spec.get(self.action_key, None) if isinstance(action_spec, Composite) else action_spec
         n = action_count(spec, self.action_key)
-        self._specs_read = True
         if n is None:
+            self._specs_read = True
             return
         given = self._num_actions_arg
         if given is not None and given != n:
@@ -269,6 +269,7 @@ class RatSLAMTransform(Transform):
                 f"action spec {self.action_key!r} has {n} actions (indices 0..{n - 1}; action_odometry)"
             )
         self.num_actions = n
+        self._specs_read = True  # only once every check passed: a refused env is refused again
 
     def _read_layout(self, shape: tuple[int, ...]) -> None:
         """The pixel layout for one stream's image ``shape``: ``pixel_layout``, else what the env's
