@@ -155,7 +155,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--figure", type=Path, default=Path("docs/figures/minigrid_fourrooms.png"))
+    ap.add_argument(
+        "--figure", type=str, default="docs/figures/minigrid_fourrooms.png", help="'' draws none"
+    )
     ap.add_argument(
         "--visual-steps", type=int, default=3000,
         help="steps of the views-only comparison (visual odometry is ~6x slower); 0 skips it",
@@ -186,8 +188,9 @@ def main() -> None:
             f"{r['new_states_last_quarter']} | {r['steps_per_s']:.0f} |"
         )
     if args.figure:
-        args.figure.parent.mkdir(parents=True, exist_ok=True)
-        figure(first, args.figure)
+        path = Path(args.figure)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        figure(first, path)
         print(f"\nfigure: {args.figure}")
 
 
