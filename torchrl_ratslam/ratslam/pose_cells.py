@@ -271,7 +271,9 @@ class PoseCellNetwork:
         excl = cfg.pc_vt_recent_exclusion
         old_enough = known & ((self.num_vt < excl) | (vt_id < self.num_vt - excl))
         repeat = old_enough & (vt_id == self.current_vt)
-        dec = self.vt_decay[ar, safe] + torch.where(repeat, cfg.vt_active_decay, 0.0).to(self.dtype)
+        # the increment in the network's dtype: torch.where with two Python numbers makes a float32 tensor,
+        # which rounded e.g. 0.1 to 0.10000000149 in float64 networks (the numba kernel adds it exactly)
+        dec = self.vt_decay[ar, safe] + repeat.to(self.dtype) * cfg.vt_active_decay
         self.vt_decay[ar, safe] = torch.where(old_enough, dec, self.vt_decay[ar, safe])
         energy = cfg.pc_vt_inject_energy * (30.0 - torch.exp(1.2 * dec)) / 30.0
         inject = old_enough & (energy > 0)
