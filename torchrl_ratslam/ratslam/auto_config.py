@@ -19,6 +19,14 @@ preset: it reads the env's frame size and builds a config for it. The derivation
   pulls the packet back within a step or two after a move that the odometry reports but that did not
   happen (a move into a wall), and ``exp_delta_pc_threshold`` 3 cells, so such a move does not split a
   place into two experiences. Measured on MiniGrid FourRooms (README, "Your own environment").
+- **Which views inject**: OpenRatSLAM's defaults (the 10 newest templates do not inject, and a view
+  seen again in a row decays). On a fully mapped world that leaves the last 10 places without view
+  correction, so the ``maze`` preset turns both off. Here the defaults are kept on purpose. The
+  newest views then follow the odometry, and odometry is what tells apart places that look the same. On
+  FourRooms (2,000 / 5,000 random steps) the defaults give 95.0 / 96.4 % consistency at 0.74 / 0.77
+  nodes per true state. ``pc_vt_recent_exclusion=0, vt_active_decay=0.1`` gives 99.9 / 99.9 %, but only
+  0.59 / 0.60 nodes per state: one node per distinct view, with look-alike places merged. Pass those two
+  as overrides when a stable node matters more than telling look-alike places apart.
 - **Map frame**: ``exp_initial_em_deg`` 0, so the map's x axis is heading 0 of the odometry (and of an
   allocentric action table); OpenRatSLAM starts its maps facing 90 degrees.
 
