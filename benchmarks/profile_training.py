@@ -41,12 +41,11 @@ import torch
 from tqdm.auto import tqdm
 
 import torchrl_ratslam.experiments.training as training_mod
-from torchrl_ratslam.agents import build_agent, build_policy
-from torchrl_ratslam.agents.factory import build_memory
 from torchrl_ratslam.envs.maze import MazeCore
 from torchrl_ratslam.envs.renderer import PanoramaRenderer
-from torchrl_ratslam.experiments.training import TrainingLoop, agent_config
+from torchrl_ratslam.experiments.training import TrainingLoop
 from torchrl_ratslam.train import build_env, check_config, compose_config
+from torchrl_ratslam.train import build_loop as build_run_loop
 from torchrl_ratslam.transforms import RatSLAMTransform, find_ratslam_transform
 
 #: table rows in order: (label, timer names summed into it)
@@ -173,27 +172,7 @@ def build_loop(B: int, overrides: list[str], out: Path, drop_pixels: bool = Fals
         from torchrl_ratslam.transforms import premap
 
         premap(env, progress=False)
-    a_cfg = agent_config(cfg.agent)
-    seed = int(cfg.seed)
-    agent = build_agent(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=seed)
-    policy = build_policy(cfg.policy, seed=seed)
-    memory = build_memory(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=0)
-    from torchrl.record.loggers.csv import CSVLogger
-
-    loop = TrainingLoop(
-        env,
-        agent,
-        policy,
-        trials=int(cfg.trials),
-        max_steps=None,
-        memory=memory,
-        replays_per_step=a_cfg.replays_per_step,
-        logger=CSVLogger(exp_name="train", log_dir=str(out)),
-        checkpoint_dir=out,
-        checkpoint_every=int(cfg.checkpoint_every),
-        progress=False,
-        seed=seed,
-    )
+    loop = build_run_loop(cfg, env, out)
     loop.cfg = cfg
     return loop
 

@@ -228,29 +228,8 @@ def run(
     transform = env.transform
     if bool(cfg.premap) and not bool(cfg.resume):
         premap(env, progress=bool(cfg.progress))
-    B = int(cfg.simulations)
-    a_cfg = agent_config(cfg.agent)
-    agent = build_agent(
-        cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=_group_seed(cfg.agent.seed, cfg.seed)
-    )
-    policy = build_policy(cfg.policy, seed=_group_seed(cfg.policy.seed, cfg.seed))
-    memory = build_memory(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=0)
-    logger = _logger(str(cfg.get("logger", "csv")), out)
-    loop = TrainingLoop(
-        env,
-        agent,
-        policy,
-        trials=int(cfg.trials),
-        max_steps=None,
-        memory=memory,
-        replays_per_step=a_cfg.replays_per_step,
-        logger=logger,
-        checkpoint_dir=out,
-        checkpoint_every=int(cfg.checkpoint_every),
-        resume=bool(cfg.resume),
-        progress=bool(cfg.progress),
-        seed=int(cfg.seed),
-    )
+    loop = build_loop(cfg, env, out)
+    agent = loop.agent
     result = loop.run()
     transform.save(out / MAP_NAME)
     write_if_changed(out / "results.csv", results_csv(result.rows()))
@@ -258,6 +237,34 @@ def run(
         _figures(cfg, env, agent, result, out)
     env.close()
     return result
+
+
+def build_loop(cfg: DictConfig, env: TransformedEnv, out: Path) -> TrainingLoop:
+    """The agent, policy, replay memory and :class:`TrainingLoop` of a run of ``cfg`` on ``env`` (from
+    :func:`build_env`), logging and checkpointing into ``out``: what :func:`run` trains (benchmarks build
+    the same loop through this)."""
+    B = int(cfg.simulations)
+    a_cfg = agent_config(cfg.agent)
+    agent = build_agent(
+        cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=_group_seed(cfg.agent.seed, cfg.seed)
+    )
+    policy = build_policy(cfg.policy, seed=_group_seed(cfg.policy.seed, cfg.seed))
+    memory = build_memory(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=0)
+    return TrainingLoop(
+        env,
+        agent,
+        policy,
+        trials=int(cfg.trials),
+        max_steps=None,
+        memory=memory,
+        replays_per_step=a_cfg.replays_per_step,
+        logger=_logger(str(cfg.get("logger", "csv")), out),
+        checkpoint_dir=out,
+        checkpoint_every=int(cfg.checkpoint_every),
+        resume=bool(cfg.resume),
+        progress=bool(cfg.progress),
+        seed=int(cfg.seed),
+    )
 
 
 def _logger(kind: str, out: Path):
