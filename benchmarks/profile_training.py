@@ -17,7 +17,7 @@ Usage::
     python benchmarks/profile_training.py                       # B = 30 and B = 4, 300 timed steps
     python benchmarks/profile_training.py --batch 30 --steps 500 --cprofile
     python benchmarks/profile_training.py --override premap=true --override agent.max_nodes=128
-    python benchmarks/profile_training.py --threads 1 --drop-pixels    # what-ifs: 1 torch thread, no pixels
+    python benchmarks/profile_training.py --threads 1                  # what-if: 1 torch thread
     python benchmarks/profile_training.py --warmup 1500 --batch 30     # later in a run (more templates)
 
 The machine's load average (``os.getloadavg``) is printed before and after every measurement, with the
@@ -156,18 +156,13 @@ def patched(timers: Timers, base_cls, agent_cls):
                 delattr(owner, attr)
 
 
-def build_loop(B: int, overrides: list[str], out: Path, drop_pixels: bool = False) -> TrainingLoop:
-    """The main job's env, agent, policy, memory and TrainingLoop (as ``train.run`` builds them), B sims.
-    ``drop_pixels`` (an experiment, not the job) appends ``ExcludeTransform("pixels")`` after the RatSLAM
-    transform, so the collector no longer stacks and clones the panoramas."""
+def build_loop(B: int, overrides: list[str], out: Path) -> TrainingLoop:
+    """The main job's env, agent, policy, memory and TrainingLoop (as ``train.run`` builds them), B sims
+    (the job's env drops the panoramas after the RatSLAM transform, so the collector never carries them)."""
     cfg = compose_config([f"simulations={B}", "progress=false", "plots=false", *overrides])
     check_config(cfg)
     torch.manual_seed(int(cfg.seed))
     env = build_env(cfg)
-    if drop_pixels:
-        from torchrl.envs import ExcludeTransform
-
-        env.append_transform(ExcludeTransform("pixels"))
     if bool(cfg.premap):
         from torchrl_ratslam.transforms import premap
 
@@ -188,11 +183,10 @@ def measure(
     overrides: list[str],
     run_steps: int,
     cprofile_steps: int,
-    drop_pixels: bool = False,
 ) -> dict:
     """Warm up, time ``steps`` steps of the real loop at batch B; returns the measurement."""
     with tempfile.TemporaryDirectory() as tmp:
-        loop = build_loop(B, overrides, Path(tmp), drop_pixels)
+        loop = build_loop(B, overrides, Path(tmp))
         timers = Timers()
         timers.enabled = False
         base = loop.env.base_env
@@ -304,11 +298,6 @@ def main() -> None:
     )
     ap.add_argument("--cprofile", action="store_true", help="also profile --cprofile-steps steps (top 25)")
     ap.add_argument("--cprofile-steps", type=int, default=150)
-    ap.add_argument(
-        "--drop-pixels",
-        action="store_true",
-        help="experiment: ExcludeTransform('pixels') after the RatSLAM transform (not what the job does)",
-    )
     ap.add_argument("--override", action="append", default=[], help="hydra override, e.g. premap=true")
     args = ap.parse_args()
     for name in ("steps", "warmup", "run_steps", "cprofile_steps"):
@@ -322,13 +311,13 @@ def main() -> None:
     print(
         f"# Training-step profile: main job (conf/train.yaml: tolman, dyna_dsr, epsilon_greedy, table memory)"
         f"{' + ' + ' '.join(args.override) if args.override else ''}"
-        f"{' + ExcludeTransform(pixels) [experiment]' if args.drop_pixels else ''}\n"
+        "\n"
         f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
         f"python {platform.python_version()}"
     )
     for B in args.batch:
         n_prof = args.cprofile_steps if args.cprofile else 0
-        m = measure(B, args.steps, args.warmup, args.override, args.run_steps, n_prof, args.drop_pixels)
+        m = measure(B, args.steps, args.warmup, args.override, args.run_steps, n_prof)
         print_table(m, args.run_steps)
         if m["profile"]:
             print(f"\n### cProfile, B = {B}, {args.cprofile_steps} steps (top 25 by cumulative time)\n")

@@ -11,6 +11,7 @@ import torch
 
 from torchrl_ratslam.experiments.checkpoint import read_checkpoint
 from torchrl_ratslam.train import compose_config, run
+from torchrl_ratslam.transforms import find_ratslam_transform
 
 FAST = ["env=blodgett", "env.frames_per_step=2", "max_steps=40", "progress=false"]
 
@@ -196,13 +197,14 @@ def test_experiment_plots_return_fig_and_ax_and_draw_every_node_and_link(mapped_
 
     from torchrl_ratslam.experiments.plots import plot_experience_map, plot_learning_curve, plot_sr_matrix
 
-    em = mapped_env.transform.slam.experience_map
+    em = find_ratslam_transform(mapped_env).slam.experience_map
     n, m = int(em.poses(0).shape[0]), int(em.links(0).shape[0])
     assert n >= 2 and m >= 1
     maze = mapped_env.base_env
     x, y, _ = maze.start_pose()
     for world in (None, maze.world):
-        fig, ax = plot_experience_map(mapped_env.transform, 0, world=world, origin=(float(x), float(y)))
+        t = find_ratslam_transform(mapped_env)
+        fig, ax = plot_experience_map(t, 0, world=world, origin=(float(x), float(y)))
         assert fig is ax.figure and f"{n} experiences, {m} links" in ax.get_title()
         (links,) = _collections(ax, LineCollection)
         assert len(links.get_segments()) == m
@@ -227,7 +229,8 @@ def test_topology_graph_plot_returns_fig_and_ax_with_nodes_arrows_and_ticks(mapp
     from matplotlib.collections import PathCollection
     from matplotlib.text import Annotation
 
-    graph, transform = mapped_env.transform.graph, mapped_env.transform
+    transform = find_ratslam_transform(mapped_env)
+    graph = transform.graph
     n = int(graph.num_nodes[0])
     known = int((graph.neighbour_table(0) >= 0).sum())
     blocked = int(graph.blocked[0, :n].sum())

@@ -31,7 +31,7 @@ from typing import Any
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
 from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ratslam.agents import build_agent, build_policy
@@ -48,7 +48,7 @@ from torchrl_ratslam.experiments.run_record import (
 )
 from torchrl_ratslam.experiments.training import TrainingLoop, TrainResult, agent_config
 from torchrl_ratslam.ratslam import RatSLAMConfig
-from torchrl_ratslam.transforms import RatSLAMTransform, premap
+from torchrl_ratslam.transforms import RatSLAMTransform, find_ratslam_transform, premap
 
 __all__ = ["build_env", "compose_config", "main", "run"]
 
@@ -65,7 +65,9 @@ def compose_config(overrides: list[str] | None = None, config_name: str = "train
 
 
 def build_env(cfg: DictConfig) -> TransformedEnv:
-    """``conf/env`` as a natively batched TorchRL env (``simulations`` streams) + RatSLAMTransform.
+    """``conf/env`` as a natively batched TorchRL env (``simulations`` streams) + RatSLAMTransform, then
+    ``ExcludeTransform`` of the pixels (the agents learn from nodes; find the transform with
+    :func:`~torchrl_ratslam.transforms.find_ratslam_transform`).
 
     The env is ``hydra.utils.instantiate`` of ``conf/env`` (``_target_``, default
     :func:`~torchrl_ratslam.envs.make_maze_env`) with ``backend="torchrl"``, ``batch_size=simulations``,
@@ -101,7 +103,9 @@ def build_env(cfg: DictConfig) -> TransformedEnv:
         view_frames=str(t.view_frames),
         clear_on_reset=bool(t.clear_on_reset),
     )
-    return TransformedEnv(base, transform)
+    # the agent learns from nodes: the panoramas end at the transform, so the collector does not stack and
+    # clone 8 frames per stream twice per step (11 % of a step at B = 30, benchmarks/profile_training.py)
+    return TransformedEnv(base, Compose(transform, ExcludeTransform(transform.pixels_key)))
 
 
 #: the run's top-level keys: (type, smallest value); checked strictly before any work
@@ -225,7 +229,7 @@ def run(
     torch.manual_seed(int(cfg.seed))
     env = build_env(cfg)  # checks the env group too, before anything is written
     write_run_record(out, config, list(overrides or []))
-    transform = env.transform
+    transform = find_ratslam_transform(env)
     if bool(cfg.premap) and not bool(cfg.resume):
         premap(env, progress=bool(cfg.progress))
     loop = build_loop(cfg, env, out)
@@ -300,11 +304,12 @@ def _figures(cfg: DictConfig, env: TransformedEnv, agent, result: TrainResult, o
     save(fig, "learning_curve.png")
     maze = env.base_env
     x, y, _ = maze.start_pose()
-    fig, _ = plot_experience_map(env.transform, 0, world=maze.world, origin=(float(x), float(y)))
+    transform = find_ratslam_transform(env)
+    fig, _ = plot_experience_map(transform, 0, world=maze.world, origin=(float(x), float(y)))
     save(fig, "experience_map.png")
     sr = _first_sr_matrix(agent)
     if sr is not None:
-        n = int(env.transform.num_nodes.reshape(-1)[0])
+        n = int(transform.num_nodes.reshape(-1)[0])
         fig, _ = plot_sr_matrix(sr, n_nodes=n, title=f"SR along the greedy action ({cfg.agent.name})")
         save(fig, "sr_matrix.png")
 
