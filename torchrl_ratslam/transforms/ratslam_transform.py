@@ -280,10 +280,10 @@ class RatSLAMTransform(Transform):
             declared = self.pixel_layout or declared_layout(self._parent_env(), self.pixels_key, len(shape))
             self._layout = infer_layout(shape, self.pixels_key, declared)
 
-    def _resolve_config(self, td: TensorDictBase) -> None:
+    def _resolve_config(self, td: TensorDictBase, nb: int) -> None:
         """With ``config="auto"``: the preset the env recommends (``ratslam_preset``), else
         :func:`~torchrl_ratslam.ratslam.auto_config.auto_config` for the first frame's size and the kind of
-        odometry (an ``action_odometry`` table, the env's, or visual)."""
+        odometry (an ``action_odometry`` table, the env's, or visual); ``nb`` batch axes."""
         if not self._auto:
             return
         preset = env_preset(self._parent_env())
@@ -293,7 +293,7 @@ class RatSLAMTransform(Transform):
         px = td.get(self.pixels_key, None)
         if not isinstance(px, torch.Tensor):
             return  # _frames raises the missing-key error
-        H, W = to_frames(px[(0,) * len(self._bs)][None], 1, self._layout).shape[2:4]
+        H, W = to_frames(px[(0,) * nb][None], 1, self._layout).shape[2:4]
         if self.action_odometry is not None:
             step = max(abs(m[0]) for m in self.action_odometry.values()) or 1.0
             self.config = auto_config(int(H), int(W), odometry="action", step_length=step)
@@ -314,10 +314,8 @@ class RatSLAMTransform(Transform):
             px = td.get(self.pixels_key, None)
             if isinstance(px, torch.Tensor) and px.dim() >= len(bs):
                 self._read_layout(tuple(px.shape[len(bs) :]))
-            self._bs = bs
-            self._resolve_config(td)
+            self._resolve_config(td, len(bs))
         if not isinstance(self.config, RatSLAMConfig):
-            self._bs = None
             raise ValueError(
                 "RatSLAMTransform: config='auto' needs the env's first frame to size the templates; the "
                 f"reset output has no {self.pixels_key!r} tensor (pixels_key)"
