@@ -299,7 +299,10 @@ class MazeCore(RunState):
         :class:`~torchrl_ratslam.envs.run_state.RunState`; the render cache is a cache, not state).
     """
 
-    RUN_STATE = ("rng", "cell", "heading", "steps", "start_ptr", "last_obs", "last_blocked")
+    RUN_STATE = (
+        "rng", "cell", "heading", "steps", "start_ptr", "last_obs", "last_blocked",
+        "rewarded", "time_fixed", "schedule", "pre_starts",
+    )  # fmt: skip
 
     def __init__(self, config: MazeConfig, batch_size: int = 1, rng_seed: int | None = None) -> None:
         if not isinstance(config, MazeConfig):
@@ -331,6 +334,13 @@ class MazeCore(RunState):
         self.last_obs: dict[str, np.ndarray] | None = None
         self._render_cache: OrderedDict[tuple[float, float, float], np.ndarray] = OrderedDict()
         self.last_blocked = np.zeros(batch_size, dtype=bool)
+        # per-stream task switches (from the config; a trial schedule changes them per stream)
+        self.rewarded = np.full(batch_size, bool(cfg.rewarded))
+        self.time_fixed = np.full(batch_size, cfg.mode == "time_fixed")
+        #: per-stream trial schedule (:meth:`set_schedule`): unrewarded trials, pre-exposure time-fixed
+        #: (0/1), trials started so far; all -1 while no schedule is set
+        self.schedule = np.full((batch_size, 3), -1, dtype=np.int64)
+        self.pre_starts = self.starts.copy()  # the time-fixed cycle (a schedule may give its own)
 
     # ------------------------------------------------------------------ static maze facts
     def _ranges_table(self) -> np.ndarray:
@@ -502,15 +512,15 @@ class MazeCore(RunState):
         ``start_cell`` (a free-cell index, checked like ``MazeConfig.start_cells``)."""
         b = self.batch_size
         mask = np.ones(b, dtype=bool) if mask is None else self._reset_mask(mask)
+        idx = np.flatnonzero(mask)
+        self._advance_schedule(idx)
         if start_cell is not None:
             start = np.full(b, self.check_start_cell(start_cell))
-        elif self.cfg.mode == "time_fixed":
-            start = self.starts[self.start_ptr % len(self.starts)]
         else:
-            start = np.full(b, self.starts[0])
-        idx = np.flatnonzero(mask)
-        if self.cfg.mode == "time_fixed" and start_cell is None:
-            self.start_ptr[idx] += 1
+            cycle = self.pre_starts if self.schedule[0, 0] >= 0 else self.starts
+            start = np.where(self.time_fixed, cycle[self.start_ptr % len(cycle)], self.starts[0])
+            cycling = idx[self.time_fixed[idx]]
+            self.start_ptr[cycling] += 1
         self.cell[idx] = start[idx]
         self.heading[idx] = 0
         self.steps[idx] = 0
@@ -536,12 +546,56 @@ class MazeCore(RunState):
         self.last_obs = obs
         self.last_blocked = mo["blocked"]
         at_goal = self.is_goal[self.cell]
-        reward = np.where(at_goal & self.cfg.rewarded, self.cfg.goal_reward, self.cfg.step_reward)
-        terminated = at_goal & (self.cfg.mode == "single_trial")
+        reward = np.where(at_goal & self.rewarded, self.cfg.goal_reward, self.cfg.step_reward)
+        terminated = at_goal & ~self.time_fixed
         truncated = (self.steps >= self.cfg.max_steps) & ~terminated
         out = {k: v.copy() for k, v in obs.items()}
         out.update(reward=reward, terminated=terminated, truncated=truncated, blocked=mo["blocked"])
         return out
+
+    def set_schedule(self, unrewarded_trials, pre_mode: str = "single_trial", pre_starts=None) -> None:
+        """A per-stream latent-learning schedule: stream ``b``'s first ``unrewarded_trials[b]`` trials
+        (counted from the next reset on) are unrewarded pre-exposure in ``pre_mode``
+        (``'single_trial'`` or ``'time_fixed'``: starts cycle through ``pre_starts``, free-cell indices
+        that may include the goal, default ``start_cells``; the goal is not terminal), every later trial
+        is rewarded single-trial from ``start_cells[0]``. The switch is made by the reset that starts a
+        trial, so the trial a stream is in never changes its task. ``unrewarded_trials``: one integer
+        >= 0 per stream (or one for all). Everything is checked first."""
+        b, n = self.batch_size, self.num_free_cells
+        starts = self.starts if pre_starts is None else np.asarray(pre_starts)
+        if (
+            starts.ndim != 1 or not len(starts) or not np.issubdtype(starts.dtype, np.integer)
+            or (starts < 0).any() or (starts >= n).any()
+        ):  # fmt: skip
+            raise ValueError(
+                f"set_schedule: pre_starts = {np.asarray(pre_starts).tolist()!r}: expected free-cell "
+                f"indices in [0, {n})"
+            )
+        if pre_mode not in _MODES:
+            raise ValueError(f"set_schedule: pre_mode = {pre_mode!r}: expected one of {list(_MODES)}")
+        u = np.asarray(unrewarded_trials)
+        if u.ndim == 0:
+            u = np.full(b, u)
+        if u.shape != (b,) or not np.issubdtype(u.dtype, np.integer) or (u < 0).any():
+            raise ValueError(
+                f"set_schedule: unrewarded_trials = {np.asarray(unrewarded_trials).tolist()!r}: expected "
+                f"{b} integers >= 0 (one per stream)"
+            )
+        self.schedule[:, 0] = u
+        self.schedule[:, 1] = int(pre_mode == "time_fixed")
+        self.schedule[:, 2] = 0
+        self.start_ptr[:] = 0
+        self.pre_starts = starts.astype(np.int64).copy()
+
+    def _advance_schedule(self, idx: np.ndarray) -> None:
+        """A reset of streams ``idx`` starts their next scheduled trial: set its reward and mode."""
+        if self.schedule[0, 0] < 0 or not len(idx):
+            return
+        sched = self.schedule[idx]
+        pre = sched[:, 2] < sched[:, 0]
+        self.rewarded[idx] = ~pre
+        self.time_fixed[idx] = pre & (sched[:, 1] == 1)
+        self.schedule[idx, 2] += 1
 
     def ground_truth(self) -> dict[str, np.ndarray]:
         """Evaluation-only ground truth: true_cell (B,), true_pose (B, 3), blocked (B,)."""
@@ -636,3 +690,17 @@ class MazeFacts:
         if not isinstance(rewarded, bool):
             raise ValueError(f"set_rewarded: rewarded = {rewarded!r}: expected a bool (True or False)")
         self.core.cfg.rewarded = rewarded
+        self.core.rewarded[:] = rewarded
+
+    def set_schedule(self, unrewarded_trials, pre_mode: str = "single_trial", pre_starts=None) -> None:
+        """Per-stream unrewarded pre-exposure, then rewarded trials (see :meth:`MazeCore.set_schedule`).
+
+        Example:
+            >>> from torchrl_ratslam.envs import BatchedMazeEnv
+            >>> env = BatchedMazeEnv(batch_size=2, layout="blodgett", frames_per_step=1)
+            >>> env.set_schedule([1, 0])               # stream 0: one unrewarded trial first
+            >>> _ = env.reset()
+            >>> env.core.rewarded.tolist()
+            [False, True]
+        """
+        self.core.set_schedule(unrewarded_trials, pre_mode, pre_starts)

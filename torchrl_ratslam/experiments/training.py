@@ -132,6 +132,12 @@ class TrainingLoop:
         seed: seeds the env (``env.set_seed``) when given. memory_seed: seed of the replay sampler.
         on_trial_end: called with ``{"env": (k,), "trial": (k,), "escape_latency": (k,), "reward": (k,),
             "known_states": (k,)}`` for the trials that just ended.
+        start_trials: per simulation, the trial row it starts at (default 0): rows before it are not run
+            (``-1`` in the tables), e.g. direct agents next to latent ones whose first rows are unrewarded
+            pre-exposure, so that row ``t`` is the same task for every simulation.
+        pause_finished: finished simulations are also left out of the RatSLAM steps of the env's
+            :class:`~torchrl_ratslam.transforms.RatSLAMTransform` (``set_active_streams``), so a batch
+            whose simulations run different numbers of trials pays little for the finished ones.
 
     Example:
         >>> from torchrl_ratslam.agents import EpsilonGreedy, TabularSR
@@ -166,6 +172,8 @@ class TrainingLoop:
         memory_seed: int = 0,
         on_trial_end: Callable[[dict], None] | None = None,
         log_per_env: bool = False,
+        start_trials=None,
+        pause_finished: bool = True,
     ) -> None:
         _check_arguments(trials, max_steps, replay_batch_size, replays_per_step, checkpoint_every)
         self.batch = torch.Size(env.batch_size)
@@ -190,6 +198,12 @@ class TrainingLoop:
         self.resume, self.progress, self.seed = resume, progress, seed
         self.trial_end_callback = on_trial_end
         self.stats = _TrialStats.empty(self.trials, self.n_env)
+        self.start_trials = _start_trials(start_trials, self.n_env, self.trials)
+        self.stats.done = self.start_trials.clone()
+        self.pause_finished = bool(pause_finished)
+        self.agent_steps = 0  # agent-steps of the running simulations so far (the progress bar's count)
+        self._ended_now = 0
+        self._transform = None  # the env's RatSLAMTransform, found once (see _pause_finished)
         self.logged = 0  # trials [0, logged) of every simulation are logged
         self.checkpointed = 0  # ... and saved in the checkpoint
         self.bar = None
@@ -216,6 +230,7 @@ class TrainingLoop:
                 self.logged = self.checkpointed = self.completed_by_all()
             if self.resume:
                 _trim_logs(self.logger, self.logged)
+            self._pause_finished()  # a resumed run leaves its finished simulations out from the start
             self.bar = self._progress_bar()
             try:
                 batches = iter(self.collector)
@@ -243,6 +258,20 @@ class TrainingLoop:
         data = _agent_major(data, self.batch)  # (*batch, 1)
         self.learn(data, active)
         self.account_trials(data, active)
+        self.agent_steps += int(active.sum())
+        self._pause_finished()
+        self._update_bar(int(active.sum()))
+
+    def _pause_finished(self) -> None:
+        """Leave the finished simulations out of the transform's next RatSLAM step (``pause_finished``)."""
+        if not self.pause_finished:
+            return
+        if self._transform is None:
+            self._transform = _ratslam_transform(self.env) or False
+        transform = self._transform
+        if transform and hasattr(transform, "set_active_streams"):
+            running = self.stats.done < self.trials
+            transform.set_active_streams(None if bool(running.all()) else running.reshape(self.batch))
 
     def learn(self, data: TensorDictBase, active: torch.Tensor) -> None:
         """Write the transitions of the ``active`` simulations to memory, observe them, then replay."""
@@ -258,9 +287,7 @@ class TrainingLoop:
         """Add the step to the running trials; close the ones that ended (escape latency, reward, known
         states) and report them to :meth:`on_trial_end`."""
         n_known = _known_states(data, self.n_env, self.memory, self.table_memory)
-        ended = self.stats.account(data, active, n_known, self.on_trial_end)
-        if ended:
-            self.bar.update(ended)
+        self._ended_now = self.stats.account(data, active, n_known, self.on_trial_end)
 
     def on_trial_end(self, info: dict) -> None:
         """Hook, called with the trials that just ended (see ``on_trial_end`` in the class docstring)."""
@@ -278,11 +305,14 @@ class TrainingLoop:
 
     def _log_trial(self, t: int) -> None:
         lat, rew, known = self.stats.lat, self.stats.rew, self.stats.known
-        self.logger.log_scalar("escape_latency", float(lat[t].double().mean()), step=t)
-        self.logger.log_scalar("reward", float(rew[t].mean()), step=t)
-        self.logger.log_scalar("known_states", float(known[t].double().mean()), step=t)
+        ran = lat[t] >= 0  # simulations that start at a later row did not run this one
+        if not bool(ran.any()):
+            return
+        self.logger.log_scalar("escape_latency", float(lat[t][ran].double().mean()), step=t)
+        self.logger.log_scalar("reward", float(rew[t][ran].mean()), step=t)
+        self.logger.log_scalar("known_states", float(known[t][ran].double().mean()), step=t)
         if self.log_per_env:
-            for b in range(self.n_env):
+            for b in ran.nonzero().reshape(-1).tolist():
                 self.logger.log_scalar(f"env{b}/escape_latency", int(lat[t, b]), step=t)
                 self.logger.log_scalar(f"env{b}/reward", float(rew[t, b]), step=t)
                 self.logger.log_scalar(f"env{b}/known_states", int(known[t, b]), step=t)
@@ -325,6 +355,7 @@ class TrainingLoop:
                 "n_env": self.n_env,
                 "logged": self.logged,
                 "checkpointed": self.checkpointed,
+                "agent_steps": self.agent_steps,
             },
             "rng": {"torch": torch.get_rng_state()},
             "env": _env_run_state(self.env),
@@ -358,6 +389,7 @@ class TrainingLoop:
         self.memory.load_state_dict(state["memory"])
         self.stats.load_state(state["stats"], self.trials, f"checkpoint in {str(self.checkpoint_dir)!r}")
         self.logged, self.checkpointed = int(state["loop"]["logged"]), int(state["loop"]["checkpointed"])
+        self.agent_steps = int(state["loop"].get("agent_steps", 0))
         torch.set_rng_state(state["rng"]["torch"])
         transform = _ratslam_transform(self.env)
         if transform is not None and MAP_FILE in (files or {}):
@@ -400,13 +432,49 @@ class TrainingLoop:
         )
 
     def _progress_bar(self):
-        return tqdm(
-            total=self.trials * self.n_env,
-            initial=int(self.stats.done.clamp(max=self.trials).sum()),
+        """Agent-steps of the whole batch (every running simulation's env steps), with a total that is
+        re-estimated as trials end (:meth:`estimated_total_steps`), so the ETA is the time the remaining
+        trials will take at the latencies seen so far; the postfix shows the trials done by the slowest
+        simulation."""
+        bar = tqdm(
+            total=self.estimated_total_steps(),
+            initial=self.agent_steps,
             disable=not self.progress,
-            desc="trials",
-            unit="trial",
+            desc="agent-steps",
+            unit="step",
+            unit_scale=True,
+            dynamic_ncols=True,
         )
+        bar.set_postfix_str(self._bar_postfix(), refresh=False)
+        return bar
+
+    def _bar_postfix(self) -> str:
+        return f"trials {self.completed_by_all()}/{self.trials} (slowest simulation)"
+
+    def estimated_total_steps(self) -> int:
+        """Agent-steps of the whole run: those taken so far plus, per simulation, its remaining trials at
+        the mean latency of its last (up to 5) completed trials (the env's ``max_steps`` when it has none;
+        the running trial counts at least its steps so far)."""
+        st = self.stats
+        cap = int(getattr(_base_env(self.env), "max_steps", None) or self.max_steps or 1000)
+        done = st.done.clamp(max=self.trials)
+        total = self.agent_steps
+        for b in range(self.n_env):
+            left = self.trials - int(done[b])
+            if left <= 0:
+                continue
+            rows = st.lat[max(int(self.start_trials[b]), int(done[b]) - 5) : int(done[b]), b]
+            mean = float(rows.double().mean()) if len(rows) else float(cap)
+            total += max(0, int(round(mean * left)) - int(st.steps[b]))
+        return max(total, self.agent_steps)
+
+    def _update_bar(self, steps: int) -> None:
+        if self.bar is None or self.bar.disable:
+            return
+        if self._ended_now or self.agent_steps % 5000 < steps:  # trials ended, and now and then
+            self.bar.total = self.estimated_total_steps()
+            self.bar.set_postfix_str(self._bar_postfix(), refresh=False)
+        self.bar.update(steps)
 
 
 def train(
@@ -465,6 +533,20 @@ def train(
         log_per_env=log_per_env,
     )
     return loop.run()
+
+
+def _start_trials(start_trials, n_env: int, trials: int) -> torch.Tensor:
+    """``start_trials`` as ``(n_env,)`` int64 in ``[0, trials)`` (None: all 0), checked."""
+    if start_trials is None:
+        return torch.zeros(n_env, dtype=torch.int64)
+    st = torch.as_tensor(start_trials)
+    if st.dim() == 0:
+        st = st.expand(n_env)
+    if st.is_floating_point() or st.dtype == torch.bool or st.shape != (n_env,):
+        raise ValueError(f"start_trials: expected {n_env} integers (one per simulation), got {st.tolist()}")
+    if bool(((st < 0) | (st >= trials)).any()):
+        raise ValueError(f"start_trials: expected rows in [0, {trials}), got {st.tolist()}")
+    return st.to(torch.int64).clone()
 
 
 def _check_arguments(trials, max_steps, replay_batch_size, replays_per_step, checkpoint_every) -> None:

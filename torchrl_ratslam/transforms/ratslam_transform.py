@@ -231,6 +231,36 @@ class RatSLAMTransform(Transform):
         self._bs: torch.Size | None = None
         self._node: torch.Tensor | None = None
         self._last: dict[str, torch.Tensor] = {}
+        self._active_streams: torch.Tensor | None = None  # set_active_streams (None: every stream)
+
+    def set_active_streams(self, mask) -> None:
+        """Step only the streams where ``mask`` (the env's batch shape, bool) is True; the others keep
+        their map, node and masks exactly as they are until they are active again (``None``: every
+        stream, the default). A training loop leaves its finished simulations out this way
+        (:class:`~torchrl_ratslam.experiments.training.TrainingLoop`), so they cost no RatSLAM work.
+        Resets are not affected. Not saved with the map (it is the caller's schedule).
+
+        Example:
+            >>> import torch
+            >>> from torchrl.envs import TransformedEnv
+            >>> from torchrl_ratslam.envs import BatchedMazeEnv
+            >>> env = TransformedEnv(BatchedMazeEnv(batch_size=2, layout="blodgett", frames_per_step=2),
+            ...                      RatSLAMTransform("maze"))
+            >>> td = env.reset()
+            >>> env.transform.set_active_streams(torch.tensor([True, False]))
+            >>> td = env.step(td.set("action", torch.tensor([0, 0])))
+            >>> env.transform.graph.num_nodes.tolist()   # stream 1 did not move on its map
+            [2, 1]
+        """
+        if mask is None:
+            self._active_streams = None
+            return
+        m = torch.as_tensor(mask)
+        if m.dtype != torch.bool or (self._bs is not None and tuple(m.shape) != tuple(self._bs)):
+            want = "the env's batch shape" if self._bs is None else tuple(self._bs)
+            raise ValueError(f"set_active_streams: expected a bool mask of shape {want}, got {m.dtype} "
+                             f"{tuple(m.shape)}")  # fmt: skip
+        self._active_streams = m.reshape(-1).to(self.slam_device).clone()
 
     # ---------------------------------------------------------------------------------- setup
     def _parent_env(self):
@@ -827,7 +857,9 @@ class RatSLAMTransform(Transform):
         if agent_action is not None:  # the action as the agent chose it (see _inv_call)
             tensordict = tensordict.empty().set(self.action_key, agent_action)
         action = self._actions(tensordict)
-        active = torch.ones(self.slam.num_streams, dtype=torch.bool, device=self.slam_device)
+        active = self._active_streams
+        if active is None:
+            active = torch.ones(self.slam.num_streams, dtype=torch.bool, device=self.slam_device)
         return self._update(next_tensordict, active, action)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
