@@ -1,9 +1,38 @@
-"""``python -m torchrl_ratslam``: the main job, a Dyna-DSR agent learning the Tolman maze through RatSLAM.
+"""``python -m torchrl_ratslam``: the main job, latent against direct learning on the Tolman maze (thesis 5.3).
 
-Same as ``python -m torchrl_ratslam.train`` (all hydra overrides work, e.g. ``env=blodgett trials=5``).
+``python -m torchrl_ratslam`` runs ``+experiment=latent_vs_direct`` (Dyna-DSR, epsilon-greedy, 30
+simulations per arm, RatSLAM states) when the command line selects no experiment; any other
+``+experiment=NAME`` and every hydra override work as with ``python -m torchrl_ratslam.train``, which
+without an experiment runs a plain rewarded training run.
 """
 
-from torchrl_ratslam.train import main
+import sys
+
+from torchrl_ratslam.train import main as train_main
+
+DEFAULT_EXPERIMENT = "latent_vs_direct"
+
+
+def with_default_experiment(argv: list[str]) -> list[str]:
+    """``argv`` with ``+experiment=latent_vs_direct`` added unless it selects an experiment (or asks for
+    hydra's help / info).
+
+    Example:
+        >>> with_default_experiment(["env=blodgett"])
+        ['+experiment=latent_vs_direct', 'env=blodgett']
+        >>> with_default_experiment(["+experiment=doors"])
+        ['+experiment=doors']
+    """
+    keys = [a.split("=", 1)[0].lstrip("+~") for a in argv]
+    if "experiment" in keys or any(a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in argv):
+        return list(argv)
+    return [f"+experiment={DEFAULT_EXPERIMENT}", *argv]
+
+
+def main() -> None:
+    sys.argv = [sys.argv[0], *with_default_experiment(sys.argv[1:])]
+    train_main()
+
 
 if __name__ == "__main__":
     main()

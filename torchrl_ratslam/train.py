@@ -37,8 +37,10 @@ from torchrl.record.loggers.csv import CSVLogger
 from torchrl_ratslam.agents import build_agent, build_policy
 from torchrl_ratslam.agents.factory import build_memory, policy_config
 from torchrl_ratslam.experiments.checkpoint import has_checkpoint, read_checkpoint
+from torchrl_ratslam.experiments.protocol import experiment_spec
 from torchrl_ratslam.experiments.run_record import (
     RESUMABLE_CHANGES,
+    RUN_RECORD,
     config_differences,
     merged_overrides,
     read_run_record,
@@ -64,7 +66,7 @@ def compose_config(overrides: list[str] | None = None, config_name: str = "train
         return compose(config_name=config_name, overrides=list(overrides or []))
 
 
-def build_env(cfg: DictConfig) -> TransformedEnv:
+def build_env(cfg: DictConfig, simulations: int | None = None) -> TransformedEnv:
     """``conf/env`` as a natively batched TorchRL env (``simulations`` streams) + RatSLAMTransform, then
     ``ExcludeTransform`` of the pixels (the agents learn from nodes; find the transform with
     :func:`~torchrl_ratslam.transforms.find_ratslam_transform`).
@@ -73,14 +75,15 @@ def build_env(cfg: DictConfig) -> TransformedEnv:
     :func:`~torchrl_ratslam.envs.make_maze_env`) with ``backend="torchrl"``, ``batch_size=simulations``,
     the run's seed when the env's is null and ``max_steps`` when the run sets it; a ``_target_`` of your
     own receives the same keyword arguments and must return a TorchRL env of batch size
-    ``(simulations,)``."""
+    ``(simulations,)``. ``simulations`` overrides ``cfg.simulations`` (an experiment runs its arms side by
+    side: arms x simulations streams)."""
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
 
     env_kw: dict[str, Any] = OmegaConf.to_container(cfg.env, resolve=True)
     target = env_kw.pop("_target_", None) or "torchrl_ratslam.envs.make_maze_env"
     env_kw["backend"] = "torchrl"
-    env_kw["batch_size"] = int(cfg.simulations)
+    env_kw["batch_size"] = int(cfg.simulations if simulations is None else simulations)
     if env_kw.get("seed") is None:
         env_kw["seed"] = int(cfg.seed)
     if cfg.max_steps is not None:  # the maze truncates trials itself (keeps the transform un-cloned)
@@ -204,20 +207,25 @@ def _group_seed(group_seed: Any, run_seed: int) -> int:
 
 def run(
     cfg: DictConfig, out_dir: str | Path | None = None, overrides: list[str] | None = None
-) -> TrainResult:
+) -> TrainResult | dict:
     """Build env, transform, agent and policy from ``cfg``, train, and write logs, map and figures.
-    ``overrides`` (the command line, recorded in the checkpoint for ``resume=true``) defaults to none."""
+    ``overrides`` (the command line, recorded in the checkpoint for ``resume=true``) defaults to none.
+    With an ``experiment`` group (``+experiment=NAME``) the run is that experiment's point
+    (:mod:`torchrl_ratslam.experiments.runner`) and returns its summary dict; otherwise a
+    :class:`TrainResult`. ``resume=true`` in a directory without a run record starts afresh."""
     check_config(cfg)
+    spec = experiment_spec(cfg) if cfg.get("experiment") is not None else None
     out = Path(out_dir) if out_dir is not None else Path.cwd()
     config = OmegaConf.to_container(cfg, resolve=True)
-    if cfg.resume:
+    resume = bool(cfg.resume) and (out / RUN_RECORD).exists()
+    if resume:
         diff = config_differences(read_run_record(out)["config"], config)
         if diff:
             raise ValueError(
                 f"resume=true: the config differs from the one {str(out)!r} was started with (only "
                 f"{', '.join(RESUMABLE_CHANGES)} may change): " + "; ".join(diff)
             )
-        finished = _finished_result(out, int(cfg.trials), int(cfg.simulations))
+        finished = None if spec is not None else _finished_result(out, int(cfg.trials), int(cfg.simulations))
         if finished is not None:  # nothing left to run: files are left as they are (or repaired)
             write_if_changed(out / "results.csv", results_csv(finished.rows()))
             return finished
@@ -227,12 +235,21 @@ def run(
             "hydra.run.dir to start afresh"
         )
     torch.manual_seed(int(cfg.seed))
-    env = build_env(cfg)  # checks the env group too, before anything is written
+    streams = spec.num_streams if spec is not None else int(cfg.simulations)
+    env = build_env(cfg, simulations=streams)  # checks the env group too, before anything is written
     write_run_record(out, config, list(overrides or []))
     transform = find_ratslam_transform(env)
-    if bool(cfg.premap) and not bool(cfg.resume):
+    if bool(cfg.premap) and not has_checkpoint(out):  # a resumed run's map comes from its checkpoint
         premap(env, progress=bool(cfg.progress))
-    loop = build_loop(cfg, env, out)
+    if spec is not None:
+        from torchrl_ratslam.experiments.runner import run_experiment
+
+        loop_kwargs = loop_arguments(cfg, streams, out, resume)
+        summary = run_experiment(cfg, env, out, loop_kwargs)
+        transform.save(out / MAP_NAME)
+        env.close()
+        return summary
+    loop = build_loop(cfg, env, out, resume=resume)
     agent = loop.agent
     result = loop.run()
     transform.save(out / MAP_NAME)
@@ -243,32 +260,38 @@ def run(
     return result
 
 
-def build_loop(cfg: DictConfig, env: TransformedEnv, out: Path) -> TrainingLoop:
+def build_loop(cfg: DictConfig, env: TransformedEnv, out: Path, resume: bool | None = None) -> TrainingLoop:
     """The agent, policy, replay memory and :class:`TrainingLoop` of a run of ``cfg`` on ``env`` (from
     :func:`build_env`), logging and checkpointing into ``out``: what :func:`run` trains (benchmarks build
     the same loop through this)."""
-    B = int(cfg.simulations)
+    streams = int(env.batch_size[0]) if len(env.batch_size) else 1
+    kwargs = loop_arguments(cfg, streams, out, bool(cfg.resume) if resume is None else resume)
+    return TrainingLoop(env, trials=int(cfg.trials), **kwargs)
+
+
+def loop_arguments(cfg: DictConfig, streams: int, out: Path, resume: bool) -> dict[str, Any]:
+    """The keyword arguments of the :class:`TrainingLoop` of a run over ``streams`` env streams: the agents
+    (one per stream), policy, replay memory, logger and checkpointing into ``out``."""
+    B = int(streams)
     a_cfg = agent_config(cfg.agent)
     agent = build_agent(
         cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=_group_seed(cfg.agent.seed, cfg.seed)
     )
     policy = build_policy(cfg.policy, seed=_group_seed(cfg.policy.seed, cfg.seed))
     memory = build_memory(cfg.agent, n_states=a_cfg.max_nodes, batch_size=(B,), seed=0)
-    return TrainingLoop(
-        env,
-        agent,
-        policy,
-        trials=int(cfg.trials),
-        max_steps=None,
-        memory=memory,
-        replays_per_step=a_cfg.replays_per_step,
-        logger=_logger(str(cfg.get("logger", "csv")), out),
-        checkpoint_dir=out,
-        checkpoint_every=int(cfg.checkpoint_every),
-        resume=bool(cfg.resume),
-        progress=bool(cfg.progress),
-        seed=int(cfg.seed),
-    )
+    return {
+        "agent": agent,
+        "policy": policy,
+        "max_steps": None,
+        "memory": memory,
+        "replays_per_step": a_cfg.replays_per_step,
+        "logger": _logger(str(cfg.get("logger", "csv")), out),
+        "checkpoint_dir": out,
+        "checkpoint_every": int(cfg.checkpoint_every),
+        "resume": bool(resume),
+        "progress": bool(cfg.progress),
+        "seed": int(cfg.seed),
+    }
 
 
 def _logger(kind: str, out: Path):
@@ -332,9 +355,12 @@ def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     out = Path(hc.runtime.output_dir)
     overrides = [o for o in hc.overrides.task if o.split("=", 1)[0].lstrip("+~") != "resume"]
-    if cfg.get("resume") is True:  # the run's own overrides first, then today's
+    if cfg.get("resume") is True and (out / RUN_RECORD).exists():  # the run's own overrides, then today's
         cfg, overrides = resume_config(out, overrides)
     result = run(cfg, out, overrides=overrides)
+    if isinstance(result, dict):  # an experiment: its summary was logged (console and train.log)
+        print(f"outputs: {out}")
+        return
     lat = result.escape_latency.double()
     lat[lat < 0] = float("nan")
     per_trial = lat.reshape(lat.shape[0], -1).nanmean(1)

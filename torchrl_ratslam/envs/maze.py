@@ -555,8 +555,8 @@ class MazeCore(RunState):
 
     def set_schedule(self, unrewarded_trials, pre_mode: str = "single_trial", pre_starts=None) -> None:
         """A per-stream latent-learning schedule: stream ``b``'s first ``unrewarded_trials[b]`` trials
-        (counted from the next reset on) are unrewarded pre-exposure in ``pre_mode``
-        (``'single_trial'`` or ``'time_fixed'``: starts cycle through ``pre_starts``, free-cell indices
+        (counted from the next reset on) are unrewarded pre-exposure in ``pre_mode`` (one for all streams,
+        or one per stream: ``'single_trial'`` or ``'time_fixed'``: starts cycle through ``pre_starts``, free-cell indices
         that may include the goal, default ``start_cells``; the goal is not terminal), every later trial
         is rewarded single-trial from ``start_cells[0]``. The switch is made by the reset that starts a
         trial, so the trial a stream is in never changes its task. ``unrewarded_trials``: one integer
@@ -571,8 +571,11 @@ class MazeCore(RunState):
                 f"set_schedule: pre_starts = {np.asarray(pre_starts).tolist()!r}: expected free-cell "
                 f"indices in [0, {n})"
             )
-        if pre_mode not in _MODES:
-            raise ValueError(f"set_schedule: pre_mode = {pre_mode!r}: expected one of {list(_MODES)}")
+        modes = [pre_mode] * b if isinstance(pre_mode, str) else list(pre_mode)
+        if len(modes) != b or any(m not in _MODES for m in modes):
+            raise ValueError(
+                f"set_schedule: pre_mode = {pre_mode!r}: expected one of {list(_MODES)} (or one per stream)"
+            )
         u = np.asarray(unrewarded_trials)
         if u.ndim == 0:
             u = np.full(b, u)
@@ -582,7 +585,7 @@ class MazeCore(RunState):
                 f"{b} integers >= 0 (one per stream)"
             )
         self.schedule[:, 0] = u
-        self.schedule[:, 1] = int(pre_mode == "time_fixed")
+        self.schedule[:, 1] = [int(m == "time_fixed") for m in modes]
         self.schedule[:, 2] = 0
         self.start_ptr[:] = 0
         self.pre_starts = starts.astype(np.int64).copy()

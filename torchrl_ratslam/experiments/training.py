@@ -456,7 +456,9 @@ class TrainingLoop:
         the mean latency of its last (up to 5) completed trials (the env's ``max_steps`` when it has none;
         the running trial counts at least its steps so far)."""
         st = self.stats
-        cap = int(getattr(_base_env(self.env), "max_steps", None) or self.max_steps or 1000)
+        base = _base_env(self.env)
+        cap = getattr(getattr(base, "config", None), "max_steps", None) or getattr(base, "max_steps", None)
+        cap = int(self.max_steps or cap or 1000)
         done = st.done.clamp(max=self.trials)
         total = self.agent_steps
         for b in range(self.n_env):

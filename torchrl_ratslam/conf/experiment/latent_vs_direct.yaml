@@ -1,0 +1,42 @@
+# @package _global_
+# Thesis 5.3 (Figs. 32-35): latent agents (50 unrewarded + 50 rewarded trials) against direct agents (50
+# rewarded), side by side in one batch; states pre-mapped in the fixed exploration order, RatSLAM still
+# localises every step. The main job: python -m torchrl_ratslam (this experiment on the Tolman maze).
+#   python -m torchrl_ratslam +experiment=latent_vs_direct env=blodgett
+#   python -m torchrl_ratslam -m +experiment=latent_vs_direct env=blodgett,tolman     # both mazes
+defaults:
+  - override /env: tolman
+  - override /agent: dyna_dsr
+  - override /policy: epsilon_greedy
+
+experiment:
+  name: latent_vs_direct
+  arms:
+    - {name: latent, pre_trials: 50, pre_design: single_trial}
+    - {name: direct, pre_trials: 0}
+  snapshot_trials: [-50, 0, 24, 49, 50]   # SR / Q kept at the start of these trials (50: after the last)
+  sr_rows: null                           # states drawn on the maze (null: blodgett 0, 10; tolman 0, 19)
+  tf_starts: null                         # time-fixed start cycle (null: the thesis's, per maze)
+  target_arm: null
+
+simulations: 30          # per arm
+trials: 50               # rewarded trials
+premap: true
+resume: true             # the same command continues a killed run (crash-safe)
+checkpoint_every: 5
+policy:
+  tau: null
+transform:
+  max_nodes: 128
+
+hydra:
+  job:
+    name: train
+    config:
+      override_dirname:
+        exclude_keys: [experiment, resume, progress, plots, checkpoint_every, logger]
+  run:
+    dir: outputs/${experiment.name}/${env.layout}/${hydra:job.override_dirname}
+  sweep:
+    dir: multirun/${experiment.name}
+    subdir: ${hydra:job.override_dirname}

@@ -1,0 +1,42 @@
+# @package _global_
+# Thesis 5.4 (Figs. 36-39): single-trial (ST) against time-fixed (TF) pre-exposure, with direct agents as the
+# target SR: cosine similarity of SR rows to the target, Q-values of the SR with the true reward, greedy runs.
+# TF: the goal is not terminal, a trial ends at the step limit, starts cycle through experiment.tf_starts.
+#   python -m torchrl_ratslam -m +experiment=single_vs_timefixed env=blodgett,tolman
+defaults:
+  - override /env: tolman
+  - override /agent: dyna_dsr
+  - override /policy: epsilon_greedy
+
+experiment:
+  name: single_vs_timefixed
+  arms:
+    - {name: latent_st, pre_trials: 50, pre_design: single_trial}
+    - {name: latent_tf, pre_trials: 50, pre_design: time_fixed}
+    - {name: direct, pre_trials: 0}
+  snapshot_trials: [-50, 0, 24, 49, 50]   # SR / Q kept at the start of these trials (50: after the last)
+  sr_rows: null                           # states drawn on the maze (null: blodgett 0, 10; tolman 0, 19)
+  tf_starts: null                         # time-fixed start cycle (null: the thesis's, per maze)
+  target_arm: direct
+
+simulations: 30          # per arm
+trials: 50               # rewarded trials
+premap: true
+resume: true             # the same command continues a killed run (crash-safe)
+checkpoint_every: 5
+policy:
+  tau: null
+transform:
+  max_nodes: 128
+
+hydra:
+  job:
+    name: train
+    config:
+      override_dirname:
+        exclude_keys: [experiment, resume, progress, plots, checkpoint_every, logger]
+  run:
+    dir: outputs/${experiment.name}/${env.layout}/${hydra:job.override_dirname}
+  sweep:
+    dir: multirun/${experiment.name}
+    subdir: ${hydra:job.override_dirname}
