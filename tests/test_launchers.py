@@ -102,14 +102,14 @@ def main(cfg):
     import torch
 
     arms = {{"latent": {{"stabilisation_trial": 10 + cfg.seed, "stabilisation_ci": [8, 17]}}}}
+    finding = {{"claim": "c", "ours": str(cfg.seed), "thesis": "1", "reproduced": cfg.seed == 1}}
     summary = {{"experiment": "trivial", "maze": cfg.env.layout, "simulations": 2, "arms": arms,
-               "pid": os.getpid(), "threads": torch.get_num_threads(),
-               "findings": [{{"claim": "c", "ours": str(cfg.seed), "thesis": "1", "reproduced": cfg.seed == 1}}]}}
+               "pid": os.getpid(), "threads": torch.get_num_threads(), "findings": [finding]}}
     (out / "summary.json").write_text(json.dumps(summary))
     rows = "".join(f"latent,{{s}},{{t}},rewarded,{{10 * (s + 1) + t + cfg.seed}},1,1.0,5\\n"
                    for s in range(2) for t in range(3))
-    (out / "results.csv").write_text("arm,simulation,trial,phase,escape_latency,success,reward,known_states\\n"
-                                     + rows)
+    head = "arm,simulation,trial,phase,escape_latency,success,reward,known_states\\n"
+    (out / "results.csv").write_text(head + rows)
 
 
 if __name__ == "__main__":

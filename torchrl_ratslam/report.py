@@ -51,13 +51,18 @@ __all__ = [
     "SWEEP_COLUMNS",
     "comparison_text",
     "condition",
+    "experiment_figure",
+    "figures",
     "find_points",
     "gather",
     "latency_curves",
     "main",
     "read_run",
+    "report_markdown",
     "results_table",
+    "sweep_csv",
     "sweep_rows",
+    "table_rows",
     "write_report",
 ]
 
@@ -513,7 +518,18 @@ def latency_curves(run: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _experiment_figure(experiment: str, runs: Sequence[dict[str, Any]]):
+def experiment_figure(experiment: str, runs: Sequence[dict[str, Any]]):
+    """The figure of one experiment (a matplotlib Figure): one panel per maze, in each the escape latency
+    mean +- SEM per trial (:func:`latency_curves`) of every (point, arm), labelled with its condition
+    (when the panel has several points) and N, and the reward onset as a dashed line at trial -0.5.
+
+    Example:
+        >>> fig = experiment_figure("e", [{"summary": {"maze": "tolman", "simulations": 2, "arms": {
+        ...     "latent": {"latency": {"trial": [0, 1], "mean": [9.0, 5.0], "sem": [1.0, 1.0]}}}}}])
+        >>> ax = fig.axes[0]
+        >>> ax.get_legend().get_texts()[0].get_text(), ax.get_ylabel()
+        ('latent (N = 2)', 'escape latency (steps)')
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -536,7 +552,7 @@ def _experiment_figure(experiment: str, runs: Sequence[dict[str, Any]]):
                     c["trial"], c["mean"] - sem, c["mean"] + sem, color=line.get_color(), alpha=0.2
                 )
         ax.axvline(-0.5, color="0.3", ls="--", lw=1.0, label="reward onset")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, steps=[1, 2, 2.5, 5, 10]))
         ax.set_xlabel("trial (relative to reward onset; pre-exposure < 0)")
         ax.set_ylabel("escape latency (steps)")
         ax.set_ylim(bottom=0)
@@ -562,7 +578,7 @@ def figures(runs: Sequence[dict[str, Any]]) -> dict[str, bytes]:
         by_exp.setdefault(str(r["summary"]["experiment"]), []).append(r)
     out = {}
     for exp, here in by_exp.items():
-        fig = _experiment_figure(exp, here)
+        fig = experiment_figure(exp, here)
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=120)
         plt.close(fig)

@@ -239,13 +239,14 @@ def run(
     env = build_env(cfg, simulations=streams)  # checks the env group too, before anything is written
     write_run_record(out, config, list(overrides or []))
     transform = find_ratslam_transform(env)
+    premap_log = None
     if bool(cfg.premap) and not has_checkpoint(out):  # a resumed run's map comes from its checkpoint
-        premap(env, progress=bool(cfg.progress))
+        premap_log = premap(env, progress=bool(cfg.progress))
     if spec is not None:
         from torchrl_ratslam.experiments.runner import run_experiment
 
         loop_kwargs = loop_arguments(cfg, streams, out, resume)
-        summary = run_experiment(cfg, env, out, loop_kwargs)
+        summary = run_experiment(cfg, env, out, loop_kwargs, premap_log)
         transform.save(out / MAP_NAME)
         env.close()
         return summary

@@ -31,13 +31,15 @@ def plot_world(
     exp_edges: np.ndarray | None = None,
     ax=None,
     show_room: bool = False,
+    doors: bool = True,
 ) -> FigAx:
     """Draw walls (grid cells / polygons), one-way doors, the agent pose (x, y, th), a trajectory (T, 2+),
     and experience-map nodes (N, 2) with edges (E, 2) (index pairs; drawn by
-    :func:`~torchrl_ratslam.plotting.draw_experience_map`). Returns ``(fig, ax)``."""
+    :func:`~torchrl_ratslam.plotting.draw_experience_map`). ``doors=False``: the layout's one-way doors are
+    not in force (``MazeConfig.doors``), so they are not drawn. Returns ``(fig, ax)``."""
     fig, ax = figure_and_axes(ax, figsize=(5, 5))
     if world.grid_wall is not None:
-        _draw_grid(ax, world)
+        _draw_grid(ax, world, doors)
     if world.grid_wall is None or show_room:
         for p in world.polygons:
             closed = np.concatenate([p, p[:1]], axis=0)
@@ -63,13 +65,13 @@ def plot_world(
     return FigAx(fig, ax)
 
 
-def _draw_grid(ax, world: World) -> None:
+def _draw_grid(ax, world: World, doors: bool = True) -> None:
     """Grid walls as an image, one-way doors as green arrows (``door_dir``)."""
     r, c = world.grid_wall.shape
     cs = world.cell_size
     ax.imshow(world.grid_wall, cmap="Greys", extent=(0, c * cs, 0, r * cs), origin="upper", vmin=0, vmax=1.3)
     lay = world.layout
-    if lay is not None and np.any(lay.door_dir >= 0):
+    if doors and lay is not None and np.any(lay.door_dir >= 0):
         dd = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=float)
         idx = np.flatnonzero(lay.door_dir >= 0)
         ctr = world.cell_center(lay.free_cells[idx, 0], lay.free_cells[idx, 1])

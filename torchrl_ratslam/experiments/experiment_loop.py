@@ -142,6 +142,15 @@ class ExperimentLoop(TrainingLoop):
         node = at_goal.argmax(-1)
         return torch.where(at_goal.amax(-1) > 0, node, torch.full_like(node, -1))
 
+    def add_visits(self, node: torch.Tensor, cell: torch.Tensor) -> None:
+        """Count ``(T, B)`` node / true-cell pairs (e.g. the pre-mapping tour) into ``visits``."""
+        B = self.n_env
+        node, cell = node.reshape(-1, B).long().cpu(), cell.reshape(-1, B).long().cpu()
+        stream = torch.arange(B).expand_as(node)
+        ok = (node >= 0) & (node < self.max_nodes) & (cell >= 0) & (cell < self.num_cells)
+        self.visits.index_put_((stream[ok], node[ok], cell[ok]), torch.ones(int(ok.sum()), dtype=torch.int32),
+                               accumulate=True)  # fmt: skip
+
     def _snapshot(self, k: int, streams: torch.Tensor) -> None:
         """Snapshot ``k`` of ``streams (B,)`` bool (the agent's read-outs, see :func:`agent_snapshot`)."""
         if not bool(streams.any()):

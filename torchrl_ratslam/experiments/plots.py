@@ -71,9 +71,13 @@ def plot_sr_matrix(
     return FigAx(fig, ax)
 
 
-def plot_experience_map(transform, stream: int = 0, world=None, origin=(0.0, 0.0), ax=None) -> FigAx:
+def plot_experience_map(
+    transform, stream: int = 0, world=None, origin=(0.0, 0.0), ax=None, doors: bool = True, label: str = ""
+) -> FigAx:
     """Experience-map nodes and links of a :class:`~torchrl_ratslam.transforms.RatSLAMTransform` stream,
-    drawn over the top-down world when ``world`` is given (``origin``: world position of map (0, 0))."""
+    drawn over the top-down world when ``world`` is given (``origin``: world position of map (0, 0);
+    ``doors=False``: the maze's one-way doors are off and not drawn). ``label`` names the stream in the
+    title (e.g. ``"latent, simulation 0"``)."""
     em = transform.slam.experience_map
     poses = em.poses(stream).cpu().double().numpy()
     links = em.links(stream).cpu().numpy()
@@ -81,7 +85,7 @@ def plot_experience_map(transform, stream: int = 0, world=None, origin=(0.0, 0.0
     if world is not None:
         from torchrl_ratslam.envs import plot_world
 
-        fig, ax = plot_world(world, exp_nodes=xy, exp_edges=links, ax=ax)
+        fig, ax = plot_world(world, exp_nodes=xy, exp_edges=links, ax=ax, doors=doors)
     else:
         fig, ax = figure_and_axes(ax, figsize=(5, 5))
         draw_experience_map(
@@ -93,7 +97,8 @@ def plot_experience_map(transform, stream: int = 0, world=None, origin=(0.0, 0.0
         )
         ax.set_aspect("equal")
     n_t = int(transform.slam.local_view.num_templates[stream])
-    ax.set_title(f"experience map: {len(xy)} experiences, {len(links)} links, {n_t} templates")
+    head = f"experience map ({label})" if label else "experience map"
+    ax.set_title(f"{head}\n{len(xy)} experiences, {len(links)} links, {n_t} templates", fontsize=10)
     if not math.isfinite(float(np.sum(xy))):
         ax.text(0.5, 0.5, "no experiences", transform=ax.transAxes, ha="center")
     fig.tight_layout()

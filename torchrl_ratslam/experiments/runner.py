@@ -90,11 +90,13 @@ def _info(cfg: DictConfig, spec: ExperimentSpec) -> dict:
     }
 
 
-def run_experiment(cfg: DictConfig, env, out: Path, loop_kwargs: dict) -> dict:
+def run_experiment(cfg: DictConfig, env, out: Path, loop_kwargs: dict, premap_log: dict | None = None) -> dict:
     """Train the arms of ``cfg.experiment`` on ``env`` (built by :func:`torchrl_ratslam.train.build_env`
     with ``arms x simulations`` streams; pre-mapped by the caller when ``premap``) and write the outputs
     into ``out``; returns the summary. ``loop_kwargs``: the :class:`~torchrl_ratslam.experiments.training.
-    TrainingLoop` arguments of the run (agent, policy, memory, logger, checkpointing)."""
+    TrainingLoop` arguments of the run (agent, policy, memory, logger, checkpointing). ``premap_log``
+    (what :func:`~torchrl_ratslam.transforms.premap` returned) seeds the node-to-cell visits, so every
+    pre-mapped state has its cell even in a stream that never went back there."""
     spec = experiment_spec(cfg)
     base = env.base_env
     order = base.exploration_order()
@@ -113,6 +115,8 @@ def run_experiment(cfg: DictConfig, env, out: Path, loop_kwargs: dict) -> dict:
         max_nodes=int(cfg.transform.max_nodes),
         **loop_kwargs,
     )
+    if premap_log is not None and "true_cell" in premap_log:
+        loop.add_visits(premap_log["node"], premap_log["true_cell"])
     result = loop.run()
     wall = time.perf_counter() - started
     rows = result_rows(spec, result.escape_latency, result.reward, result.known_states, loop.success)
