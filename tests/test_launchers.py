@@ -134,6 +134,8 @@ def run_sweep(tmp_path: Path, *overrides: str, fail: int = -1) -> tuple[subproce
 
 def test_joblib_sweep_runs_points_in_parallel_workers_and_summarises(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    from joblib import cpu_count
+
     tic = time.perf_counter()
     proc, sweep = run_sweep(tmp_path, "hydra/launcher=joblib")
     wall = time.perf_counter() - tic
@@ -141,8 +143,8 @@ def test_joblib_sweep_runs_points_in_parallel_workers_and_summarises(tmp_path):
     assert "Joblib.Parallel(n_jobs=2" in proc.stderr + proc.stdout
     summaries = [json.loads((sweep / p / "summary.json").read_text()) for p in ("0", "1")]
     assert summaries[0]["pid"] != summaries[1]["pid"] != os.getpid()  # loky worker processes
-    # joblib gives each of its n_jobs workers cpu_count // n_jobs threads (at least 1)
-    assert all(s["threads"] == max(1, (os.cpu_count() or 1) // 2) for s in summaries)
+    # joblib gives each of its n_jobs = 2 workers cpu_count // 2 threads (at least 1): 1 on 2 cores
+    assert [s["threads"] for s in summaries] == [max(1, cpu_count() // 2)] * 2
     md = (sweep / "results.md").read_text()
     assert "| trivial | tolman | seed=0 | c | 0 | 1 | — | **no** | not reproduced |" in md
     assert "| trivial | tolman | seed=1 | c | 1 | 1 | — | yes |  |" in md

@@ -330,3 +330,25 @@ def test_callback_never_raises(tmp_path):
     done = summarize_sweep(empty)
     assert done["runs"] == [] and done["missing"] == [str(empty / "0")]
     assert "no point wrote a summary.json" in (empty / "results.md").read_text()
+
+
+def test_legend_names_the_point_when_a_panel_has_several(tmp_path):
+    latency = {"trial": [0, 1], "mean": [50.0, 20.0], "sem": [2.0, 1.0]}
+    arms = {"latent": dict(arm(1, [1, 1], 35.0), latency=latency)}
+    make_run(
+        tmp_path / "sweep" / "0", overrides=["+experiment=latent_vs_direct", "policy.tau=0.1"], arms=arms
+    )
+    make_run(
+        tmp_path / "sweep" / "1", overrides=["+experiment=latent_vs_direct", "policy.tau=1.0"], arms=arms
+    )
+    make_run(tmp_path / "plain_run", arms=arms)  # no overrides: named by its directory
+    fig = report.experiment_figure(
+        "latent_vs_direct", report.gather([tmp_path / "sweep", tmp_path / "plain_run"])
+    )
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert labels == [
+        "policy.tau=0.1 · latent (N = 30)",
+        "policy.tau=1.0 · latent (N = 30)",
+        "plain_run · latent (N = 30)",
+        "reward onset",
+    ]

@@ -1,4 +1,4 @@
-"""``python -m torchrl_ratslam``: the main job, latent against direct learning on the Tolman maze (thesis 5.3).
+"""``python -m torchrl_ratslam``: the main job, latent against direct learning on the Tolman maze (5.3).
 
 ``python -m torchrl_ratslam`` runs ``+experiment=latent_vs_direct`` (Dyna-DSR, epsilon-greedy, 30
 simulations per arm, RatSLAM states) when the command line selects no experiment; any other
@@ -24,7 +24,9 @@ def with_default_experiment(argv: list[str]) -> list[str]:
         ['+experiment=doors']
     """
     keys = [a.split("=", 1)[0].lstrip("+~") for a in argv]
-    if "experiment" in keys or any(a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in argv):
+    if "experiment" in keys or any(
+        a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in argv
+    ):
         return list(argv)
     return [f"+experiment={DEFAULT_EXPERIMENT}", *argv]
 

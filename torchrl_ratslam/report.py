@@ -49,6 +49,7 @@ from typing import Any
 
 __all__ = [
     "SWEEP_COLUMNS",
+    "TABLE_HEADER",
     "comparison_text",
     "condition",
     "experiment_figure",
@@ -518,6 +519,12 @@ def latency_curves(run: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _point_label(run: dict[str, Any]) -> str:
+    """A run's name in a legend: its overrides, else (a run started without any) its directory's name."""
+    kept = [o for o in run.get("overrides") or [] if o.split("=", 1)[0] not in _EXPERIMENT_KEYS]
+    return " ".join(kept) if kept else Path(str(run.get("dir", "run"))).name
+
+
 def experiment_figure(experiment: str, runs: Sequence[dict[str, Any]]):
     """The figure of one experiment (a matplotlib Figure): one panel per maze, in each the escape latency
     mean +- SEM per trial (:func:`latency_curves`) of every (point, arm), labelled with its condition
@@ -530,22 +537,20 @@ def experiment_figure(experiment: str, runs: Sequence[dict[str, Any]]):
         >>> ax.get_legend().get_texts()[0].get_text(), ax.get_ylabel()
         ('latent (N = 2)', 'escape latency (steps)')
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
     import numpy as np
+    from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
     mazes = list(dict.fromkeys(str(r["summary"].get("maze", "")) for r in runs))
-    fig, axes = plt.subplots(1, len(mazes), figsize=(6.5 * len(mazes), 4.2), squeeze=False)
+    fig = Figure(figsize=(6.5 * len(mazes), 4.2))  # no pyplot: no backend switch, nothing to close
+    axes = fig.subplots(1, len(mazes), squeeze=False)
     for ax, maze in zip(axes[0], mazes):
         here = [r for r in runs if str(r["summary"].get("maze", "")) == maze]
         several = len(here) > 1
         for run in here:
             for arm, c in latency_curves(run).items():
                 n = c["n"]
-                label = (f"{condition(run)} · " if several else "") + f"{arm} (N = {n})"
+                label = (f"{_point_label(run)} · " if several else "") + f"{arm} (N = {n})"
                 (line,) = ax.plot(c["trial"], c["mean"], lw=1.3, label=label)
                 sem = np.nan_to_num(c["sem"], nan=0.0)
                 ax.fill_between(
@@ -571,8 +576,6 @@ def figures(runs: Sequence[dict[str, Any]]) -> dict[str, bytes]:
         >>> figures([])
         {}
     """
-    import matplotlib.pyplot as plt
-
     by_exp: dict[str, list[dict[str, Any]]] = {}
     for r in runs:
         by_exp.setdefault(str(r["summary"]["experiment"]), []).append(r)
@@ -581,7 +584,6 @@ def figures(runs: Sequence[dict[str, Any]]) -> dict[str, bytes]:
         fig = experiment_figure(exp, here)
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=120)
-        plt.close(fig)
         safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in exp)
         out[f"report_{safe}.png"] = buf.getvalue()
     return out

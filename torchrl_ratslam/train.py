@@ -25,6 +25,8 @@ Example:
 
 from __future__ import annotations
 
+import logging
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -246,7 +248,8 @@ def run(
         from torchrl_ratslam.experiments.runner import run_experiment
 
         loop_kwargs = loop_arguments(cfg, streams, out, resume)
-        summary = run_experiment(cfg, env, out, loop_kwargs, premap_log)
+        with _run_log(out):
+            summary = run_experiment(cfg, env, out, loop_kwargs, premap_log)
         transform.save(out / MAP_NAME)
         env.close()
         return summary
@@ -293,6 +296,30 @@ def loop_arguments(cfg: DictConfig, streams: int, out: Path, resume: bool) -> di
         "progress": bool(cfg.progress),
         "seed": int(cfg.seed),
     }
+
+
+@contextmanager
+def _run_log(out: Path):
+    """``out/train.log`` receives the package's log records (hydra's CLI already writes that file; a run
+    from Python gets its own handler for the run's duration)."""
+    path = (out / "train.log").resolve()
+    root = logging.getLogger()
+    if any(getattr(h, "baseFilename", None) == str(path) for h in root.handlers):
+        yield
+        return
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
+    pkg = logging.getLogger("torchrl_ratslam")
+    level = pkg.level
+    pkg.addHandler(handler)
+    if pkg.getEffectiveLevel() > logging.INFO:
+        pkg.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        pkg.removeHandler(handler)
+        pkg.setLevel(level)
+        handler.close()
 
 
 def _logger(kind: str, out: Path):

@@ -556,8 +556,9 @@ class MazeCore(RunState):
     def set_schedule(self, unrewarded_trials, pre_mode: str = "single_trial", pre_starts=None) -> None:
         """A per-stream latent-learning schedule: stream ``b``'s first ``unrewarded_trials[b]`` trials
         (counted from the next reset on) are unrewarded pre-exposure in ``pre_mode`` (one for all streams,
-        or one per stream: ``'single_trial'`` or ``'time_fixed'``: starts cycle through ``pre_starts``, free-cell indices
-        that may include the goal, default ``start_cells``; the goal is not terminal), every later trial
+        or one per stream: ``'single_trial'`` or ``'time_fixed'``: starts cycle through ``pre_starts``,
+        free-cell indices that may include the goal, default ``start_cells``; the goal is not terminal),
+        every later trial
         is rewarded single-trial from ``start_cells[0]``. The switch is made by the reset that starts a
         trial, so the trial a stream is in never changes its task. ``unrewarded_trials``: one integer
         >= 0 per stream (or one for all). Everything is checked first."""

@@ -111,13 +111,16 @@ def _summary(values) -> dict:
     if v.size == 0:
         return {"mean": None, "sem": None, "ci_low": None, "ci_high": None, "n": 0}
     s = stats.summarize(v)
-    return {k: (None if not np.isfinite(x) else float(x)) for k, x in s._asdict().items() if k != "n"} | {"n": int(s.n)}
+    return {k: (None if not np.isfinite(x) else float(x)) for k, x in s._asdict().items() if k != "n"} | {
+        "n": int(s.n)
+    }
 
 
 def _curve(values: np.ndarray, trials: np.ndarray) -> dict:
     c = stats.curve_summary(values)
     return {"trial": trials.tolist()} | {
-        k: [None if not np.isfinite(x) else round(float(x), 4) for x in c[k]] for k in ("mean", "sem", "ci_low", "ci_high")
+        k: [None if not np.isfinite(x) else round(float(x), 4) for x in c[k]]
+        for k in ("mean", "sem", "ci_low", "ci_high")
     }
 
 
@@ -137,7 +140,7 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
     ``goals``, ``start`` (cell), ``num_cells``. ``info``: the run's descriptive keys (experiment, maze,
     policy, ...), copied to the top of the summary.
     """
-    S, rows, max_pre = spec.simulations, spec.rows, spec.max_pre
+    rows, max_pre = spec.rows, spec.max_pre
     lat = tables["lat"].double().numpy()
     succ = tables["success"].double().numpy()
     known = tables["known"].numpy()
@@ -154,7 +157,10 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
         sl = spec.streams_of(spec.target_arm)
         rows_t = [_per_cell(tables["sr"][k_end, b], cells[b], num_cells) for b in range(sl.start, sl.stop)]
         # columns too: node -> cell for the successor states
-        rows_t = [_cols_to_cells(r, cells[b], num_cells) for r, b in zip(rows_t, range(sl.start, sl.stop), strict=True)]
+        rows_t = [
+            _cols_to_cells(r, cells[b], num_cells)
+            for r, b in zip(rows_t, range(sl.start, sl.stop), strict=True)
+        ]
         target = np.nanmean(np.stack(rows_t), axis=0)
     for arm in spec.arms:
         sl = spec.streams_of(arm.name)
@@ -164,7 +170,10 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
         if arm.pre_trials:
             pre = np.arange(max_pre - arm.pre_trials, max_pre)
             entry["pre_latency"] = _curve(lat[pre, sl].T, pre - max_pre)
-            entry["pre_success"] = {"trial": (pre - max_pre).tolist(), "mean": succ[pre, sl].mean(1).round(4).tolist()}
+            entry["pre_success"] = {
+                "trial": (pre - max_pre).tolist(),
+                "mean": succ[pre, sl].mean(1).round(4).tolist(),
+            }
         entry["success"] = {"trial": (rewarded - max_pre).tolist(), "mean": a_succ.mean(0).round(4).tolist()}
         tail = min(10, spec.trials)
         trial, lo, hi = stats.stabilisation_ci(a_lat, tail=tail, seed=0)
@@ -176,7 +185,10 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
         all_known = known[rewarded, sl] >= num_cells  # (trials, S)
         first = [int(np.argmax(col)) if col.any() else None for col in all_known.T]
         got = [f for f in first if f is not None]
-        entry["all_states_known_trial"] = {"mean": float(np.mean(got)) if got else None, "never": first.count(None)}
+        entry["all_states_known_trial"] = {
+            "mean": float(np.mean(got)) if got else None,
+            "never": first.count(None),
+        }
         if k_onset is not None and "q_true" in tables:
             runs = []
             for b in range(sl.start, sl.stop):
@@ -186,7 +198,9 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
         if target is not None and k_onset is not None and arm.name != spec.target_arm:
             cos, per_state = [], []
             for b in range(sl.start, sl.stop):
-                sr = _cols_to_cells(_per_cell(tables["sr"][k_onset, b], cells[b], num_cells), cells[b], num_cells)
+                sr = _cols_to_cells(
+                    _per_cell(tables["sr"][k_onset, b], cells[b], num_cells), cells[b], num_cells
+                )
                 c = cosine_to_target(sr, target)
                 per_state.append(c)
                 cos.append(float(np.nanmean(c)) if np.isfinite(c).any() else np.nan)
@@ -201,18 +215,34 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
             x = lat[rewarded, spec.streams_of(a)].mean(0)
             y = lat[rewarded, spec.streams_of(b)].mean(0)
             t = stats.mann_whitney(x, y)
-            comparisons.append({
-                "a": a, "b": b, "quantity": "mean escape latency over the rewarded trials", "test": "Mann-Whitney U",
-                "U": t.statistic, "p": t.p_value, "n_a": t.n_a, "n_b": t.n_b,
-            })  # fmt: skip
+            comparisons.append(
+                {
+                    "a": a,
+                    "b": b,
+                    "quantity": "mean escape latency over the rewarded trials",
+                    "test": "Mann-Whitney U",
+                    "U": t.statistic,
+                    "p": t.p_value,
+                    "n_a": t.n_a,
+                    "n_b": t.n_b,
+                }
+            )
             for key in ("greedy_run", "cosine_to_target"):
                 va, vb = arms[a].get(key, {}).get("values"), arms[b].get(key, {}).get("values")
                 if va and vb and np.isfinite(va).all() and np.isfinite(vb).all():
                     t = stats.mann_whitney(va, vb)
-                    comparisons.append({
-                        "a": a, "b": b, "quantity": key.replace("_", " "), "test": "Mann-Whitney U",
-                        "U": t.statistic, "p": t.p_value, "n_a": t.n_a, "n_b": t.n_b,
-                    })  # fmt: skip
+                    comparisons.append(
+                        {
+                            "a": a,
+                            "b": b,
+                            "quantity": key.replace("_", " "),
+                            "test": "Mann-Whitney U",
+                            "U": t.statistic,
+                            "p": t.p_value,
+                            "n_a": t.n_a,
+                            "n_b": t.n_b,
+                        }
+                    )
     summary = dict(info) | {"arms": arms, "comparisons": comparisons}
     summary["findings"] = _findings(spec, summary, str(info.get("maze", "")))
     return summary
@@ -228,6 +258,12 @@ def _p(comparisons, a, b, quantity="mean escape latency over the rewarded trials
         if {c["a"], c["b"]} == {a, b} and c["quantity"] == quantity:
             return c
     return None
+
+
+def _index(comparisons, a, b, quantity="mean escape latency over the rewarded trials") -> int | None:
+    """Index of the comparison of ``a`` and ``b`` on ``quantity`` (a finding's ``comparison``)."""
+    c = _p(comparisons, a, b, quantity)
+    return None if c is None else comparisons.index(c)
 
 
 def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
@@ -246,62 +282,91 @@ def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
         lat_l, lat_d = arms["latent"]["mean_rewarded_latency"], arms["direct"]["mean_rewarded_latency"]
         ok = c is not None and c["p"] < 0.05 and (lat_l["mean"] or 0) < (lat_d["mean"] or 0)
         t = thesis.get("stabilisation")
-        out.append({
-            "claim": "latent agents escape faster than direct agents over the rewarded trials",
-            "thesis": "latent below direct" + (f" (stabilise near {t['latent']} vs {t['direct']})" if t else ""),
-            "ours": f"mean latency latent {_fmt(lat_l)} vs direct {_fmt(lat_d)} steps",
-            "reproduced": bool(ok), "note": "",
-        })  # fmt: skip
+        out.append(
+            {
+                "claim": "latent agents escape faster than direct agents over the rewarded trials",
+                "thesis": "latent below direct"
+                + (f" (stabilise near {t['latent']} vs {t['direct']})" if t else ""),
+                "ours": f"mean latency latent {_fmt(lat_l)} vs direct {_fmt(lat_d)} steps",
+                "reproduced": bool(ok),
+                "note": "",
+                "comparison": _index(comps, "latent", "direct"),
+            }
+        )
         earlier = arms["latent"]["stabilisation_trial"] < arms["direct"]["stabilisation_trial"]
-        out.append({
-            "claim": "latent agents stabilise earlier than direct agents",
-            "thesis": f"latent ~{t['latent']}, direct ~{t['direct']}" if t else "latent earlier",
-            "ours": f"{stab('latent')}, {stab('direct')}", "reproduced": bool(earlier), "note": "",
-        })  # fmt: skip
+        out.append(
+            {
+                "claim": "latent agents stabilise earlier than direct agents",
+                "thesis": f"latent ~{t['latent']}, direct ~{t['direct']}" if t else "latent earlier",
+                "ours": f"{stab('latent')}, {stab('direct')}",
+                "reproduced": bool(earlier),
+                "note": "",
+                "comparison": _index(comps, "latent", "direct"),
+            }
+        )
         pre = arms["latent"].get("pre_latency")
         if pre and len(pre["mean"]) >= 20:
             first, last = float(np.mean(pre["mean"][:10])), float(np.mean(pre["mean"][-10:]))
             flat = abs(last - first) <= 0.1 * max(first, 1.0)
-            out.append({
-                "claim": "no visible learning during pre-exposure",
-                "thesis": "latency and success rate do not improve before the reward",
-                "ours": f"pre-exposure latency, first 10 trials {first:.0f}, last 10 {last:.0f} steps",
-                "reproduced": bool(flat), "note": "",
-            })  # fmt: skip
+            out.append(
+                {
+                    "claim": "no visible learning during pre-exposure",
+                    "thesis": "latency and success rate do not improve before the reward",
+                    "ours": f"pre-exposure latency, first 10 trials {first:.0f}, last 10 {last:.0f} steps",
+                    "reproduced": bool(flat),
+                    "note": "",
+                }
+            )
     if {"latent_st", "latent_tf"} <= set(arms):
         g = thesis.get("greedy_run", {})
         gs, gt = arms["latent_st"].get("greedy_run"), arms["latent_tf"].get("greedy_run")
         if gs and gt:
-            out.append({
-                "claim": "greedy runs from the start are longer after single-trial than time-fixed pre-exposure",
-                "thesis": f"{g.get('latent_st', '?')} vs {g.get('latent_tf', '?')} moves",
-                "ours": f"{_fmt(gs)} vs {_fmt(gt)} moves", "reproduced": bool((gs["mean"] or 0) > (gt["mean"] or 0)),
-                "note": "",
-            })  # fmt: skip
+            out.append(
+                {
+                    "claim": "greedy runs from the start are longer after single-trial than time-fixed "
+                    "pre-exposure",
+                    "thesis": f"{g.get('latent_st', '?')} vs {g.get('latent_tf', '?')} moves",
+                    "ours": f"{_fmt(gs)} vs {_fmt(gt)} moves",
+                    "reproduced": bool((gs["mean"] or 0) > (gt["mean"] or 0)),
+                    "note": "",
+                    "comparison": _index(comps, "latent_st", "latent_tf", "greedy run"),
+                }
+            )
         cs, ct = arms["latent_st"].get("cosine_to_target"), arms["latent_tf"].get("cosine_to_target")
         if cs and ct:
-            out.append({
-                "claim": "single-trial SR rows are closer to the target SR than time-fixed ones",
-                "thesis": "higher cosine similarity for ST (Fig. 37)",
-                "ours": f"{cs['mean']:.3f} vs {ct['mean']:.3f}", "reproduced": bool((cs["mean"] or 0) > (ct["mean"] or 0)),
-                "note": "",
-            })  # fmt: skip
+            out.append(
+                {
+                    "claim": "single-trial SR rows are closer to the target SR than time-fixed ones",
+                    "thesis": "higher cosine similarity for ST (Fig. 37)",
+                    "ours": f"{cs['mean']:.3f} vs {ct['mean']:.3f}",
+                    "reproduced": bool((cs["mean"] or 0) > (ct["mean"] or 0)),
+                    "note": "",
+                    "comparison": _index(comps, "latent_st", "latent_tf", "cosine to target"),
+                }
+            )
         c = _p(comps, "latent_st", "latent_tf")
         if c is not None:
             st, tf = arms["latent_st"]["mean_rewarded_latency"], arms["latent_tf"]["mean_rewarded_latency"]
-            out.append({
-                "claim": "single-trial pre-exposure learns faster than time-fixed",
-                "thesis": "ST drops and stabilises faster",
-                "ours": f"mean latency ST {_fmt(st)} vs TF {_fmt(tf)} steps",
-                "reproduced": bool((st["mean"] or 0) < (tf["mean"] or 0)), "note": "",
-            })  # fmt: skip
+            out.append(
+                {
+                    "claim": "single-trial pre-exposure learns faster than time-fixed",
+                    "thesis": "ST drops and stabilises faster",
+                    "ours": f"mean latency ST {_fmt(st)} vs TF {_fmt(tf)} steps",
+                    "reproduced": bool((st["mean"] or 0) < (tf["mean"] or 0)),
+                    "note": "",
+                    "comparison": _index(comps, "latent_st", "latent_tf"),
+                }
+            )
     if spec.name == "rewarded_tau":
         for name, e in arms.items():
-            out.append({
-                "claim": f"{name}: escape latency falls with training",
-                "thesis": thesis.get("claim", ""),
-                "ours": f"stabilises at {stab(name)}; all states known at trial "
-                f"{e['all_states_known_trial']['mean']} ({e['all_states_known_trial']['never']} never)",
-                "reproduced": bool(e["latency"]["mean"][-1] < e["latency"]["mean"][0]), "note": "",
-            })  # fmt: skip
+            out.append(
+                {
+                    "claim": f"{name}: escape latency falls with training",
+                    "thesis": thesis.get("claim", ""),
+                    "ours": f"stabilises at {stab(name)}; all states known at trial "
+                    f"{e['all_states_known_trial']['mean']} ({e['all_states_known_trial']['never']} never)",
+                    "reproduced": bool(e["latency"]["mean"][-1] < e["latency"]["mean"][0]),
+                    "note": "",
+                }
+            )
     return out

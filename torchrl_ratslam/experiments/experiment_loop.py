@@ -87,8 +87,8 @@ class ExperimentLoop(TrainingLoop):
         >>> from torchrl_ratslam.envs import BatchedMazeEnv
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl_ratslam.transforms import RatSLAMTransform
-        >>> spec = ExperimentSpec("latent_vs_direct", (Arm("latent", 1), Arm("direct")), trials=1, simulations=1,
-        ...                       snapshot_trials=(-1, 0, 1))
+        >>> arms = (Arm("latent", 1), Arm("direct"))
+        >>> spec = ExperimentSpec("doors", arms, trials=1, simulations=1, snapshot_trials=(-1, 0, 1))
         >>> maze = BatchedMazeEnv(batch_size=2, layout="blodgett", frames_per_step=2, max_steps=10)
         >>> maze.set_schedule(spec.unrewarded_trials().tolist())
         >>> env = TransformedEnv(maze, RatSLAMTransform("maze"))
@@ -116,7 +116,8 @@ class ExperimentLoop(TrainingLoop):
     ) -> None:
         if spec.num_streams != (env.batch_size[0] if len(env.batch_size) else 1):
             raise ValueError(
-                f"ExperimentLoop: the env has batch {tuple(env.batch_size)}, the spec needs {spec.num_streams} "
+                f"ExperimentLoop: the env has batch {tuple(env.batch_size)}, the spec needs "
+                f"{spec.num_streams} "
                 f"streams ({len(spec.arms)} arms x {spec.simulations} simulations)"
             )
         super().__init__(env, agent, policy, trials=spec.rows, start_trials=spec.start_rows(), **kwargs)
@@ -148,8 +149,9 @@ class ExperimentLoop(TrainingLoop):
         node, cell = node.reshape(-1, B).long().cpu(), cell.reshape(-1, B).long().cpu()
         stream = torch.arange(B).expand_as(node)
         ok = (node >= 0) & (node < self.max_nodes) & (cell >= 0) & (cell < self.num_cells)
-        self.visits.index_put_((stream[ok], node[ok], cell[ok]), torch.ones(int(ok.sum()), dtype=torch.int32),
-                               accumulate=True)  # fmt: skip
+        self.visits.index_put_(
+            (stream[ok], node[ok], cell[ok]), torch.ones(int(ok.sum()), dtype=torch.int32), accumulate=True
+        )
 
     def _snapshot(self, k: int, streams: torch.Tensor) -> None:
         """Snapshot ``k`` of ``streams (B,)`` bool (the agent's read-outs, see :func:`agent_snapshot`)."""
@@ -168,7 +170,9 @@ class ExperimentLoop(TrainingLoop):
         old = self.snapshots.get(key)
         if old is not None and all(o >= s for o, s in zip(old.shape[2:], shape, strict=True)):
             return old
-        size = shape if old is None else torch.Size(max(o, s) for o, s in zip(old.shape[2:], shape, strict=True))
+        size = (
+            shape if old is None else torch.Size(max(o, s) for o, s in zip(old.shape[2:], shape, strict=True))
+        )
         new = torch.full((K, B, *size), math.nan, dtype=torch.float32)
         if old is not None:
             new[(slice(None), slice(None), *(slice(0, o) for o in old.shape[2:]))] = old
@@ -217,8 +221,16 @@ class ExperimentLoop(TrainingLoop):
     def load_checkpoint_state(self, state: dict, files: dict | None = None) -> None:
         exp = state.get("experiment")
         where = f"checkpoint in {str(self.checkpoint_dir)!r}"
-        if not isinstance(exp, dict) or not {"success", "reached", "visits", "snapshot_taken", "snapshots"} <= set(exp):
-            raise CheckpointError(f"{where} holds no experiment records (was it written by a plain training run?)")
+        if not isinstance(exp, dict) or not {
+            "success",
+            "reached",
+            "visits",
+            "snapshot_taken",
+            "snapshots",
+        } <= set(exp):
+            raise CheckpointError(
+                f"{where} holds no experiment records (was it written by a plain training run?)"
+            )
         shapes = {
             "success": self.success.shape,
             "reached": self.reached.shape,
@@ -228,7 +240,9 @@ class ExperimentLoop(TrainingLoop):
         for key, shape in shapes.items():
             v = exp[key]
             if not isinstance(v, torch.Tensor) or v.shape != shape:
-                raise CheckpointError(f"{where}: experiment record {key!r} is missing or not of shape {tuple(shape)}")
+                raise CheckpointError(
+                    f"{where}: experiment record {key!r} is missing or not of shape {tuple(shape)}"
+                )
         super().load_checkpoint_state(state, files)
         self.success, self.reached = exp["success"].clone(), exp["reached"].clone()
         self.visits, self.snapshot_taken = exp["visits"].clone(), exp["snapshot_taken"].clone()

@@ -76,10 +76,22 @@ class _Maze:
 
     def draw(self, ax, values: np.ndarray, cmap: str = "viridis", vmin=None, vmax=None):
         """Cell ``values (n,)`` as an image over the maze; returns the image (for a colour bar)."""
-        ax.imshow(np.isnan(cells_on_grid(np.zeros(len(self.free)), self.free, self.shape)), cmap="Greys",
-                  extent=self.extent, origin="upper", vmin=0, vmax=1.6)  # fmt: skip
-        im = ax.imshow(cells_on_grid(values, self.free, self.shape), cmap=cmap, extent=self.extent, origin="upper",
-                       vmin=vmin, vmax=vmax)  # fmt: skip
+        ax.imshow(
+            np.isnan(cells_on_grid(np.zeros(len(self.free)), self.free, self.shape)),
+            cmap="Greys",
+            extent=self.extent,
+            origin="upper",
+            vmin=0,
+            vmax=1.6,
+        )
+        im = ax.imshow(
+            cells_on_grid(values, self.free, self.shape),
+            cmap=cmap,
+            extent=self.extent,
+            origin="upper",
+            vmin=vmin,
+            vmax=vmax,
+        )
         path = self.centres[self.optimal_path()]
         ax.plot(path[:, 0], path[:, 1], "--", color="w", lw=1.0, alpha=0.8)
         s, g = self.centres[self.start], self.centres[self.goals[0]]
@@ -177,13 +189,19 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
         log.warning("agent %s has no successor representation: no SR figures", summary["agent"])
     elif snaps:
         # ---- SR matrices (Fig. 33)
-        fig, axes = plt.subplots(len(spec.arms), len(snaps), figsize=(2.6 * len(snaps) + 0.6, 2.6 * len(spec.arms) + 0.5),
-                                 squeeze=False)  # fmt: skip
+        fig, axes = plt.subplots(
+            len(spec.arms),
+            len(snaps),
+            figsize=(2.6 * len(snaps) + 0.6, 2.6 * len(spec.arms) + 0.5),
+            squeeze=False,
+        )
         for i, arm in enumerate(spec.arms):
             for j, t in enumerate(snaps):
                 m = _arm_mean("sr", j, spec, arm.name, tables, cells, maze, matrix=True)
                 im = axes[i, j].imshow(m, cmap="magma", interpolation="nearest")
-                axes[i, j].set_title(f"{arm.name}, trial {t}" if t < spec.trials else f"{arm.name}, end", fontsize=9)
+                axes[i, j].set_title(
+                    f"{arm.name}, trial {t}" if t < spec.trials else f"{arm.name}, end", fontsize=9
+                )
                 axes[i, j].set_xlabel("successor state", fontsize=8)
                 axes[i, j].set_ylabel("state", fontsize=8)
                 cb = fig.colorbar(im, ax=axes[i, j], fraction=0.046)
@@ -197,22 +215,30 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
         picks = sorted(set(picks))
         rows_ = [(arm, s) for arm in spec.arms for s in spec.sr_rows if s < len(maze.order)]
         if rows_:
-            fig, axes = plt.subplots(len(rows_), len(picks), figsize=(3.2 * len(picks), 2.6 * len(rows_)), squeeze=False)
+            fig, axes = plt.subplots(
+                len(rows_), len(picks), figsize=(3.2 * len(picks), 2.6 * len(rows_)), squeeze=False
+            )
             for i, (arm, s) in enumerate(rows_):
                 for jj, j in enumerate(picks):
                     m = _arm_mean("sr", j, spec, arm.name, tables, cells, maze, matrix=True)
                     row = m[s][maze.state_of_cell]  # state values -> per cell
                     im = maze.draw(axes[i, jj], row, cmap="magma")
                     t = snaps[j]
-                    axes[i, jj].set_title(f"{arm.name}: SR row of state {s}, " + (f"trial {t}" if t < spec.trials else "end"),
-                                          fontsize=8)  # fmt: skip
+                    axes[i, jj].set_title(
+                        f"{arm.name}: SR row of state {s}, " + (f"trial {t}" if t < spec.trials else "end"),
+                        fontsize=8,
+                    )
                     fig.colorbar(im, ax=axes[i, jj], fraction=0.046).set_label("SR value", fontsize=7)
-            fig.suptitle(f"SR rows on the maze (mean over {S} simulations; dashed: optimal path)", fontsize=10)
+            fig.suptitle(
+                f"SR rows on the maze (mean over {S} simulations; dashed: optimal path)", fontsize=10
+            )
             fig.tight_layout()
             save(fig, "sr_rows.png")
     if "q" in tables and snaps:
         picks = sorted({j for j, t in enumerate(snaps) if t in (0, snaps[-1])})
-        fig, axes = plt.subplots(len(spec.arms), len(picks), figsize=(3.6 * len(picks), 2.8 * len(spec.arms)), squeeze=False)
+        fig, axes = plt.subplots(
+            len(spec.arms), len(picks), figsize=(3.6 * len(picks), 2.8 * len(spec.arms)), squeeze=False
+        )
         for i, arm in enumerate(spec.arms):
             for jj, j in enumerate(picks):
                 q = _arm_mean("q", j, spec, arm.name, tables, cells, maze, matrix=False)  # (states, A)
@@ -224,8 +250,17 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
                 ok = np.isfinite(qn).all(1)
                 ctr = maze.centres[maze.order[ok]]
                 vec = _ARROW[best[ok]] * 0.35 * maze.world.cell_size
-                ax.quiver(ctr[:, 0], ctr[:, 1], vec[:, 0], vec[:, 1], color="w", angles="xy", scale_units="xy",
-                          scale=1, width=0.008)  # fmt: skip
+                ax.quiver(
+                    ctr[:, 0],
+                    ctr[:, 1],
+                    vec[:, 0],
+                    vec[:, 1],
+                    color="w",
+                    angles="xy",
+                    scale_units="xy",
+                    scale=1,
+                    width=0.008,
+                )
                 t = snaps[j]
                 ax.set_title(f"{arm.name}: " + (f"trial {t}" if t < spec.trials else "end"), fontsize=9)
                 fig.colorbar(im, ax=ax, fraction=0.046).set_label("max Q, normalised", fontsize=7)
@@ -236,12 +271,20 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
         ("greedy_run", "greedy_runs.png", "greedy run from the start (moves)"),
         ("cosine_to_target", "cosine_similarity.png", "cosine similarity to the target SR"),
     ):
-        arms = [(n, e[key]) for n, e in summary["arms"].items() if key in e and e[key].get("mean") is not None]
+        arms = [
+            (n, e[key]) for n, e in summary["arms"].items() if key in e and e[key].get("mean") is not None
+        ]
         if not arms:
             continue
         fig, ax = plt.subplots(figsize=(1.6 * len(arms) + 2, 3.4))
         x = np.arange(len(arms))
-        ax.bar(x, [e["mean"] for _, e in arms], yerr=[e["sem"] or 0 for _, e in arms], capsize=4, color="tab:blue")
+        ax.bar(
+            x,
+            [e["mean"] for _, e in arms],
+            yerr=[e["sem"] or 0 for _, e in arms],
+            capsize=4,
+            color="tab:blue",
+        )
         ax.set_xticks(x, [n for n, _ in arms])
         ax.set_ylabel(ylabel)
         ax.set_title(f"at the reward onset, mean ± SEM over {S} simulations", fontsize=9)
@@ -252,7 +295,13 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
     from torchrl_ratslam.transforms import find_ratslam_transform
 
     x, y, _ = base.start_pose()
-    fig, ax = plot_experience_map(find_ratslam_transform(env), 0, world=maze.world, origin=(float(x), float(y)),
-                                  doors=maze.doors, label=f"{spec.arms[0].name}, simulation 0")  # fmt: skip
+    fig, ax = plot_experience_map(
+        find_ratslam_transform(env),
+        0,
+        world=maze.world,
+        origin=(float(x), float(y)),
+        doors=maze.doors,
+        label=f"{spec.arms[0].name}, simulation 0",
+    )
     save(fig, "experience_map.png")
     return written

@@ -113,7 +113,9 @@ class ExperimentSpec:
 
     def start_rows(self) -> torch.Tensor:
         """``(num_streams,)`` the row each stream starts at."""
-        return torch.tensor([self.max_pre - a.pre_trials for a in self.arms]).repeat_interleave(self.simulations)
+        return torch.tensor([self.max_pre - a.pre_trials for a in self.arms]).repeat_interleave(
+            self.simulations
+        )
 
     def unrewarded_trials(self) -> torch.Tensor:
         """``(num_streams,)`` pre-exposure trials of each stream (the maze's schedule)."""
@@ -158,7 +160,9 @@ def experiment_spec(cfg) -> ExperimentSpec:
     trials, snapshot trials outside the schedule, SR rows or starts that are not states of the maze)."""
     exp = cfg.get("experiment")
     if not isinstance(exp, Mapping) and not hasattr(exp, "keys"):
-        raise ValueError(f"experiment: expected a mapping (select one with +experiment=NAME, NAME in {list(EXPERIMENTS)})")
+        raise ValueError(
+            f"experiment: expected a mapping (select one with +experiment=NAME, NAME in {list(EXPERIMENTS)})"
+        )
     unknown = sorted(set(exp.keys()) - _KEYS)
     if unknown:
         raise ValueError(f"experiment: unknown key(s) {unknown}; expected some of {sorted(_KEYS)}")
@@ -169,7 +173,9 @@ def experiment_spec(cfg) -> ExperimentSpec:
     sims = _int("simulations", cfg.get("simulations"), 1)
     arms_cfg = exp.get("arms")
     if not arms_cfg or isinstance(arms_cfg, (str, bytes)):
-        raise ValueError(f"experiment.arms={arms_cfg!r}: expected a non-empty list of {{name, pre_trials, pre_design}}")
+        raise ValueError(
+            f"experiment.arms={arms_cfg!r}: expected a non-empty list of {{name, pre_trials, pre_design}}"
+        )
     arms = []
     for i, a in enumerate(arms_cfg):
         key = f"experiment.arms[{i}]"
@@ -195,7 +201,9 @@ def experiment_spec(cfg) -> ExperimentSpec:
     sr_rows = exp.get("sr_rows")
     tf_starts = exp.get("tf_starts")
     sr_rows = defaults["sr_rows"] if sr_rows is None else _int_list("experiment.sr_rows", sr_rows, 0)
-    tf_starts = defaults["tf_starts"] if tf_starts is None else _int_list("experiment.tf_starts", tf_starts, 0)
+    tf_starts = (
+        defaults["tf_starts"] if tf_starts is None else _int_list("experiment.tf_starts", tf_starts, 0)
+    )
     if not tf_starts:
         raise ValueError("experiment.tf_starts: expected at least one state")
     target = exp.get("target_arm")

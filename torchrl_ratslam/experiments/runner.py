@@ -62,11 +62,18 @@ def result_rows(spec: ExperimentSpec, lat, rew, known, success) -> list[dict]:
             if int(lat[r, b]) < 0:
                 continue
             t = spec.trial_of_row(r)
-            out.append({
-                "arm": arm, "simulation": sim, "trial": t, "phase": "pre" if t < 0 else "rewarded",
-                "escape_latency": int(lat[r, b]), "success": int(success[r, b]),
-                "reward": round(float(rew[r, b]), 6), "known_states": int(known[r, b]),
-            })  # fmt: skip
+            out.append(
+                {
+                    "arm": arm,
+                    "simulation": sim,
+                    "trial": t,
+                    "phase": "pre" if t < 0 else "rewarded",
+                    "escape_latency": int(lat[r, b]),
+                    "success": int(success[r, b]),
+                    "reward": round(float(rew[r, b]), 6),
+                    "known_states": int(known[r, b]),
+                }
+            )
     return out
 
 
@@ -90,7 +97,9 @@ def _info(cfg: DictConfig, spec: ExperimentSpec) -> dict:
     }
 
 
-def run_experiment(cfg: DictConfig, env, out: Path, loop_kwargs: dict, premap_log: dict | None = None) -> dict:
+def run_experiment(
+    cfg: DictConfig, env, out: Path, loop_kwargs: dict, premap_log: dict | None = None
+) -> dict:
     """Train the arms of ``cfg.experiment`` on ``env`` (built by :func:`torchrl_ratslam.train.build_env`
     with ``arms x simulations`` streams; pre-mapped by the caller when ``premap``) and write the outputs
     into ``out``; returns the summary. ``loop_kwargs``: the :class:`~torchrl_ratslam.experiments.training.
@@ -103,8 +112,12 @@ def run_experiment(cfg: DictConfig, env, out: Path, loop_kwargs: dict, premap_lo
     n_cells = base.num_free_cells
     bad = [s for s in spec.tf_starts if not 0 <= s < n_cells]
     if bad:
-        raise ValueError(f"experiment.tf_starts: states {bad} are not states of {cfg.env.layout} (0..{n_cells - 1})")
-    base.set_schedule(spec.unrewarded_trials().numpy(), spec.pre_designs(), [order[s] for s in spec.tf_starts])
+        raise ValueError(
+            f"experiment.tf_starts: states {bad} are not states of {cfg.env.layout} (0..{n_cells - 1})"
+        )
+    base.set_schedule(
+        spec.unrewarded_trials().numpy(), spec.pre_designs(), [order[s] for s in spec.tf_starts]
+    )
     started = time.perf_counter()
     loop = ExperimentLoop(
         env,
@@ -131,7 +144,9 @@ def run_experiment(cfg: DictConfig, env, out: Path, loop_kwargs: dict, premap_lo
     records = {k: v.contiguous() for k, v in tables.items()}
     records["snapshot_trials"] = torch.tensor(list(spec.snapshot_trials) or [0], dtype=torch.int64)
     tmp = out / (RECORDS_NAME + ".tmp")
-    save_file(records, str(tmp), metadata={"format": "torchrl_ratslam.experiment_records", "experiment": spec.name})
+    save_file(
+        records, str(tmp), metadata={"format": "torchrl_ratslam.experiment_records", "experiment": spec.name}
+    )
     tmp.replace(out / RECORDS_NAME)
     maze = {
         "next_cell": base.core.next_cell,
@@ -170,11 +185,16 @@ def printed_summary(summary: dict) -> str:
         lo, hi = e["stabilisation_ci"]
         lines.append(
             f"  {name:10s} mean escape latency over the rewarded trials {m['mean']:.1f} steps "
-            f"[{m['ci_low']:.1f}, {m['ci_high']:.1f}]; stabilises at trial {e['stabilisation_trial']} [{lo:.0f}, {hi:.0f}]"
+            f"[{m['ci_low']:.1f}, {m['ci_high']:.1f}]; stabilises at trial {e['stabilisation_trial']} "
+            f"[{lo:.0f}, {hi:.0f}]"
         )
     for c in summary["comparisons"]:
-        lines.append(f"  {c['a']} vs {c['b']} ({c['quantity']}): {c['test']} U = {c['U']:.1f}, p = {c['p']:.2g}")
+        lines.append(
+            f"  {c['a']} vs {c['b']} ({c['quantity']}): {c['test']} U = {c['U']:.1f}, p = {c['p']:.2g}"
+        )
     for f in summary["findings"]:
-        lines.append(f"  [{'reproduced' if f['reproduced'] else 'NOT reproduced'}] {f['claim']}: {f['ours']} (thesis: {f['thesis']})")
+        lines.append(
+            f"  [{'reproduced' if f['reproduced'] else 'NOT reproduced'}] {f['claim']}: {f['ours']} "
+            f"(thesis: {f['thesis']})"
+        )
     return "\n".join(lines)
-

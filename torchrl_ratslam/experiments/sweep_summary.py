@@ -116,6 +116,7 @@ class SweepSummary(Callback):
             log.exception("sweep summary: no hydra.sweep.dir in the config")
             return
         self._pending = None
+        atexit.unregister(self._at_exit)
         self.last = summarize_sweep(sweep, plots=self.plots)
 
     def _at_exit(self) -> None:

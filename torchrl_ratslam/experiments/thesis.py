@@ -23,14 +23,18 @@ THESIS: dict[str, dict[str, dict]] = {
     },
     "doors": {
         "blodgett": {"claim": "latent learning shows with doors; doors speed up both agents"},
-        "tolman": {"claim": "latent learning shows with doors; direct agents' latency falls faster than without"},
+        "tolman": {
+            "claim": "latent learning shows with doors; direct agents' latency falls faster than without"
+        },
     },
     "policies": {
         "blodgett": {"claim": "softmax and inhibition-greedy reach the goal sooner in pre-exposure"},
         "tolman": {"claim": "softmax and inhibition-greedy reach the goal sooner in pre-exposure"},
     },
     "rewarded_tau": {
-        "blodgett": {"claim": "tau 0.5 and 1.0 learn alike, tau 0.1 slower; lower tau knows all states later"},
+        "blodgett": {
+            "claim": "tau 0.5 and 1.0 learn alike, tau 0.1 slower; lower tau knows all states later"
+        },
         "tolman": {"claim": "tau 1.0 learns optimally around trial 15; lower tau knows all states later"},
     },
 }

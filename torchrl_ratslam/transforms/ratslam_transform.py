@@ -209,8 +209,8 @@ class RatSLAMTransform(Transform):
         self.pixels_key, self.odometry_key, self.dt_key = pixels_key, odometry_key, dt_key
         self.ranges_key, self.action_key, self.env_mask_key = ranges_key, action_key, env_mask_key
         self._num_actions_arg = num_actions  # None: read from the env's action spec
-        self.num_actions = num_actions if num_actions is not None else (
-            max(motion) + 1 if motion is not None else 4
+        self.num_actions = (
+            num_actions if num_actions is not None else (max(motion) + 1 if motion is not None else 4)
         )  # until the env's action spec says
         self.pixel_layout = pixel_layout  # None: read from the env (spec, transforms, declaration)
         self._layout: str | None = pixel_layout

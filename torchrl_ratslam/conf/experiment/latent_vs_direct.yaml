@@ -40,3 +40,6 @@ hydra:
   sweep:
     dir: multirun/${experiment.name}
     subdir: ${hydra:job.override_dirname}
+  callbacks:
+    sweep_summary:   # a -m sweep ends with results.md, sweep_summary.csv and figures in its sweep dir
+      _target_: torchrl_ratslam.experiments.sweep_summary.SweepSummary

@@ -1,6 +1,6 @@
 # @package hydra.launcher
 # Local parallel sweep points (pip install hydra-joblib-launcher):
-#   python -m torchrl_ratslam +experiment=tau_sweep -m hydra/launcher=joblib
+#   python -m torchrl_ratslam +experiment=latent_vs_direct -m hydra/launcher=joblib
 # Each point runs in its own loky worker process. joblib limits each worker to cpu_count() // n_jobs
 # torch/OpenMP threads (1 per job on a 2-core machine) unless OMP_NUM_THREADS is set; to force one torch
 # thread per job anywhere: OMP_NUM_THREADS=1 python -m torchrl_ratslam ... -m hydra/launcher=joblib

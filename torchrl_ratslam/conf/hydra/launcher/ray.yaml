@@ -1,7 +1,7 @@
 # @package hydra.launcher
 # Sweep points as Ray tasks (pip install hydra-ray-launcher): a local Ray started on this machine, or an
 # existing cluster with hydra.launcher.ray.init.address=auto (or ray://HOST:10001).
-#   python -m torchrl_ratslam +experiment=tau_sweep -m hydra/launcher=ray
+#   python -m torchrl_ratslam +experiment=latent_vs_direct -m hydra/launcher=ray
 # Fields are hydra_plugins.hydra_ray_launcher._config.RayLauncherConf's: ray.init goes to ray.init(),
 # ray.remote to ray.remote() of each point (its resources).
 _target_: hydra_plugins.hydra_ray_launcher.ray_launcher.RayLauncher

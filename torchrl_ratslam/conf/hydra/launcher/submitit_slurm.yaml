@@ -1,6 +1,6 @@
 # @package hydra.launcher
 # One SLURM job per sweep point, submitted as a job array (pip install hydra-submitit-launcher):
-#   python -m torchrl_ratslam +experiment=tau_sweep -m hydra/launcher=submitit_slurm \
+#   python -m torchrl_ratslam +experiment=latent_vs_direct -m hydra/launcher=submitit_slurm \
 #       hydra.launcher.partition=cpu hydra.launcher.timeout_min=120
 # Fields are hydra_plugins.hydra_submitit_launcher.config.SlurmQueueConf's; sbatch options without a
 # field go in additional_parameters (e.g. {mail-type: END}). Job logs: <sweep dir>/.submitit/<job id>/.
