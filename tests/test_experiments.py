@@ -43,7 +43,7 @@ def test_every_experiment_composes_with_the_thesis_defaults(name):
     cfg = compose_config([f"+experiment={name}"])
     spec = experiment_spec(cfg)
     assert spec.name == name and spec.simulations == 30 and spec.trials == 50
-    assert cfg.env.layout == "tolman" and cfg.resume is True
+    assert cfg.env.layout == "tolman" and cfg.resume == "auto"
     pre = {a.name: a.pre_trials for a in spec.arms}
     expected = {
         "rewarded_tau": {"direct": 0},
@@ -251,10 +251,11 @@ def test_a_sweep_restarted_after_a_crash_skips_finished_points_and_resumes_the_i
         assert got.read_bytes() == want.read_bytes(), point
 
 
+@pytest.mark.slow
 def test_the_two_backends_reach_the_same_conclusion(tmp_path):
-    """The compiled kernels and the torch path round floats differently, so single streams diverge; the
-    statistics over simulations must not: per arm, the 95 % intervals of the mean rewarded latency of the
-    two backends overlap, and both see the same ordering of the arms' means or both see no clear one."""
+    """The compiled kernels and the torch path round floats differently, so single streams can diverge;
+    the statistics over simulations must not: per arm, the 95 % intervals of the mean rewarded latency of
+    the two backends overlap (about 4 min on 2 cores, the torch path most of it: ``pytest -m slow``)."""
     args = [*SMALL[:-5], "simulations=6", "trials=6", "max_steps=25",
             "experiment.arms=[{name:latent,pre_trials:4},{name:direct}]", "experiment.snapshot_trials=[0]",
             "checkpoint_every=50", "progress=false", "plots=false"]  # fmt: skip

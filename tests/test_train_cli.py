@@ -97,7 +97,7 @@ def test_bad_config_names_the_key(tmp_path):
         ("seed=-1", "seed=-1: expected an integer >= 0"),
         ("simulations=2.5", "simulations=2.5: expected an integer"),
         ("simulations=true", "simulations=True: expected an integer"),
-        ("resume=maybe", "resume='maybe': expected true or false"),
+        ("resume=maybe", "resume='maybe': expected true, false or auto"),
         ("env.rewarded=nope", "MazeConfig.rewarded = 'nope': expected a bool"),
         ("env.step_reward=nan", "MazeConfig.step_reward = nan: expected a finite number"),
         ("transform.max_nodes=abc", "transform.max_nodes='abc': expected an integer >= 1"),
@@ -158,19 +158,29 @@ def test_resume_refuses_a_different_config_and_a_fresh_run_refuses_a_used_direct
 
 @pytest.mark.parametrize("module", ["torchrl_ratslam.train", "torchrl_ratslam"])  # the README main job
 def test_cli_module_runs(tmp_path, module):
+    # python -m torchrl_ratslam is the latent_vs_direct experiment: here a tiny one (1 pre-exposure trial)
+    small = ["simulations=1", "experiment.arms=[{name:latent,pre_trials:1},{name:direct}]"]
     cmd = [
         sys.executable,
         "-m",
         module,
         *FAST,
         "trials=1",
+        *(small if module == "torchrl_ratslam" else []),
         "plots=false",
         f"hydra.run.dir={tmp_path}",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "escape latency per trial" in proc.stdout
     assert (tmp_path / "results.csv").exists()
+    if module == "torchrl_ratslam":
+        assert (tmp_path / "summary.json").exists()
+        assert (
+            "latent vs direct (mean escape latency over the rewarded trials)"
+            in (tmp_path / "train.log").read_text()
+        )
+    else:
+        assert "escape latency per trial" in proc.stdout
 
 
 @pytest.fixture(scope="module")

@@ -119,7 +119,6 @@ _TOP_LEVEL = {
     "simulations": (int, 1),
     "trials": (int, 1),
     "checkpoint_every": (int, 1),
-    "resume": (bool, None),
     "premap": (bool, None),
     "progress": (bool, None),
     "plots": (bool, None),
@@ -163,6 +162,8 @@ def check_config(cfg: DictConfig) -> None:
 def check_top_level(cfg: DictConfig) -> None:
     """Refuse top-level values of the wrong type or range before any work, naming the key (``trials=abc``,
     ``seed=1.5`` or ``resume=maybe`` would otherwise be truncated, coerced or fail mid-run)."""
+    if cfg.get("resume") not in (True, False, "auto"):
+        raise ValueError(f"resume={cfg.get('resume')!r}: expected true, false or auto")
     for key, (kind, lo) in _TOP_LEVEL.items():
         v = cfg.get(key)
         name = "an integer" if kind is int else "true or false"
@@ -214,12 +215,18 @@ def run(
     ``overrides`` (the command line, recorded in the checkpoint for ``resume=true``) defaults to none.
     With an ``experiment`` group (``+experiment=NAME``) the run is that experiment's point
     (:mod:`torchrl_ratslam.experiments.runner`) and returns its summary dict; otherwise a
-    :class:`TrainResult`. ``resume=true`` in a directory without a run record starts afresh."""
+    :class:`TrainResult`. ``resume=auto`` (the experiments' setting) continues the run in ``out`` when
+    there is one and starts afresh otherwise; ``resume=true`` insists on a run to continue."""
     check_config(cfg)
     spec = experiment_spec(cfg) if cfg.get("experiment") is not None else None
+    threads = cfg.get("threads")
+    if threads is not None:
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"threads={threads!r}: expected null (torch's default) or an integer >= 1")
+        torch.set_num_threads(int(threads))
     out = Path(out_dir) if out_dir is not None else Path.cwd()
     config = OmegaConf.to_container(cfg, resolve=True)
-    resume = bool(cfg.resume) and (out / RUN_RECORD).exists()
+    resume = cfg.resume is True or (cfg.resume == "auto" and (out / RUN_RECORD).exists())
     if resume:
         diff = config_differences(read_run_record(out)["config"], config)
         if diff:
@@ -269,7 +276,7 @@ def build_loop(cfg: DictConfig, env: TransformedEnv, out: Path, resume: bool | N
     :func:`build_env`), logging and checkpointing into ``out``: what :func:`run` trains (benchmarks build
     the same loop through this)."""
     streams = int(env.batch_size[0]) if len(env.batch_size) else 1
-    kwargs = loop_arguments(cfg, streams, out, bool(cfg.resume) if resume is None else resume)
+    kwargs = loop_arguments(cfg, streams, out, cfg.resume is True if resume is None else resume)
     return TrainingLoop(env, trials=int(cfg.trials), **kwargs)
 
 
@@ -383,7 +390,8 @@ def main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     out = Path(hc.runtime.output_dir)
     overrides = [o for o in hc.overrides.task if o.split("=", 1)[0].lstrip("+~") != "resume"]
-    if cfg.get("resume") is True and (out / RUN_RECORD).exists():  # the run's own overrides, then today's
+    resuming = cfg.get("resume") is True or (cfg.get("resume") == "auto" and (out / RUN_RECORD).exists())
+    if resuming:  # the run's own overrides first, then today's
         cfg, overrides = resume_config(out, overrides)
     result = run(cfg, out, overrides=overrides)
     if isinstance(result, dict):  # an experiment: its summary was logged (console and train.log)

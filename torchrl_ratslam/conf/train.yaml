@@ -22,10 +22,11 @@ transform:
   view_frames: last     # last | all
   clear_on_reset: false
 checkpoint_every: 1     # trials
-resume: false           # continue from checkpoint.pt + map.safetensors in the run directory
+resume: false           # true: continue the run in the run directory; auto: continue it if there is one, else start
 logger: csv             # csv | tensorboard (pip install tensorboard)
 progress: true
 plots: true
+threads: null           # torch / numba threads of the run (null: torch's default); 1 per point with hydra/launcher=joblib
 hydra:
   job:
     chdir: false

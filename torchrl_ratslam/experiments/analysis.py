@@ -125,6 +125,7 @@ def _curve(values: np.ndarray, trials: np.ndarray) -> dict:
 
 
 def _fmt(s: dict) -> str:
+    """``mean [ci_low, ci_high]`` of a summary dict (``n/a`` without values, the mean alone for n = 1)."""
     if s.get("mean") is None:
         return "n/a"
     if s.get("ci_low") is None:

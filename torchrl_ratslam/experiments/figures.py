@@ -17,7 +17,7 @@ Agents without an SR (Dyna-Q, DQN) get no SR figures; the runner logs that inste
 Example:
     >>> import numpy as np
     >>> grid = cells_on_grid(np.array([1.0, 2.0]), np.array([[0, 0], [0, 1]]), (2, 2))
-    >>> np.isnan(grid[1]).all(), grid[0].tolist()
+    >>> bool(np.isnan(grid[1]).all()), grid[0].tolist()
     (True, [1.0, 2.0])
 """
 

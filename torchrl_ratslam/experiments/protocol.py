@@ -20,8 +20,8 @@ Example:
     ...         {"name": "latent", "pre_trials": 2}, {"name": "direct", "pre_trials": 0}]}}))
     >>> spec.rows, spec.start_rows().tolist(), spec.unrewarded_trials().tolist()
     (5, [0, 0, 2, 2], [2, 2, 0, 0])
-    >>> spec.sr_rows, spec.tf_starts
-    ((0, 10), (0, 8, 14, 19))
+    >>> spec.sr_rows, spec.tf_starts, spec.snapshot_trials   # null: first, onset, middle, last, end
+    ((0, 10), (0, 8, 14, 19), (-2, 0, 2, 3))
 """
 
 from __future__ import annotations
@@ -195,7 +195,10 @@ def experiment_spec(cfg) -> ExperimentSpec:
     if len(set(names)) != len(names):
         raise ValueError(f"experiment.arms: names must differ, got {names}")
     max_pre = max(a.pre_trials for a in arms)
-    snaps = _int_list("experiment.snapshot_trials", exp.get("snapshot_trials"), -max_pre, trials)
+    snaps = exp.get("snapshot_trials")
+    if snaps is None:  # the thesis's trials -50, 0, 24, 49 (Fig. 33) and the end, for any schedule
+        snaps = tuple(sorted({-max_pre, 0, max(trials // 2 - 1, 0), trials - 1, trials}))
+    snaps = _int_list("experiment.snapshot_trials", snaps, -max_pre, trials)
     layout = str(cfg.get("env", {}).get("layout", ""))
     defaults = MAZE_DEFAULTS.get(layout, {"sr_rows": (0,), "tf_starts": (0,)})
     sr_rows = exp.get("sr_rows")

@@ -46,7 +46,7 @@ __all__ = [
 
 RUN_RECORD = "run.json"
 #: keys a resumed run may change (more trials, output options); every other key must match the record
-RESUMABLE_CHANGES = ("trials", "checkpoint_every", "resume", "progress", "plots", "logger")
+RESUMABLE_CHANGES = ("trials", "checkpoint_every", "resume", "progress", "plots", "logger", "threads")
 _FORMAT = "torchrl_ratslam.run"
 
 

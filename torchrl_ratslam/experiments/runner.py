@@ -14,7 +14,7 @@ and writes into the run directory:
 * the figures of :mod:`~torchrl_ratslam.experiments.figures`, ``map.safetensors`` (the final maps),
   ``run.json``, ``train.log`` and the checkpoint.
 
-Runs are crash-safe: the experiment configs set ``resume: true`` and a run directory named by the
+Runs are crash-safe: the experiment configs set ``resume: auto`` and a run directory named by the
 overrides, so the same command again after a kill continues from the last checkpoint (a finished run
 only rewrites its outputs) and the CSV is byte-identical to an uninterrupted run's.
 
@@ -38,7 +38,7 @@ import torch
 from omegaconf import DictConfig
 from safetensors.torch import save_file
 
-from torchrl_ratslam.experiments.analysis import summarize_run
+from torchrl_ratslam.experiments.analysis import _fmt, summarize_run
 from torchrl_ratslam.experiments.checkpoint import atomic_write_text
 from torchrl_ratslam.experiments.experiment_loop import ExperimentLoop
 from torchrl_ratslam.experiments.protocol import ExperimentSpec, experiment_spec
@@ -181,12 +181,10 @@ def printed_summary(summary: dict) -> str:
         f"{summary['simulations']} simulations per arm, {summary.get('wall_s', 0):.0f} s):"
     ]
     for name, e in summary["arms"].items():
-        m = e["mean_rewarded_latency"]
         lo, hi = e["stabilisation_ci"]
         lines.append(
-            f"  {name:10s} mean escape latency over the rewarded trials {m['mean']:.1f} steps "
-            f"[{m['ci_low']:.1f}, {m['ci_high']:.1f}]; stabilises at trial {e['stabilisation_trial']} "
-            f"[{lo:.0f}, {hi:.0f}]"
+            f"  {name:10s} mean escape latency over the rewarded trials {_fmt(e['mean_rewarded_latency'])} "
+            f"steps; stabilises at trial {e['stabilisation_trial']} [{lo:.0f}, {hi:.0f}]"
         )
     for c in summary["comparisons"]:
         lines.append(

@@ -12,7 +12,7 @@ experiment:
   arms:
     - {name: latent, pre_trials: 50, pre_design: single_trial}
     - {name: direct, pre_trials: 0}
-  snapshot_trials: [-50, 0, 24, 49, 50]   # SR / Q kept at the start of these trials (50: after the last)
+  snapshot_trials: null   # SR / Q kept at the start of these trials; null: -50, 0, 24, 49, 50 (50: after the last)
   sr_rows: null                           # states drawn on the maze (null: blodgett 0, 10; tolman 0, 19)
   tf_starts: null                         # time-fixed start cycle (null: the thesis's, per maze)
   target_arm: null
@@ -22,7 +22,7 @@ trials: 50               # rewarded trials
 premap: true
 env:
   doors: true
-resume: true             # the same command continues a killed run (crash-safe)
+resume: auto             # the same command continues a killed run (crash-safe), or starts afresh
 checkpoint_every: 5
 policy:
   tau: null

@@ -14,7 +14,7 @@ experiment:
     - {name: latent_st, pre_trials: 50, pre_design: single_trial}
     - {name: latent_tf, pre_trials: 50, pre_design: time_fixed}
     - {name: direct, pre_trials: 0}
-  snapshot_trials: [-50, 0, 24, 49, 50]   # SR / Q kept at the start of these trials (50: after the last)
+  snapshot_trials: null   # SR / Q kept at the start of these trials; null: -50, 0, 24, 49, 50 (50: after the last)
   sr_rows: null                           # states drawn on the maze (null: blodgett 0, 10; tolman 0, 19)
   tf_starts: null                         # time-fixed start cycle (null: the thesis's, per maze)
   target_arm: direct
@@ -22,7 +22,7 @@ experiment:
 simulations: 30          # per arm
 trials: 50               # rewarded trials
 premap: true
-resume: true             # the same command continues a killed run (crash-safe)
+resume: auto             # the same command continues a killed run (crash-safe), or starts afresh
 checkpoint_every: 5
 policy:
   tau: null
