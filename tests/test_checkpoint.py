@@ -153,3 +153,6 @@ def test_csv_logs_lose_the_rows_after_the_checkpoint_and_torn_lines(tmp_path):
     assert f.read_text() == "0,1.5\n1,-2.0\n"
     trim_csv_logs(tmp_path, logged=0)
     assert f.read_text() == ""
+    f.write_text("trial,reward\n0,1.5\n1,-2.0\n2,3")  # the header stays
+    trim_csv_logs(tmp_path, logged=1)
+    assert f.read_text() == "trial,reward\n0,1.5\n"

@@ -104,6 +104,7 @@ def test_bad_config_names_the_key(tmp_path):
         ("transform.view_frames=first", "transform.view_frames='first': expected one of ('last', 'all')"),
         ("agent.seed=1.5", "agent.seed = 1.5: expected"),
         ("plots=1", "plots=1: expected true or false"),
+        ("threads=0", "threads=0: expected null (torch's default) or an integer >= 1"),
     ],
 )
 def test_top_level_values_are_parsed_strictly_before_any_work(tmp_path, override, message):

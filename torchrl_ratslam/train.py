@@ -34,11 +34,11 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import Compose, ExcludeTransform, TransformedEnv
-from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_ratslam.agents import build_agent, build_policy
 from torchrl_ratslam.agents.factory import build_memory, policy_config
 from torchrl_ratslam.experiments.checkpoint import has_checkpoint, read_checkpoint
+from torchrl_ratslam.experiments.csv_logs import HeaderCSVLogger
 from torchrl_ratslam.experiments.protocol import experiment_spec
 from torchrl_ratslam.experiments.run_record import (
     RESUMABLE_CHANGES,
@@ -331,8 +331,8 @@ def _run_log(out: Path):
 
 def _logger(kind: str, out: Path):
     """TorchRL logger for per-trial scalars: ``csv`` (default) or ``tensorboard`` (needs the package)."""
-    if kind == "csv":
-        return CSVLogger(exp_name="train", log_dir=str(out))
+    if kind == "csv":  # TorchRL's CSV logger, with a header line in each file
+        return HeaderCSVLogger(exp_name="train", log_dir=str(out))
     if kind == "tensorboard":
         try:
             from torchrl.record.loggers.tensorboard import TensorboardLogger

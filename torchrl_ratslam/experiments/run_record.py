@@ -138,10 +138,16 @@ def write_if_changed(path: Path, text: str) -> None:
 
 def trim_csv_logs(folder: Path, logged: int) -> None:
     """Drop the rows of step >= ``logged`` (and any torn last line) from TorchRL CSV scalar logs under
-    ``folder``: rows a killed run wrote after its last checkpoint, which the resumed run writes again."""
+    ``folder``: rows a killed run wrote after its last checkpoint, which the resumed run writes again.
+    A header line (``trial,<name>``, see :mod:`~torchrl_ratslam.experiments.csv_logs`) is kept."""
+    from torchrl_ratslam.experiments.csv_logs import STEP_COLUMN
+
     for path in sorted(folder.rglob("scalars/*.csv")):
         kept = []
-        for line in path.read_text().splitlines(keepends=True):
+        for i, line in enumerate(path.read_text().splitlines(keepends=True)):
+            if i == 0 and line.startswith(f"{STEP_COLUMN},") and line.endswith("\n"):
+                kept.append(line)
+                continue
             step, _, value = line.partition(",")
             try:
                 float(value)
