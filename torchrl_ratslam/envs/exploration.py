@@ -21,7 +21,36 @@ import numpy as np
 
 from .layouts import GridLayout
 
-__all__ = ["exploration_actions", "exploration_order"]
+__all__ = ["exploration_actions", "exploration_order", "goal_distances"]
+
+
+def goal_distances(next_cell, goals) -> np.ndarray:
+    """Fewest moves from every cell to a goal through ``next_cell (n, A)`` (the next cell of each cell
+    under each action; itself for a blocked move): BFS on the reversed moves, 0 at the goals, -1 where no
+    goal is reachable.
+
+    Example:
+        >>> goal_distances(np.array([[1, 0], [2, 0], [2, 1]]), [2]).tolist()   # a corridor 0 - 1 - 2
+        [2, 1, 0]
+    """
+    nxt = np.asarray(next_cell)
+    n = nxt.shape[0]
+    back: list[list[int]] = [[] for _ in range(n)]
+    for c in range(n):
+        for d in nxt[c]:
+            if int(d) != c:
+                back[int(d)].append(c)
+    dist = np.full(n, -1, dtype=np.int64)
+    queue = deque(int(g) for g in goals)
+    for g in queue:
+        dist[g] = 0
+    while queue:
+        u = queue.popleft()
+        for v in back[u]:
+            if dist[v] < 0:
+                dist[v] = dist[u] + 1
+                queue.append(v)
+    return dist
 
 
 def _reach_matrix(nxt: np.ndarray, ok: np.ndarray) -> np.ndarray:

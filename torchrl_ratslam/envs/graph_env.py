@@ -23,7 +23,6 @@ actions left, up, right, down.
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
+from .exploration import goal_distances
 from .layouts import ACTION_DELTAS, LAYOUTS, GridLayout
 from .run_state import RunState
 
@@ -288,24 +288,8 @@ class GraphEnv(RunState, EnvBase):
 
     def shortest_path_lengths(self) -> torch.Tensor:
         """(n,) int64: fewest steps from each node to a goal (0 at goals, -1 if no goal is reachable)."""
-        n = self.num_states
-        t = self.transitions.cpu().tolist()
-        back: list[list[int]] = [[] for _ in range(n)]
-        for s in range(n):
-            for s2 in t[s]:
-                if s2 != s:
-                    back[s2].append(s)
-        dist = [-1] * n
-        queue = deque(int(g) for g in torch.nonzero(self.goal_mask).reshape(-1).tolist())
-        for g in queue:
-            dist[g] = 0
-        while queue:
-            u = queue.popleft()
-            for v in back[u]:
-                if dist[v] < 0:
-                    dist[v] = dist[u] + 1
-                    queue.append(v)
-        return torch.tensor(dist, dtype=torch.int64)
+        goals = torch.nonzero(self.goal_mask).reshape(-1).tolist()
+        return torch.from_numpy(goal_distances(self.transitions.cpu().numpy(), goals))
 
     # ------------------------------------------------------------------ TorchRL API
     def _observation(self) -> dict[str, torch.Tensor]:

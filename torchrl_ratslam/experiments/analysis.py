@@ -25,39 +25,15 @@ Example:
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import torch
 
+from torchrl_ratslam.envs.exploration import goal_distances
 from torchrl_ratslam.experiments import stats
 from torchrl_ratslam.experiments.protocol import ExperimentSpec
 from torchrl_ratslam.experiments.thesis import THESIS
 
-__all__ = ["goal_distances", "greedy_run", "node_cells", "summarize_run", "cosine_to_target"]
-
-
-def goal_distances(next_cell: np.ndarray, goals) -> np.ndarray:
-    """Moves from every cell to the nearest goal through ``next_cell (n, A)`` (BFS on the reversed
-    moves; -1 where no goal is reachable)."""
-    n = next_cell.shape[0]
-    dist = np.full(n, -1, dtype=np.int64)
-    queue = deque()
-    for g in goals:
-        dist[int(g)] = 0
-        queue.append(int(g))
-    back = [[] for _ in range(n)]
-    for c in range(n):
-        for d in next_cell[c]:
-            if int(d) != c:
-                back[int(d)].append(c)
-    while queue:
-        u = queue.popleft()
-        for v in back[u]:
-            if dist[v] < 0:
-                dist[v] = dist[u] + 1
-                queue.append(v)
-    return dist
+__all__ = ["greedy_run", "node_cells", "summarize_run", "cosine_to_target"]
 
 
 def greedy_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray, start: int) -> int:

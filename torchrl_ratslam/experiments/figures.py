@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrl_ratslam.experiments.analysis import goal_distances, node_cells
+from torchrl_ratslam.envs.exploration import goal_distances
+from torchrl_ratslam.experiments.analysis import node_cells
 from torchrl_ratslam.experiments.protocol import ExperimentSpec
 
 __all__ = ["experiment_figures", "cells_on_grid"]
