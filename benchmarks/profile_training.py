@@ -183,6 +183,9 @@ def measure(
     overrides: list[str],
     run_steps: int,
     cprofile_steps: int,
+    cprofile_sort: str = "cumulative",
+    cprofile_lines: int = 25,
+    finished: int = 0,
 ) -> dict:
     """Warm up, time ``steps`` steps of the real loop at batch B; returns the measurement."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -209,6 +212,9 @@ def measure(
             try:
                 for _ in tqdm(range(warmup), desc=f"B={B} warm-up", unit="step", leave=False):
                     one_step()
+                if finished:  # the tail of a run: the first `finished` simulations are done and frozen
+                    loop.stats.done[:finished] = loop.trials
+                    loop._pause_finished()
                 done0 = int(loop.stats.done.sum())
                 timers.enabled = True
                 timers.reset()
@@ -228,7 +234,7 @@ def measure(
                         one_step()
                     prof.disable()
                     s = io.StringIO()
-                    pstats.Stats(prof, stream=s).sort_stats("cumulative").print_stats(25)
+                    pstats.Stats(prof, stream=s).sort_stats(cprofile_sort).print_stats(cprofile_lines)
                     prof_text = s.getvalue()
                 ck = []
                 for _ in range(3):
@@ -298,6 +304,16 @@ def main() -> None:
     )
     ap.add_argument("--cprofile", action="store_true", help="also profile --cprofile-steps steps (top 25)")
     ap.add_argument("--cprofile-steps", type=int, default=150)
+    ap.add_argument(
+        "--cprofile-sort", default="cumulative", help="pstats sort key (cumulative, tottime, ...)"
+    )
+    ap.add_argument("--cprofile-lines", type=int, default=25, help="rows of the cProfile table")
+    ap.add_argument(
+        "--finished",
+        type=int,
+        default=0,
+        help="mark this many simulations finished after warm-up (the tail of a run, where they are frozen)",
+    )
     ap.add_argument("--override", action="append", default=[], help="hydra override, e.g. premap=true")
     args = ap.parse_args()
     for name in ("steps", "warmup", "run_steps", "cprofile_steps"):
@@ -317,10 +333,23 @@ def main() -> None:
     )
     for B in args.batch:
         n_prof = args.cprofile_steps if args.cprofile else 0
-        m = measure(B, args.steps, args.warmup, args.override, args.run_steps, n_prof)
+        m = measure(
+            B,
+            args.steps,
+            args.warmup,
+            args.override,
+            args.run_steps,
+            n_prof,
+            args.cprofile_sort,
+            args.cprofile_lines,
+            args.finished,
+        )
         print_table(m, args.run_steps)
         if m["profile"]:
-            print(f"\n### cProfile, B = {B}, {args.cprofile_steps} steps (top 25 by cumulative time)\n")
+            print(
+                f"\n### cProfile, B = {B}, {args.cprofile_steps} steps "
+                f"(top {args.cprofile_lines} by {args.cprofile_sort})\n"
+            )
             print("```")
             print(m["profile"].strip())
             print("```")

@@ -64,7 +64,11 @@ def test_numba_replays_equal_torch_path(dtype, kw):
         out_fast = fast.learn(s, a, r, s2, term, active=active)
         rtol = 1e-10 if dtype == torch.float64 else 1e-5
         for key in ("loss_sr", "loss_reward"):
-            torch.testing.assert_close(out_fast[key], out_ref[key], rtol=rtol, atol=rtol)
+            torch.testing.assert_close(out_fast[key], out_ref[key], rtol=rtol, atol=rtol, equal_nan=True)
+            # a paused agent is not computed: NaN losses on both paths, finite ones for the others
+            assert torch.isnan(out_fast[key]).tolist() == (
+                [False] * 3 if active is None else [False, True, False]
+            )
     _assert_same_state(ref, fast, dtype)
     # agent 1 was inactive in 2 of 5 replays: its step counts show it (3 replays of 32 samples)
     assert fast.optimizer_reward.steps[:, 0].tolist() == [5.0, 3.0, 5.0]
@@ -92,12 +96,15 @@ def test_numba_skips_networks_without_samples_and_survives_growth():
 
 
 def test_numba_thread_split_and_reruns_are_bitwise_identical():
+    """Also with paused agents, where the split balances the active ones (agents 3 and 4 here)."""
     runs = []
-    for threads in (1, 2, 1):
+    masks = [None, torch.tensor([False, False, False, True, True]), None, torch.tensor([True] + [False] * 4)]
+    for threads in (1, 2, 1, 3):
         agent = DynaDSR(9, seed=0, batch_size=(5,), backend="numba")
-        for s, a, r, s2, term in _batches(5, 9, 32, 3, seed=4):
-            sr_numba.replay_numba(agent, s, a, r, s2, term, None, threads=threads)
+        for (s, a, r, s2, term), active in zip(_batches(5, 9, 32, 4, seed=4), masks, strict=True):
+            sr_numba.replay_numba(agent, s, a, r, s2, term, active, threads=threads)
         runs.append(agent.state_dict())
+    assert runs[0]["optimizer_reward.steps"][:, 0].tolist() == [3.0, 2.0, 2.0, 3.0, 3.0]
     for other in runs[1:]:
         for key, value in runs[0].items():
             assert torch.equal(value, other[key]), key

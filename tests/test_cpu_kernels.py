@@ -210,3 +210,65 @@ def test_parallel_pose_cell_frames_are_bitwise_serial(monkeypatch):
     for name in ("t0", "t1"):
         assert torch.equal(results[name][0], results["serial"][0])
         assert torch.equal(results[name][1], results["serial"][1])
+
+
+@pytest.mark.parametrize("many", [1, 8])
+def test_paused_pose_cell_streams_cost_nothing_and_stay_exact(many):
+    """Streams with ``active`` False keep their activity and centre bit for bit; the running streams get
+    exactly the numbers of a network that holds only them (the compiled engine steps only those), and the
+    tensor engine (which steps all and puts the paused ones back) agrees."""
+    cfg = RatSLAMConfig.from_preset("maze")
+    g = torch.Generator().manual_seed(11)
+    vt = torch.rand(10, 5, many, generator=g, dtype=torch.float64) * 1.5 * cfg.pc_cell_x_size
+    vr = (torch.rand(10, 5, many, generator=g, dtype=torch.float64) - 0.5) * 3 * cfg.pc_c_size_th
+    dt = torch.ones(5, many, dtype=torch.float64)
+    active = torch.tensor([True, False, True, False, True])
+    nets = {b: PoseCellNetwork(cfg, batch_size=5, dtype=torch.float64, backend=b) for b in ("numba", "torch")}
+    alone = PoseCellNetwork(cfg, batch_size=3, dtype=torch.float64, backend="numba")
+
+    def step(net, v, w, d, mask):
+        if many == 1:
+            net.step(v[:, 0], w[:, 0], d[:, 0], active=mask)
+        else:
+            net.step_many(v, w, d, active=mask)
+
+    for i in range(10):
+        if i == 4:  # pause after four steps of motion: the paused streams are away from their start
+            frozen = {b: (n.activity.clone(), n.centre.clone()) for b, n in nets.items()}
+        for n in nets.values():
+            step(n, vt[i], vr[i], dt, active if i >= 4 else None)
+        step(alone, vt[i, active], vr[i, active], dt[active], None)
+    for b, n in nets.items():
+        assert torch.equal(n.activity[~active], frozen[b][0][~active]), b
+        assert torch.equal(n.centre[~active], frozen[b][1][~active]), b
+    assert torch.equal(nets["numba"].activity[active], alone.activity)
+    assert torch.equal(nets["numba"].centre[active], alone.centre)
+    assert float((nets["numba"].activity - nets["torch"].activity).abs().max()) < 1e-12
+    assert float((nets["numba"].centre - nets["torch"].centre).abs().max()) < 1e-9
+
+
+def test_paused_local_view_streams_are_not_searched():
+    """``step_view(active=...)``: a paused stream reports no match (id -1, error inf, angle 0) and gains no
+    template; the running ones get the same result as an unpaused step, on both backends."""
+    cfg = RatSLAMConfig.from_preset("maze")
+    g = torch.Generator().manual_seed(3)
+    shape = (3, cfg.template_y_size, cfg.template_x_size)
+    views = [torch.rand(shape, generator=g, dtype=torch.float64) for _ in range(4)]
+    out = {}
+    for backend in ("numba", "torch"):
+        paused, full = (LocalViewCells(cfg, 3, backend=backend, dtype=torch.float64) for _ in range(2))
+        for v in views:  # four templates per stream
+            paused.step_view(v)
+            full.step_view(v)
+        seen = views[2].roll(5, dims=2)  # a turned copy of template 2: matched with an angle
+        active = torch.tensor([True, False, True])
+        out[backend] = paused.step_view(seen, active=active)
+        ref = full.step_view(seen)
+        assert paused.num_templates.tolist() == [4, 4, 4]
+        o = out[backend]
+        assert o["template_id"].tolist() == [2, -1, 2]
+        assert o["vt_error"][1] == math.inf and o["vt_rad"][1] == 0.0
+        for key in ("template_id", "vt_rad", "vt_error"):
+            assert torch.equal(o[key][active], ref[key][active]), (backend, key)
+    for key in ("template_id", "vt_rad", "vt_error", "new_template"):
+        assert torch.equal(out["numba"][key], out["torch"][key]), key

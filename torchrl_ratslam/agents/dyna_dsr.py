@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -293,7 +294,9 @@ class DynaDSR(NodeAgent):
         """One replay update from (B, K) transitions (online step, then soft target update).
 
         ``node``, ``action``, ``reward``, ``next_node``, ``terminal``: ``(B, K)`` (``B = 1`` for one
-        unbatched agent); ``action`` in ``[0, num_actions)`` (else ``ValueError``, on both paths)."""
+        unbatched agent); ``action`` in ``[0, num_actions)`` (else ``ValueError``, on both paths).
+        ``active (B,)``: agents with False are left unchanged and report NaN losses (the compiled path
+        does not compute them at all)."""
         node, action, reward, next_node, terminal = self._check_transitions(
             node, action, reward, next_node, terminal
         )
@@ -320,6 +323,8 @@ class DynaDSR(NodeAgent):
             tgt.sr_flat.lerp_(sr, self.tau)
         else:
             tgt.sr_flat.lerp_(sr, (self.tau * act.to(sr.dtype)).view(-1, 1, 1))
+            nan = torch.full_like(loss_sr, math.nan)
+            loss_sr, loss_rw = torch.where(act, loss_sr, nan), torch.where(act, loss_rw, nan)
         return {"loss_sr": loss_sr, "loss_reward": loss_rw}
 
     # ------------------------------------------------------------------ read-outs

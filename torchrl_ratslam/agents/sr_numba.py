@@ -605,7 +605,7 @@ def _named_blocks(blocks):
 def _replay_agents(batch, blocks, losses, lay, settings):
     """One replay of every agent of ``batch`` (:data:`Transitions`) on ``blocks`` (:data:`AgentBlocks`,
     updated in place); per-agent losses into ``losses`` (:data:`Losses`). Takes them as :func:`plain`
-    tuples (fields in the named tuples' order)."""
+    tuples (fields in the named tuples' order). Inactive agents are skipped whole (losses NaN)."""
     batch, blocks, losses = Transitions(*batch), _named_blocks(blocks), Losses(*losses)
     lay, settings = KernelLayout(*lay), ReplaySettings(*settings)
     n_agents, k_n = batch.node.shape
@@ -613,6 +613,10 @@ def _replay_agents(batch, blocks, losses, lay, settings):
     buf = _train_buffers(blocks, k_n, lay)
     fwd = _forward_buffers(blocks.sr, n_actions, k_n, lay)
     for b in range(n_agents):
+        if not batch.active[b]:  # a paused agent: nothing is computed, its losses are NaN
+            losses.sr[b] = np.nan
+            losses.reward[b] = np.nan
+            continue
         n_distinct = _distinct_next_states(batch.next_node[b], buf)
         _target_pass(blocks.target_sr[b], blocks.reward[b, 0], lay, buf, fwd, n_distinct, settings.fast_tanh)
         _td_targets(b, batch, buf, fwd, n_distinct, n_actions, settings)
@@ -740,8 +744,9 @@ def replay_numba(agent, node, action, reward, next_node, terminal, active, threa
 
     node, action, next_node: (B, K) int64; reward: (B, K); terminal: (B, K) bool; active: (B,) bool or
     None. Updates the online blocks, the Adam moments and step counts, and the target blocks in place.
-    ``threads > 1`` splits the agents into that many contiguous ranges run concurrently (same numbers).
-    Returns ``(loss_sr (B,), loss_rw (B,))``.
+    ``threads > 1`` splits the agents into that many contiguous ranges, with equal numbers of active
+    agents, run concurrently (same numbers). Inactive agents are not computed at all.
+    Returns ``(loss_sr (B,), loss_rw (B,))``, NaN for the inactive agents.
     """
     nets, loss = agent.networks, agent.loss_module
     opt_sr, opt_rw = agent.optimizer_sr, agent.optimizer_reward
@@ -768,11 +773,13 @@ def replay_numba(agent, node, action, reward, next_node, terminal, active, threa
     def run(lo: int, hi: int) -> None:
         _replay_agents(*_agents((batch, blocks, losses), lo, hi), layout, settings)
 
-    threads = max(1, min(int(threads), b))
+    running = np.flatnonzero(batch[5])  # the active agents, in order
+    threads = max(1, min(int(threads), b, running.shape[0]))
     if threads == 1:
         _replay_agents(batch, blocks, losses, layout, settings)
-    else:
-        cuts = [b * i // threads for i in range(threads + 1)]
+    else:  # contiguous ranges holding equal numbers of active agents
+        n = running.shape[0]
+        cuts = [0] + [int(running[n * i // threads]) for i in range(1, threads)] + [b]
         futures = [_pool().submit(run, cuts[i], cuts[i + 1]) for i in range(threads)]
         for f in futures:
             f.result()

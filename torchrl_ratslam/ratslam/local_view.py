@@ -337,14 +337,25 @@ class LocalViewCells:
         """
         return self._match_checked(self._check_view(view, "LocalViewCells.match"))
 
-    def _match_checked(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`match` of a view that passed :meth:`_check_view`."""
+    def _match_checked(
+        self, view: torch.Tensor, active: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`match` of a view that passed :meth:`_check_view`; streams with ``active (B,)`` False
+        report no match (id -1, error ``inf``, angle 0), and the compiled kernel does not search for them
+        (a batch whose finished streams are paused pays only for its running ones)."""
         T = int(self.num_templates.max())
         if not T:
             return self._no_match()
         if self.backend == "numba":
-            return self._match_numba(view)
-        return self._match_tensors(view, T)
+            return self._match_numba(view, active)
+        best, err, rad = self._match_tensors(view, T)
+        if active is None:
+            return best, err, rad
+        return (
+            torch.where(active, best, torch.full_like(best, -1)),
+            torch.where(active, err, torch.full_like(err, math.inf)),
+            torch.where(active, rad, torch.zeros_like(rad)),
+        )
 
     def _check_view(self, view, where: str) -> torch.Tensor:
         """``view`` on this module's device and in its dtype, or ``TypeError`` / ``ValueError`` naming it."""
@@ -394,16 +405,22 @@ class LocalViewCells:
         return torch.where(matched, rad.to(self.dtype), torch.zeros_like(rad, dtype=self.dtype))
 
     # ------------------------------------------------------------------------- match: numba kernel
-    def _match_numba(self, view: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _match_numba(
+        self, view: torch.Tensor, active: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`match` by :func:`cpu_kernels.local_view.best_matches`: the last template seen
         (``current_id``) or, when it does not match, one pass over the templates for the least column
         bound gives an upper bound of the best error; a second pass computes the exact errors of the
         templates whose bound allows a match or a win. The working arrays are sized by the template
-        geometry (:meth:`_kernel_arrays`)."""
+        geometry (:meth:`_kernel_arrays`). Only the ``active (B,)`` streams (default all) are searched; the
+        others report id -1, error ``inf`` and angle 0."""
         B = self.num_streams
         scratch, near, state = self._kernel_arrays()
-        ints = np.empty((3, B), np.int64)
-        reals = np.empty((2, B), self._limits.dtype)
+        ints = np.zeros((3, B), np.int64)
+        ints[0] = -1
+        reals = np.zeros((2, B), self._limits.dtype)
+        reals[0] = math.inf
+        streams = np.arange(B, dtype=np.int64) if active is None else active.nonzero()[:, 0].numpy()
         cur_prof = view.mean(dim=1)  # (B, tx): the column means, as in the lower-bound bank
         cur_mean = view.mean(dim=(1, 2))
         unmatched = lv_kernels.best_matches(
@@ -419,6 +436,7 @@ class LocalViewCells:
             self._near_rel,
             scratch,
             (ints, reals, near),
+            np.ascontiguousarray(streams, dtype=np.int64),
         )
         tmpl, err, rad = torch.from_numpy(ints[0]), torch.from_numpy(reals[0]), torch.from_numpy(reals[1])
         if unmatched and near.shape[1]:
@@ -686,7 +704,7 @@ class LocalViewCells:
         view = self._check_view(view, where)
         allow_create = self._check_mask(allow_create, "allow_create", where)
         active = self._check_mask(active, "active", where)
-        best_id, err, rad = self._match_checked(view)
+        best_id, err, rad = self._match_checked(view, active)
         create = best_id < 0
         if allow_create is not None:
             create = create & allow_create

@@ -309,14 +309,7 @@ class PoseCellNetwork:
         ``pc_max_cells_per_frame`` cells (default ``pc_dim_xy``) is clipped to it, with a one-time
         warning (:meth:`_cells`): a frame costs constant time whatever the odometry."""
         trans, rot = self._cells(vtrans, vrot, dt)
-        if active is not None and not bool(active.all()):
-            old_a, old_c = self.activity, self.centre
-            self._run(trans[:, None], rot[:, None])
-            act = active.to(self.device)
-            self.activity = torch.where(act[:, None, None, None], self.activity, old_a)
-            self.centre = torch.where(act[:, None], self.centre, old_c)
-            return self.centre
-        return self._run(trans[:, None], rot[:, None])
+        return self._run(trans[:, None], rot[:, None], active)
 
     def step_many(
         self, vtrans: torch.Tensor, vrot: torch.Tensor, dt: torch.Tensor, active: torch.Tensor | None = None
@@ -325,20 +318,38 @@ class PoseCellNetwork:
 
         Gives exactly the state of ``F`` calls of :meth:`step`; the packet centre is read out only after
         the last frame (a frame whose activity dies re-seeds at the centre of its input, as :meth:`step`
-        does). Returns the final centre ``(B, 3)``."""
-        if active is not None and not bool(active.all()):
-            for f in range(vtrans.shape[1]):
-                self.step(vtrans[:, f], vrot[:, f], dt[:, f], active=active)
-            return self.centre
+        does). Returns the final centre ``(B, 3)``. Streams with ``active`` (B,) False keep their state."""
         trans, rot = self._cells(vtrans, vrot, dt)
-        return self._run(trans, rot)
+        return self._run(trans, rot, active)
 
-    def _run(self, trans: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
-        """The frames of ``trans``, ``rot (B, F)`` (float64 cells), then the packet read-out."""
+    def _run(
+        self, trans: torch.Tensor, rot: torch.Tensor, active: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The frames of ``trans``, ``rot (B, F)`` (float64 cells), then the packet read-out; streams with
+        ``active (B,)`` False keep their activity and centre. The compiled engine steps only the active
+        streams; the tensor engine steps all and puts the inactive ones back (:meth:`_run_masked`)."""
         if trans.shape[1] == 0:
             return self.centre
+        if active is not None and not bool(active.all()):
+            return self._run_masked(trans, rot, active.to(self.device))
         centre = self._engine.advance(trans, rot)
         self.centre = self._engine.centre(self.activity) if centre is None else centre
+        self._centre_stale = False
+        return self.centre
+
+    def _run_masked(self, trans: torch.Tensor, rot: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        """:meth:`_run` for the ``active (B,)`` streams only: one call of the engine's
+        ``advance_streams`` where it can leave streams out (the compiled one: the paused streams of a batch
+        cost nothing), else frame by frame on all streams, putting the inactive ones back after each."""
+        centre = self._engine.advance_streams(trans, rot, active)
+        if centre is None:
+            for f in range(trans.shape[1]):
+                old_a, old_c = self.activity, self.centre
+                self._run(trans[:, f : f + 1], rot[:, f : f + 1])
+                self.activity = torch.where(active[:, None, None, None], self.activity, old_a)
+                self.centre = torch.where(active[:, None], self.centre, old_c)
+            return self.centre
+        self.centre = centre
         self._centre_stale = False
         return self.centre
 
@@ -679,6 +690,14 @@ class _TensorEngine:
             net._centre_stale = True  # a re-seed in the next frame reads the centre of its input
         return None
 
+    def advance_streams(
+        self, trans: torch.Tensor, rot: torch.Tensor, active: torch.Tensor
+    ) -> torch.Tensor | None:
+        """:meth:`advance` of the ``active (B,)`` streams only, returning the centre after the frames
+        (inactive streams: unchanged); ``None`` where the engine cannot leave streams out (this one: the
+        caller steps all streams and puts the inactive ones back)."""
+        return None
+
     def block(
         self, block: torch.Tensor, trans: torch.Tensor, rot: torch.Tensor, th_index: torch.Tensor
     ) -> torch.Tensor | None:
@@ -728,20 +747,34 @@ class _NumbaEngine(_TensorEngine):
         self._params, self._injection = tuple(self.params), tuple(self.injection)
 
     def advance(self, trans: torch.Tensor, rot: torch.Tensor) -> torch.Tensor | None:
-        net = self.net
-        if net._use_sparse():
+        if self.net._use_sparse():
             return super().advance(trans, rot)
+        return self._kernel_frames(trans, rot, np.arange(self.net.num_streams, dtype=np.int64))
+
+    def advance_streams(
+        self, trans: torch.Tensor, rot: torch.Tensor, active: torch.Tensor
+    ) -> torch.Tensor | None:
+        if self.net._use_sparse():
+            return None
+        return self._kernel_frames(trans, rot, active.nonzero()[:, 0].numpy())
+
+    def _kernel_frames(self, trans: torch.Tensor, rot: torch.Tensor, streams: np.ndarray) -> torch.Tensor:
+        """The full-grid frames of the ``streams`` (int64 indices) by one kernel call; the others keep
+        their activity and centre. Returns the centre ``(B, 3)``."""
+        net = self.net
         P = net.activity.contiguous().clone()
         centre = net.centre.clone()
-        cpu_kernels.run_pose_cell_frames(
-            cpu_kernels.threads_for(net.num_streams),
-            P.numpy(),
-            centre.numpy(),
-            trans.contiguous().numpy(),
-            rot.contiguous().numpy(),
-            self._params,
-            bool(net._centre_stale),
-        )
+        if streams.shape[0]:
+            cpu_kernels.run_pose_cell_frames(
+                cpu_kernels.threads_for(int(streams.shape[0])),
+                P.numpy(),
+                centre.numpy(),
+                trans.contiguous().numpy(),
+                rot.contiguous().numpy(),
+                self._params,
+                bool(net._centre_stale),
+                np.ascontiguousarray(streams, dtype=np.int64),
+            )
         net.activity = P
         return centre
 

@@ -336,6 +336,7 @@ def best_matches(
     near_rel,
     scratch,
     result,
+    streams,
 ):
     """The local-view match of ``B`` streams, exhaustive in effect, in a working set that does not grow
     with the number of templates (:class:`MatchScratch`).
@@ -355,7 +356,9 @@ def best_matches(
     :class:`MatchResult` (all as plain tuples); ``views (B, ty, tx)``, ``templates (B, T, ty, tx)``,
     ``means (B, T)``, ``prof (B, T, R, w)`` (the lower-bound bank), ``cur_prof (B, tx)``, ``cur_mean (B,)``
     and ``hints (B,)`` int64 (-1: none); ``slack`` absolute, ``near_rel`` relative (float64). Returns the
-    number of unmatched streams with a finite bound (their near-least pairs are listed when ``M > 0``)."""
+    number of unmatched streams with a finite bound (their near-least pairs are listed when ``M > 0``).
+    Only the streams listed in ``streams`` (int64 indices) are searched; the caller fills the results of
+    the others."""
     geom = MatchGeometry(*geom)
     scratch = MatchScratch(*scratch)
     result = MatchResult(*result)
@@ -366,7 +369,8 @@ def best_matches(
     inv = cb.dtype.type(1.0 / w)
     pre, thr = limits[0], limits[1]
     unmatched = 0
-    for b in range(views.shape[0]):
+    for i in range(streams.shape[0]):
+        b = streams[i]
         _profile_table(cur_prof[b], geom, qt)
         if geom.panoramic:
             _view_table(views[b], geom, scratch.table)

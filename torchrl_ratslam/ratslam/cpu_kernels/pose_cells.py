@@ -505,7 +505,7 @@ def _stream_frames(P, centre, trans, rot, net, stale):
 
 
 @jit
-def pose_cell_frames(activity, centre, trans, rot, net, stale):
+def pose_cell_frames(activity, centre, trans, rot, net, stale, streams):
     """``F`` full-grid pose-cell frames for ``B`` streams, in place.
 
     Args:
@@ -516,19 +516,25 @@ def pose_cell_frames(activity, centre, trans, rot, net, stale):
         net: :class:`AttractorParams` with ``heading_w (2, 3, 2, TH)`` (see :func:`_translate`).
         stale: the stored centre is out of date (recompute it before it is needed for a re-seed).
 
+        streams: ``(S,)`` int64, the streams to step (in any order, each once); the others are left
+            exactly as they are (their ``trans`` / ``rot`` rows are not read). A batch whose finished
+            streams are paused costs only its running ones.
+
     A stream whose activity dies (total <= 0 after global inhibition) restarts with one unit at the
     rounded centre of its activity before that frame, as the torch path does."""
     net = AttractorParams(*net)
-    for b in range(activity.shape[0]):
+    for i in range(streams.shape[0]):
+        b = streams[i]
         _stream_frames(activity[b], centre[b], trans[b], rot[b], net, stale)
 
 
 @jit_parallel
-def pose_cell_frames_parallel(activity, centre, trans, rot, net, stale):
+def pose_cell_frames_parallel(activity, centre, trans, rot, net, stale, streams):
     """:func:`pose_cell_frames` with the streams spread over numba's threads. Each stream is computed
     whole by one thread, so the result does not depend on the thread count or scheduling."""
     net = AttractorParams(*net)
-    for b in prange(activity.shape[0]):
+    for i in prange(streams.shape[0]):
+        b = streams[i]
         _stream_frames(activity[b], centre[b], trans[b], rot[b], net, stale)
 
 
