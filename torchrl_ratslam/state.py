@@ -532,6 +532,35 @@ class StreamState(Mapping):
         self.tensors[count_name] = total
         return mine.clone()
 
+    def take_streams(self, other: StreamState, mask: torch.Tensor) -> None:
+        """Replace the streams in ``mask (B,)`` bool by ``other``'s, every field (slot dimensions grow to
+        the larger of the two; padding takes the field's fill value); the other streams keep theirs.
+        ``other`` must have the same spec and stream count (a multisession merge builds the merged
+        state of the merging streams in ``other``).
+
+        Example:
+            >>> spec = StateSpec("Demo", {"x": Field(("B", "N")), "n": Field(("B",), "int64", count_of="N")},
+            ...                  slots={"N": "n"})
+            >>> a, b = spec.allocate(2, {"N": 1}), spec.allocate(2, {"N": 3})
+            >>> b["x"][:] = 7.0; b["n"][:] = 3
+            >>> a.take_streams(b, torch.tensor([False, True]))
+            >>> a["n"].tolist(), a["x"].tolist()
+            ([0, 3], [[0.0, 0.0, 0.0], [7.0, 7.0, 7.0]])
+        """
+        if other.spec is not self.spec or other.num_streams != self.num_streams:
+            raise ValueError(f"{self.spec.owner}: take_streams needs a state of the same spec and batch size")
+        m = mask.to(self.device, torch.bool).reshape(self.num_streams)
+        for dim in self.spec.slots:
+            self.grow(dim, other.size(dim))
+        for k, f in self.spec.fields.items():
+            src = other.tensors[k].to(self.device)
+            for axis, d in enumerate(f.shape):
+                if d in self.spec.slots:
+                    src = grow_to(src, axis, self.tensors[k].shape[axis], f.fill)
+            dst = self.tensors[k].clone()
+            dst[m] = src[m].to(dst.dtype)
+            self.tensors[k] = dst
+
 
 def state_fields(spec: StateSpec):
     """Class decorator: every field of ``spec`` becomes a property reading and assigning

@@ -12,7 +12,9 @@ Example:
 from torchrl_ratslam.ratslam.config import OPENRATSLAM_SEMANTICS, PRESETS, RatSLAMConfig
 from torchrl_ratslam.ratslam.examples import example_config_path
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap, MapAction
+from torchrl_ratslam.ratslam.icp import ICPResult, icp, map_rmse
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
+from torchrl_ratslam.ratslam.merge import MergeEvent, Multisession, merge_into
 from torchrl_ratslam.ratslam.pose_cells import PoseCellNetwork
 from torchrl_ratslam.ratslam.slam import RatSLAM
 from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
@@ -21,11 +23,17 @@ __all__ = [
     "OPENRATSLAM_SEMANTICS",
     "PRESETS",
     "ExperienceMap",
+    "ICPResult",
     "MapAction",
     "LocalViewCells",
+    "MergeEvent",
+    "Multisession",
     "PoseCellNetwork",
     "RatSLAM",
     "RatSLAMConfig",
     "VisualOdometry",
     "example_config_path",
+    "icp",
+    "map_rmse",
+    "merge_into",
 ]
