@@ -579,12 +579,6 @@ def test_merged_links_agree_with_the_merged_poses(vt_rad):
         assert pos < 1e-9 and facing < 1e-9
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="merge.py COMPATIBLE_KEYS checks the grid and template size only: templates preprocessed "
-    "differently (crop, vt_normalisation, patch normalisation) are compared as if alike, and cells of "
-    "another pc_cell_x_size are mixed with this session's",
-)
 @pytest.mark.parametrize(
     "key, value",
     [("vt_normalisation", 0.5), ("vt_patch_normalise", 1), ("image_crop_x_max", 40), ("pc_cell_x_size", 0.5)],
