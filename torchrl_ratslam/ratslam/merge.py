@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDict
 
 from ..angles import wrap_angle
 from .slam import RatSLAM
@@ -356,8 +357,6 @@ class Multisession:
         out = self.slam.step_flat(image, vtrans, vrot, dt, **kwargs)
         out = self._merge_new(out)
         bs = tuple(self.slam.batch_size)
-        from tensordict import TensorDict
-
         return TensorDict(
             {k: v.reshape(bs + tuple(v.shape[1:])) for k, v in out.items()},
             batch_size=bs,
