@@ -1,11 +1,26 @@
 """Tours: geometry of the paths, odometry derived from poses, sessions, rat trajectories."""
 
+import math
+
 import numpy as np
 import pytest
 
 from torchrl_ratslam.envs import Tour, rat_data_path
 
 SMALL = dict(height=16, width=64)
+
+
+def test_figure_eight_turns_each_loop_its_own_way():
+    t = Tour.figure_eight(laps=1.0, fps=4.0, height=8, width=32)
+    th = np.unwrap(t.poses[:, 2])
+    # one loop counter-clockwise, the other clockwise: no net turn over a lap, a full turn each way
+    assert abs(th[-1] - th[0]) < 0.05
+    assert th.max() - th.min() == pytest.approx(2 * math.pi, abs=0.15)
+    assert t.poses[0, :2].tolist() == [3.5, 3.0] and t.poses[0, 2] == pytest.approx(math.pi / 2)
+    assert t.poses[:, 0].min() < 1.2 and t.poses[:, 0].max() > 7.3  # both rectangles are driven
+    length = np.hypot(*np.diff(t.poses[:, :2], axis=0).T).sum()
+    assert 24.0 < length < 28.0  # 11 m + 17 m of rectangle sides, less the rounded corners
+    assert np.allclose(t.dead_reckoning()[:, :2], t.poses[:, :2], atol=1e-6)  # exact odometry
 
 
 def test_ellipse_geometry_speed_and_turning():

@@ -300,38 +300,45 @@ class Tour:
         if direction not in ("ccw", "cw"):
             raise ValueError(f"direction must be 'ccw' or 'cw', got {direction!r}")
         _check_positive(laps=laps, speed=speed, fps=fps, corner_radius=corner_radius)
-        x0, y0, x1, y1 = FIGURE_EIGHT_LOOPS[loop]
-        corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
-        if direction == "cw":
-            corners = corners[::-1]
-        # densely sampled closed polygon, corners rounded by a circular moving average
-        res = 0.005
-        seg = [
-            np.linspace(
-                corners[i],
-                corners[(i + 1) % 4],
-                int(np.ceil(np.linalg.norm(corners[(i + 1) % 4] - corners[i]) / res)),
-                endpoint=False,
-            )
-            for i in range(4)
-        ]
-        ring = np.concatenate(seg, axis=0)
-        k = max(1, int(corner_radius / res))
-        kernel = np.ones(2 * k + 1) / (2 * k + 1)
-        padded = np.concatenate([ring[-k:], ring, ring[:k]], axis=0)
-        ring = np.stack([np.convolve(padded[:, i], kernel, mode="valid") for i in range(2)], axis=1)
-        n = ring.shape[0]
-        start = int(round(start_fraction * n)) % n
-        idx = (start + np.arange(int(round(laps * n)) + 1)) % n
-        pts = ring[idx]
-        d = np.roll(ring, -1, axis=0) - np.roll(ring, 1, axis=0)
-        th0 = float(np.arctan2(d[idx[0], 1], d[idx[0], 0]))
-        obstacles = [
-            [[1.6, 2.1], [2.9, 2.1], [2.9, 3.9], [1.6, 3.9]],
-            [[4.3, 1.6], [6.7, 1.6], [6.7, 4.4], [4.3, 4.4]],
-        ]
-        world = World.room([[0, 0], [8.5, 0], [8.5, 6.0], [0, 6.0]], obstacles=obstacles, seed=seed)
+        ring = _rounded_ring(_loop_corners(loop, direction), corner_radius)
+        pts, th0 = _walk_ring(ring, start_fraction, laps)
+        world = _lab_world(seed)
         return cls._from_path(world, pts, th0, speed, fps, f"lab_{loop}_{direction}", render_kwargs)
+
+    @classmethod
+    def figure_eight(
+        cls,
+        laps: float = 1.0,
+        start_fraction: float = 0.0,
+        speed: float = 0.3,
+        fps: float = 10.0,
+        corner_radius: float = 0.4,
+        seed: int = 0,
+        **render_kwargs,
+    ) -> Tour:
+        """Lab Tour: laps of the whole figure-eight, the 'small' rectangle counter-clockwise and then the
+        'large' one clockwise, in the room of :meth:`rectangle_loop`. A lap starts half-way up the line
+        x = 3.5 that both rectangles share (both go up it, so the path is smooth there), then
+        ``start_fraction`` of a lap further on; corners are rounded with ``corner_radius``.
+
+        Example::
+
+            >>> t = Tour.figure_eight(laps=0.05, fps=2.0, height=8, width=32)
+            >>> t.name, [round(float(v), 2) for v in t.poses[0]]
+            ('lab_eight', [3.5, 3.0, 1.57])
+        """
+        _check_positive(laps=laps, speed=speed, fps=fps, corner_radius=corner_radius)
+        x_join = FIGURE_EIGHT_LOOPS["small"][2]
+        join = np.array([x_join, 0.5 * (FIGURE_EIGHT_LOOPS["small"][1] + FIGURE_EIGHT_LOOPS["small"][3])])
+        waypoints = []
+        for loop, direction in (("small", "ccw"), ("large", "cw")):
+            corners = _loop_corners(loop, direction)
+            # from the middle of the shared line up to its top end, then round the rectangle back to it
+            first = int(np.argmax(np.where(np.isclose(corners[:, 0], x_join), corners[:, 1], -np.inf)))
+            waypoints += [join, *corners[(first + np.arange(4)) % 4]]
+        ring = _rounded_ring(np.array(waypoints), corner_radius)
+        pts, th0 = _walk_ring(ring, start_fraction, laps)
+        return cls._from_path(_lab_world(seed), pts, th0, speed, fps, "lab_eight", render_kwargs)
 
     @classmethod
     def rat(
@@ -524,3 +531,49 @@ def _check_positive(**kwargs) -> None:
     for k, v in kwargs.items():
         if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
             raise ValueError(f"{k} must be a positive number, got {v!r}")
+
+
+def _loop_corners(loop: str, direction: str) -> np.ndarray:
+    """The four corners ``(4, 2)`` of a figure-eight rectangle in driving order, from the bottom-left."""
+    x0, y0, x1, y1 = FIGURE_EIGHT_LOOPS[loop]
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+    return corners[::-1].copy() if direction == "cw" else corners
+
+
+def _rounded_ring(waypoints: np.ndarray, corner_radius: float, res: float = 0.005) -> np.ndarray:
+    """The closed polygon through ``waypoints (K, 2)`` sampled every ``res`` m, its corners rounded by a
+    circular moving average over ``2 * corner_radius``."""
+    k_pts = waypoints.shape[0]
+    seg = [
+        np.linspace(
+            waypoints[i],
+            waypoints[(i + 1) % k_pts],
+            max(1, int(np.ceil(np.linalg.norm(waypoints[(i + 1) % k_pts] - waypoints[i]) / res))),
+            endpoint=False,
+        )
+        for i in range(k_pts)
+    ]
+    ring = np.concatenate(seg, axis=0)
+    k = max(1, int(corner_radius / res))
+    kernel = np.ones(2 * k + 1) / (2 * k + 1)
+    padded = np.concatenate([ring[-k:], ring, ring[:k]], axis=0)
+    return np.stack([np.convolve(padded[:, i], kernel, mode="valid") for i in range(2)], axis=1)
+
+
+def _walk_ring(ring: np.ndarray, start_fraction: float, laps: float) -> tuple[np.ndarray, float]:
+    """``laps`` around the closed ``ring`` from ``start_fraction`` of it: the points and the start's
+    tangent direction (rad)."""
+    n = ring.shape[0]
+    start = int(round(start_fraction * n)) % n
+    idx = (start + np.arange(int(round(laps * n)) + 1)) % n
+    d = np.roll(ring, -1, axis=0) - np.roll(ring, 1, axis=0)
+    return ring[idx], float(np.arctan2(d[idx[0], 1], d[idx[0], 0]))
+
+
+def _lab_world(seed: int) -> World:
+    """The Lab Tour room: 8.5 m x 6 m with the two blocks inside the figure-eight's rectangles."""
+    obstacles = [
+        [[1.6, 2.1], [2.9, 2.1], [2.9, 3.9], [1.6, 3.9]],
+        [[4.3, 1.6], [6.7, 1.6], [6.7, 4.4], [4.3, 4.4]],
+    ]
+    return World.room([[0, 0], [8.5, 0], [8.5, 6.0], [0, 6.0]], obstacles=obstacles, seed=seed)
