@@ -9,7 +9,7 @@ Example:
     torch.Size([4])
 """
 
-from torchrl_ratslam.ratslam.config import OPENRATSLAM_SEMANTICS, PRESETS, RatSLAMConfig
+from torchrl_ratslam.ratslam.config import OPENRATSLAM_SEMANTICS, PER_STREAM_KEYS, PRESETS, RatSLAMConfig
 from torchrl_ratslam.ratslam.examples import example_config_path
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap, MapAction
 from torchrl_ratslam.ratslam.icp import ICPResult, icp, map_rmse
@@ -21,6 +21,7 @@ from torchrl_ratslam.ratslam.visual_odometry import VisualOdometry
 
 __all__ = [
     "OPENRATSLAM_SEMANTICS",
+    "PER_STREAM_KEYS",
     "PRESETS",
     "ExperienceMap",
     "ICPResult",

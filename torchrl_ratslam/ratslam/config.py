@@ -28,9 +28,18 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from torchrl_ratslam.config_fields import check_fields, choice_field, config_field
 
-__all__ = ["RatSLAMConfig", "PRESETS", "OPENRATSLAM_SEMANTICS"]
+__all__ = [
+    "RatSLAMConfig",
+    "PRESETS",
+    "OPENRATSLAM_SEMANTICS",
+    "PER_STREAM_KEYS",
+    "check_stream_params",
+    "stream_values",
+]
 
 
 _field = config_field  # the package's one declaration style (torchrl_ratslam.config_fields)
@@ -477,3 +486,109 @@ OPENRATSLAM_SEMANTICS: dict[str, str] = {
     "exp_relaxation": "gauss_seidel",
     "exp_first_experience": "odometry",
 }
+
+
+#: The parameters that may take one value per stream in one batched RatSLAM (``RatSLAM(config,
+#: batch_size=B, stream_params={key: B values})`` or ``RatSLAM.from_configs``): a population of
+#: parameter sets runs as the B streams of one RatSLAM. Every other parameter shapes the state (grid and
+#: template sizes) or the code path, so it is one value for all streams.
+PER_STREAM_KEYS: tuple[str, ...] = (
+    "vt_match_threshold",
+    "pc_vt_inject_energy",
+    "exp_delta_pc_threshold",
+    "pc_cell_x_size",
+    "vtrans_scaling",
+    "vtrans_max",
+)
+
+
+def check_stream_params(
+    config: RatSLAMConfig,
+    stream_params: Any,
+    num_streams: int,
+    where: str = "RatSLAM",
+    batch_shape: tuple[int, ...] | None = None,
+) -> dict[str, np.ndarray]:
+    """Validated per-stream parameters: ``{key: (num_streams,) float64 array}`` (fresh copies), keys in
+    :data:`PER_STREAM_KEYS` order; ``{}`` for ``None``.
+
+    ``stream_params`` maps a key of :data:`PER_STREAM_KEYS` to ``num_streams`` values (a list, numpy
+    array or tensor of the flattened batch, or of ``batch_shape``) or to one scalar (the same value for
+    every stream). Each value must pass the :class:`RatSLAMConfig` check of its field (it is tried as
+    ``config.replace(key=value)``); NaN is refused. Errors are ``ValueError`` naming ``where`` and the key.
+
+    Example:
+        >>> cfg = RatSLAMConfig()
+        >>> check_stream_params(cfg, {"vt_match_threshold": [0.02, 0.05]}, 2)["vt_match_threshold"].tolist()
+        [0.02, 0.05]
+        >>> check_stream_params(cfg, {"exp_loops": [1, 2]}, 2)
+        Traceback (most recent call last):
+        ...
+        ValueError: RatSLAM: stream_params key 'exp_loops' cannot vary per stream; allowed keys: ...
+    """
+    if stream_params is None:
+        return {}
+    if not hasattr(stream_params, "keys") or not hasattr(stream_params, "__getitem__"):
+        raise ValueError(
+            f"{where}: stream_params must be a mapping from keys of PER_STREAM_KEYS to values, got "
+            f"{type(stream_params).__name__}"
+        )
+    for key in stream_params.keys():
+        if key not in PER_STREAM_KEYS:
+            raise ValueError(
+                f"{where}: stream_params key {key!r} cannot vary per stream; allowed keys: "
+                f"{list(PER_STREAM_KEYS)}"
+            )
+    out: dict[str, np.ndarray] = {}
+    for key in PER_STREAM_KEYS:
+        if key in stream_params:
+            out[key] = _stream_array(config, key, stream_params[key], num_streams, where, batch_shape)
+    return out
+
+
+def _stream_array(
+    config: RatSLAMConfig, key: str, value: Any, n: int, where: str, batch_shape: tuple[int, ...] | None
+) -> np.ndarray:
+    """One key's ``(n,)`` float64 values, checked (see :func:`check_stream_params`)."""
+    name = f"stream_params[{key!r}]"
+    if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor, without importing torch here
+        value = value.detach().cpu().numpy()
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {name} = {value!r}: expected numbers ({e})") from None
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{where}: {name} has dtype {arr.dtype}: expected real numbers")
+    arr = arr.astype(np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    elif arr.shape != (n,) and not (batch_shape is not None and arr.shape == tuple(batch_shape)):
+        raise ValueError(
+            f"{where}: {name} has shape {arr.shape}: expected {n} values (one per stream) or a scalar"
+        )
+    arr = np.ascontiguousarray(arr.reshape(n))
+    for b in range(n):
+        if math.isnan(arr[b]):
+            raise ValueError(f"{where}: {name}[{b}] is NaN: expected a number")
+    for v in np.unique(arr):
+        try:
+            config.replace(**{key: float(v)})
+        except ValueError as e:
+            b = int(np.flatnonzero(arr == v)[0])
+            raise ValueError(f"{where}: {name}[{b}]: {e}") from None
+    return arr
+
+
+def stream_values(
+    config: RatSLAMConfig, stream_params: dict[str, np.ndarray], key: str, n: int
+) -> np.ndarray:
+    """``(n,)`` float64 values of ``key`` per stream: ``stream_params[key]`` (validated by
+    :func:`check_stream_params`) or ``config``'s value for every stream.
+
+    Example:
+        >>> stream_values(RatSLAMConfig(), {}, "vtrans_max", 3).tolist()
+        [20.0, 20.0, 20.0]
+    """
+    if key in stream_params:
+        return stream_params[key]
+    return np.full(n, float(getattr(config, key)))

@@ -17,7 +17,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from torchrl_ratslam.angles import wrap_angle
 from torchrl_ratslam.ratslam import cpu_kernels
-from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.config import RatSLAMConfig, check_stream_params, stream_values
 from torchrl_ratslam.ratslam.cpu_kernels.experience_map import MapAction
 from torchrl_ratslam.state import Field, StateSpec, state_fields
 
@@ -129,6 +129,7 @@ class ExperienceMap:
         capacity: int = 64,
         link_capacity: int = 128,
         backend: str = "auto",
+        stream_params: dict | None = None,
     ) -> None:
         if not isinstance(config, RatSLAMConfig):
             raise ValueError(f"ExperienceMap: config must be a RatSLAMConfig, got {type(config).__name__}")
@@ -142,6 +143,13 @@ class ExperienceMap:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.backend = cpu_kernels.resolve_backend(backend, self.device, "ExperienceMap")
+        self.stream_params = check_stream_params(config, stream_params, batch_size, "ExperienceMap")
+        # the creation threshold: the config's float, or (B,) per stream in the map's dtype (a float is
+        # rounded to it by the comparisons, so one stream's entry acts exactly as its float)
+        self._thr: float | torch.Tensor = float(config.exp_delta_pc_threshold)
+        if "exp_delta_pc_threshold" in self.stream_params:
+            thr = self.stream_params["exp_delta_pc_threshold"].copy()
+            self._thr = torch.from_numpy(thr).to(self.device, dtype)
         self._init_capacity = capacity
         self._rule_constants: tuple | None = None
         # MapAction -> (new experience, loop closure), read by indexing (two flags in one op)
@@ -379,7 +387,7 @@ class ExperienceMap:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(action, target)`` per stream: the :class:`MapAction` and the experience current afterwards
         (``num_exps`` for a new one); the tensor form of the kernels' ``decide``."""
-        thr = float(self.config.exp_delta_pc_threshold)
+        thr = self._thr
         cur, n_exps = self.current, self.num_exps
         has_cur = cur >= 0
         has_tpl, best_any, best_other, best_other_d, delta_cur = self._nearest_of_template(pc, vt, pc_rad)
@@ -542,7 +550,7 @@ class ExperienceMap:
         if self._rule_constants is None:  # RuleConstants; the config never changes
             self._rule_constants = (
                 np.array([c.pc_dim_xy, c.pc_dim_xy, c.pc_dim_th], dtype=np.float64),
-                float(c.exp_delta_pc_threshold),
+                stream_values(c, self.stream_params, "exp_delta_pc_threshold", self.num_streams).copy(),
                 self._initial_th(),
                 c.exp_view_angle == "injection",
                 c.exp_first_experience == "odometry",

@@ -10,7 +10,10 @@ tensor of the file (symbolic shape, dtype, bounds and meaning, from the modules'
 ``checksum`` (SHA-256 of the tensors: a damaged file is refused), and requires every declared state
 field to be present. Version 2 files also carry ``backend`` (``"numba"`` or ``"torch"``) and
 ``metadata_checksum`` (SHA-256 of the metadata entries that rebuild the map, :data:`CHECKED_METADATA`);
-files written before those two were added lack them and load as before. **1** (read, never written)
+files written before those two were added lack them and load as before. A map of a RatSLAM with
+per-stream parameters (``RatSLAM(..., stream_params=...)``) also carries ``stream_params``, a JSON object
+``{key: [one value per stream]}`` (covered by ``metadata_checksum`` when present; maps without them, and
+files written before it existed, have none). **1** (read, never written)
 lacks ``fields``; fields declared after it (``pose_cells.vt_delta_rad``) load at their default values.
 
 Reading checks the whole file before anything is built (:func:`read_map_file`): the safetensors header
@@ -49,7 +52,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from torchrl_ratslam import __version__
-from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.config import RatSLAMConfig, check_stream_params
 
 __all__ = [
     "CHECKED_METADATA",
@@ -70,8 +73,10 @@ FORMAT_VERSION = 2
 #: Versions this package reads.
 READABLE_VERSIONS = (1, 2)
 #: The metadata entries that rebuild the map, covered by ``metadata_checksum`` (the others are the
-#: format's own: ``format``, ``format_version``, ``package_version``, ``fields``, ``checksum``).
+#: format's own: ``format``, ``format_version``, ``package_version``, ``fields``, ``checksum``), and
+#: ``stream_params``, covered too where a file has it (so that older files keep their checksums).
 CHECKED_METADATA = ("backend", "batch_size", "config", "dtype", "extra", "image_shape", "pose_cell_method")
+_OPTIONAL_CHECKED = ("stream_params",)
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _BACKENDS = ("numba", "torch")
 _POSE_CELL_METHODS = ("auto", "full")
@@ -158,6 +163,7 @@ def metadata_checksum(meta: dict[str, str]) -> str:
     """SHA-256 over the :data:`CHECKED_METADATA` entries of ``meta`` (a missing entry counts as absent):
     the map files' ``metadata_checksum``, which makes a damaged config or batch size a clear error."""
     covered = {k: meta.get(k) for k in CHECKED_METADATA}
+    covered.update({k: meta[k] for k in _OPTIONAL_CHECKED if k in meta})
     return hashlib.sha256(json.dumps(covered, sort_keys=True).encode()).hexdigest()
 
 
@@ -188,6 +194,11 @@ def save_ratslam(
         "extra": json.dumps(extra_metadata or {}, sort_keys=True),
         "fields": json.dumps(slam.state_fields(), sort_keys=True),
     }
+    stream_params = getattr(slam, "stream_params", None)
+    if stream_params:  # float64 values as JSON numbers: repr round-trips them exactly
+        meta["stream_params"] = json.dumps(
+            {k: [float(x) for x in v.reshape(-1).tolist()] for k, v in stream_params.items()}, sort_keys=True
+        )
     tensors = {**slam.state_dict(), **extra_tensors}
     meta["checksum"] = tensors_checksum(tensors)
     meta["metadata_checksum"] = metadata_checksum(meta)
@@ -346,11 +357,25 @@ def _decode(where: str, meta: dict[str, str]) -> dict[str, Any]:
         not isinstance(fields, dict) or not all(isinstance(v, str) for v in fields.values())
     ):
         raise ValueError(f"{where}: metadata 'fields' is not a JSON object of descriptions")
+    batch_size = _sizes(
+        where, "batch_size", _json(where, meta, "batch_size"), None, "a list of positive integers"
+    )
+    stream_params = None
+    if "stream_params" in meta:
+        sp = _json(where, meta, "stream_params")
+        if not isinstance(sp, dict) or not all(
+            isinstance(v, list) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+            for v in sp.values()
+        ):
+            raise ValueError(f"{where}: metadata 'stream_params' is not a JSON object of number lists")
+        try:
+            stream_params = check_stream_params(config, sp, int(math.prod(batch_size)), "RatSLAM")
+        except ValueError as e:
+            raise ValueError(f"{where}: metadata 'stream_params': {e}") from None
     return {
         "config": config,
-        "batch_size": _sizes(
-            where, "batch_size", _json(where, meta, "batch_size"), None, "a list of positive integers"
-        ),
+        "batch_size": batch_size,
+        "stream_params": stream_params or None,
         "dtype": _DTYPES[dtype],
         "image_shape": image_shape,
         "pose_cell_method": _choice(where, meta, "pose_cell_method", _POSE_CELL_METHODS, "auto"),
@@ -387,7 +412,8 @@ def _check_against_metadata(where: str, tensors: dict[str, torch.Tensor], f: dic
 
 def read_map_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """``(tensors, fields)`` of a map file written by :func:`save_ratslam`, all validated: the CPU tensors
-    and the decoded metadata ``config`` (a :class:`RatSLAMConfig`), ``batch_size``, ``dtype``,
+    and the decoded metadata ``config`` (a :class:`RatSLAMConfig`), ``batch_size``, ``stream_params``
+    (``{key: (B,) float64 array}``, or ``None`` in maps without per-stream parameters), ``dtype``,
     ``image_shape``, ``pose_cell_method``, ``backend`` (``None`` in files written before it was recorded)
     and ``extra`` (the extra metadata). The file format only:
     :meth:`RatSLAM.load <torchrl_ratslam.ratslam.RatSLAM.load>` builds the map from them.

@@ -74,7 +74,7 @@ import torch
 import torch.nn.functional as F
 
 from torchrl_ratslam.ratslam import cpu_kernels
-from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.config import RatSLAMConfig, check_stream_params, stream_values
 from torchrl_ratslam.ratslam.cpu_kernels import local_view as lv_kernels
 from torchrl_ratslam.state import Field, StateSpec, state_fields
 
@@ -165,6 +165,9 @@ class LocalViewCells:
         batch_size: number of independent streams B.
         device, dtype: storage device and precision.
         capacity: initial template capacity per stream (doubles when full).
+        stream_params: optional per-stream ``vt_match_threshold`` (``{"vt_match_threshold": B values}``,
+            see :func:`~torchrl_ratslam.ratslam.config.check_stream_params`): each stream matches, and
+            pre-filters by ``vt_match_threshold + 0.005``, with its own threshold.
 
     State (:data:`STATE_SPEC`, in :attr:`state`, each field also an attribute): ``templates (B, T,
     ty, tx)``, ``num_templates (B,)``, ``current_id (B,)`` and, rebuilt from the templates rather than
@@ -189,6 +192,7 @@ class LocalViewCells:
         dtype: torch.dtype = torch.float32,
         capacity: int = 64,
         backend: str = "auto",
+        stream_params: dict | None = None,
     ) -> None:
         if int(batch_size) < 1:
             raise ValueError(f"LocalViewCells: batch_size={batch_size}, expected >= 1")
@@ -196,6 +200,8 @@ class LocalViewCells:
         self.num_streams = int(batch_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
+        self.stream_params = check_stream_params(config, stream_params, self.num_streams, "LocalViewCells")
+        self._thresholds()
         self.backend = cpu_kernels.resolve_backend(backend, self.device, "LocalViewCells")
         ty, tx = config.template_y_size, config.template_x_size
         self.shift = config.vt_shift_match
@@ -208,6 +214,26 @@ class LocalViewCells:
         sizes = {"T": max(1, int(capacity)), "ty": ty, "tx": tx, "R": R, "w": w}
         self.state = STATE_SPEC.allocate(self.num_streams, sizes, dtype, self.device)
         self._kernel_setup()
+
+    def _thresholds(self) -> None:
+        """The match threshold, the mean pre-filter limit (``+ 0.005``) and the candidate limit (``+
+        _LB_SLACK``) of the tensor path: Python floats (one for all streams, as the config's), or ``(B,)``
+        tensors in the storage dtype with per-stream ``vt_match_threshold`` (a Python float is rounded to
+        the storage dtype by every comparison, so one stream's tensor entry acts exactly as its float)."""
+        if "vt_match_threshold" not in self.stream_params:
+            thr = self.config.vt_match_threshold
+            self._thr, self._pre, self._thr_slack = thr, thr + 0.005, thr + _LB_SLACK
+            return
+        thr = self.stream_params["vt_match_threshold"]
+
+        def as_tensor(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a)).to(self.device, self.dtype)
+
+        self._thr, self._pre, self._thr_slack = (
+            as_tensor(thr),
+            as_tensor(thr + 0.005),
+            as_tensor(thr + _LB_SLACK),
+        )
 
     def _panoramic_offsets(self) -> None:
         """Panoramic offsets ``0, step, ..`` below ``tx`` and where each one's compared current columns
@@ -245,7 +271,8 @@ class LocalViewCells:
     def _kernel_setup(self) -> None:
         """The constant inputs of the numba match kernel (:class:`~cpu_kernels.local_view.MatchGeometry`,
         the pre-filter and threshold in the storage dtype, the near-pair tolerance); its working arrays
-        come on first use (:meth:`_kernel_arrays`)."""
+        come on first use (:meth:`_kernel_arrays`). The limits are ``(B, 2)``: each stream's pre-filter
+        ``vt_match_threshold + 0.005`` and threshold."""
         c = self.config
         tx = c.template_x_size
         w = tx if c.vt_panoramic else tx - 2 * self.shift
@@ -256,7 +283,8 @@ class LocalViewCells:
             )
         )
         np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
-        self._limits = np.array([c.vt_match_threshold + 0.005, c.vt_match_threshold], dtype=np_dtype)
+        thr = stream_values(c, self.stream_params, "vt_match_threshold", self.num_streams)
+        self._limits = np.ascontiguousarray(np.stack([thr + 0.005, thr], axis=1).astype(np_dtype))
         # two float sums of one column bound differ by at most about 2 (w + 3) rounding units each way
         self._near_rel = 4.0 * (w + 4) * torch.finfo(self.dtype).eps
         self._coarse = bool(c.vt_panoramic) and _block_size(tx) > 1
@@ -506,7 +534,7 @@ class LocalViewCells:
             cand = self._candidates(query, lb, ok, t0, t1, e1, bnd)
             best.bound = torch.minimum(best.bound, lb.flatten(1).amin(dim=1))
             self._score_chunk(view, cand, t0, t1, best)
-        matched = (best.error <= self.config.vt_match_threshold) & (best.template >= 0)
+        matched = (best.error <= self._thr) & (best.template >= 0)
         best_id = torch.where(matched, best.template, -1)
         return best_id, torch.where(matched, best.error, best.bound), self._relative_rad(best.offset, matched)
 
@@ -533,7 +561,7 @@ class LocalViewCells:
         """Templates ``(B, t1 - t0)`` of ``[t0, t1)`` in use whose mean is within ``vt_match_threshold +
         0.005`` of the view's (OpenRatSLAM's pre-filter)."""
         valid = torch.arange(t0, t1, device=self.device)[None, :] < self.num_templates[:, None]
-        near = (self.means[:, t0:t1] - query.mean[:, None]).abs() <= self.config.vt_match_threshold + 0.005
+        near = (self.means[:, t0:t1] - query.mean[:, None]).abs() <= _per_row(self._pre, 2)
         return valid & near
 
     def _lower_bounds(self, query: _Query, ok: torch.Tensor, t0: int, t1: int, coarse: bool) -> torch.Tensor:
@@ -573,8 +601,7 @@ class LocalViewCells:
             t_best = torch.where(better, t + t0, t_best)
             o_best = torch.where(better, o, o_best)
         e1 = self._errors(query.view, ar, t_best, o_best)
-        thr = self.config.vt_match_threshold
-        return e1, (e1 + _LB_SLACK).clamp(max=thr + _LB_SLACK)
+        return e1, (e1 + _LB_SLACK).clamp(max=self._thr_slack)
 
     def _candidates(self, query: _Query, lb, ok, t0: int, t1: int, e1, bnd) -> torch.Tensor:
         """The chunk's pairs ``(B, C, n_off)`` bool whose lower bound ``lb`` is within the threshold (plus
@@ -582,9 +609,9 @@ class LocalViewCells:
         exceeds ``e1`` (plus slack) can neither win nor tie. Streams whose best error may exceed the
         threshold (they then report the column bound), or whose coarse bound leaves more exact errors to
         compute than a column bound costs, get the column bound, written into ``lb``."""
-        thr = self.config.vt_match_threshold
+        thr = self._thr
         if bnd is None:
-            return lb <= thr + _LB_SLACK
+            return lb <= _per_row(self._thr_slack, 3)
         cand = lb <= bnd[:, None, None]
         n_c = cand.sum(dim=(1, 2))
         hard = ok.any(dim=1) & ((e1 > thr) | (n_c * self.config.template_y_size > cand[0].numel()))
@@ -755,6 +782,12 @@ class LocalViewCells:
         self.state.load_state_dict(state, where="LocalViewCells.load_state_dict")
         self.means = self.templates.mean(dim=(2, 3))
         self.profiles = self._profiles(self.templates)
+
+
+def _per_row(limit: float | torch.Tensor, ndim: int) -> float | torch.Tensor:
+    """A limit (a float, or ``(B,)`` per stream) shaped to broadcast over a ``(B, ...)`` tensor of
+    ``ndim`` dimensions."""
+    return limit.reshape(-1, *([1] * (ndim - 1))) if isinstance(limit, torch.Tensor) else limit
 
 
 def _block_size(tx: int) -> int:

@@ -29,7 +29,9 @@ known place) merges an empty partial map, i.e. it simply localises on the loaded
 
 Merging is per stream (B sessions at once): each stream merges when its own template matches, and
 loaded maps are matched stream by stream (a map saved from one stream serves every stream). Loaded maps
-are read once and never written.
+are read once and never written. Maps of a RatSLAM with per-stream parameters (``stream_params``), live
+or loaded, are refused with a ``ValueError``: merging maps made with different parameters per stream is
+undefined.
 
 Example:
     >>> import torch
@@ -57,7 +59,7 @@ from tensordict import TensorDict
 from ..angles import wrap_angle
 from .slam import RatSLAM
 
-__all__ = ["MergeEvent", "Multisession", "check_compatible", "merge_into"]
+__all__ = ["MergeEvent", "Multisession", "check_compatible", "check_no_stream_params", "merge_into"]
 
 #: config keys two maps must share to be merged (the pose-cell grid and the template geometry)
 COMPATIBLE_KEYS = (
@@ -105,9 +107,31 @@ class MergeEvent:
     transform: tuple[float, float, float]
 
 
+def check_no_stream_params(live: RatSLAM, loaded: RatSLAM, where: str) -> None:
+    """``ValueError`` (naming ``where``) if ``live`` (the session) or ``loaded`` has per-stream parameters
+    (``RatSLAM(..., stream_params=...)``): merging maps with different per-stream parameters is undefined.
+
+    Example:
+        >>> a = RatSLAM("openratslam", batch_size=2, stream_params={"vtrans_max": [1.0, 2.0]})
+        >>> check_no_stream_params(a, RatSLAM("openratslam"), "demo")
+        Traceback (most recent call last):
+        ...
+        ValueError: demo: this session has per-stream parameters (stream_params: ['vtrans_max']); maps ...
+    """
+    for what, slam in (("this session", live), ("the loaded map", loaded)):
+        if slam.stream_params:
+            raise ValueError(
+                f"{where}: {what} has per-stream parameters (stream_params: {sorted(slam.stream_params)}); "
+                "maps with per-stream parameters cannot be merged (merging maps with different per-stream "
+                "parameters is undefined): make them with one config for all streams"
+            )
+
+
 def check_compatible(live: RatSLAM, loaded: RatSLAM, where: str) -> None:
     """``ValueError`` (naming ``where`` and the key) unless ``loaded`` can merge into ``live``: the same
-    pose-cell grid and template geometry (:data:`COMPATIBLE_KEYS`) and a stream count of 1 or ``B``."""
+    pose-cell grid and template geometry (:data:`COMPATIBLE_KEYS`), a stream count of 1 or ``B``, and no
+    per-stream parameters in either (:func:`check_no_stream_params`)."""
+    check_no_stream_params(live, loaded, where)
     for key in COMPATIBLE_KEYS:
         a, b = getattr(live.config, key), getattr(loaded.config, key)
         if a != b:
@@ -162,6 +186,7 @@ def merge_into(
     Returns per-stream tensors: ``experience`` (``e_u``), ``cell_offset (B, 3)``, ``transform (B, 3)``
     and the counts before the merge (``loaded_templates``, ``loaded_experiences``, ``partial_templates``,
     ``partial_experiences``)."""
+    check_no_stream_params(live, loaded, "merge_into")
     m = mask.to(live.device, torch.bool).reshape(live.num_streams)
     B, dev = live.num_streams, live.device
     ar = torch.arange(B, device=dev)

@@ -50,7 +50,7 @@ import numpy as np
 import torch
 
 from torchrl_ratslam.ratslam import cpu_kernels
-from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.config import RatSLAMConfig, check_stream_params, stream_values
 from torchrl_ratslam.ratslam.cpu_kernels import pose_cells as pc_kernels
 from torchrl_ratslam.state import Field, StateSpec, state_fields
 
@@ -120,6 +120,9 @@ class PoseCellNetwork:
             or ``"torch"``; see :mod:`torchrl_ratslam.ratslam.cpu_kernels`. Both give the same results up
             to float rounding. The choice is one engine object (:class:`_NumbaEngine` or
             :class:`_TensorEngine`) that runs the frames, the packet read-out and the view-cell injection.
+        stream_params: optional per-stream ``pc_vt_inject_energy`` and ``pc_cell_x_size`` (``{key: B
+            values}``, see :func:`~torchrl_ratslam.ratslam.config.check_stream_params`): each stream
+            injects, and turns metres into cells, with its own value.
 
     State (:data:`STATE_SPEC`, in :attr:`state`, each field also an attribute): ``activity (B, X, Y,
     TH)``, ``centre (B, 3)`` (x, y, th in cells), view-template associations ``vt_cell (B, T, 3)`` (cell
@@ -145,6 +148,7 @@ class PoseCellNetwork:
         method: str = "auto",
         capacity: int = 64,
         backend: str = "auto",
+        stream_params: dict | None = None,
     ) -> None:
         if method not in ("auto", "full"):
             raise ValueError(f"PoseCellNetwork: method={method!r}, expected 'auto' or 'full'")
@@ -156,6 +160,11 @@ class PoseCellNetwork:
         self.dtype = dtype
         self.method = method
         self.backend = cpu_kernels.resolve_backend(backend, self.device, "PoseCellNetwork")
+        self.stream_params = check_stream_params(config, stream_params, self.num_streams, "PoseCellNetwork")
+        # the config's float, or (B,) per stream: the energy in the activity dtype (a float is rounded to it
+        # by the product, so one stream's entry acts exactly as its float), the cell size in float64
+        self._energy = self._per_stream("pc_vt_inject_energy", dtype)
+        self._cell_size = self._per_stream("pc_cell_x_size", torch.float64)
         X, TH = config.pc_dim_xy, config.pc_dim_th
         self.shape = (X, X, TH)
         self._ke = gaussian_kernel_1d(config.pc_w_e_dim, config.pc_w_e_var)
@@ -170,6 +179,12 @@ class PoseCellNetwork:
         self.state = STATE_SPEC.allocate(self.num_streams, sizes, dtype, self.device)
         self.reset()
         self._engine = _NumbaEngine(self) if self.backend == "numba" else _TensorEngine(self)
+
+    def _per_stream(self, key: str, dtype: torch.dtype) -> float | torch.Tensor:
+        """``key``'s value: the config's float, or its ``(B,)`` per-stream values as a tensor of ``dtype``."""
+        if key not in self.stream_params:
+            return getattr(self.config, key)
+        return torch.from_numpy(self.stream_params[key].copy()).to(self.device, dtype)
 
     # ------------------------------------------------------------------------------------------ state
     def reset(self, mask: torch.Tensor | None = None, cell: torch.Tensor | None = None) -> None:
@@ -275,7 +290,7 @@ class PoseCellNetwork:
         # which rounded e.g. 0.1 to 0.10000000149 in float64 networks (the numba kernel adds it exactly)
         dec = self.vt_decay[ar, safe] + repeat.to(self.dtype) * cfg.vt_active_decay
         self.vt_decay[ar, safe] = torch.where(old_enough, dec, self.vt_decay[ar, safe])
-        energy = cfg.pc_vt_inject_energy * (30.0 - torch.exp(1.2 * dec)) / 30.0
+        energy = self._energy * (30.0 - torch.exp(1.2 * dec)) / 30.0
         inject = old_enough & (energy > 0)
         cell = self.vt_cell[ar, safe]
         TH = self.shape[2]
@@ -381,7 +396,10 @@ class PoseCellNetwork:
         cfg = self.config
         dt64 = dt.to(self.device, torch.float64)
         # out of place: ``.to`` returns the caller's own tensor when it already is float64 on this device
-        trans = vtrans.to(self.device, torch.float64) * dt64 / cfg.pc_cell_x_size
+        size = self._cell_size
+        if isinstance(size, torch.Tensor):  # per stream: (B,) against (B,) or (B, F) speeds
+            size = size.reshape(-1, *([1] * (vtrans.dim() - 1)))
+        trans = vtrans.to(self.device, torch.float64) * dt64 / size
         rot = vrot.to(self.device, torch.float64) * dt64 / cfg.pc_c_size_th
         cap = self._max_cells
         if not self._clip_warned and trans.numel() and float(trans.abs().max()) > cap:
@@ -740,7 +758,7 @@ class _NumbaEngine(_TensorEngine):
         self.injection = pc_kernels.InjectionParams(
             decay0=float(cfg.vt_active_decay),
             restore=float(cfg.pc_vt_restore),
-            energy0=float(cfg.pc_vt_inject_energy),
+            energy0=stream_values(cfg, net.stream_params, "pc_vt_inject_energy", net.num_streams).copy(),
             excl=int(cfg.pc_vt_recent_exclusion),
         )
         # the kernels take the named tuples' fields as plain tuples: dispatched faster (cpu_kernels docs)

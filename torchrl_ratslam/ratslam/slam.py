@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_ratslam.backends import resolve_backend
-from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.config import PER_STREAM_KEYS, RatSLAMConfig, check_stream_params
 from torchrl_ratslam.ratslam.experience_map import ExperienceMap
 from torchrl_ratslam.ratslam.io import read_map_file, save_ratslam
 from torchrl_ratslam.ratslam.local_view import LocalViewCells
@@ -77,6 +77,17 @@ class RatSLAM:
             (:mod:`~torchrl_ratslam.ratslam.cpu_kernels`; same results up to float rounding). The
             attribute :attr:`backend` holds the resolved choice, ``"numba"`` or ``"torch"``; map files
             record it and :meth:`load` continues with it.
+        stream_params: optional ``{key: values}`` giving each stream its own value of a parameter of
+            :data:`~torchrl_ratslam.ratslam.PER_STREAM_KEYS` (``vt_match_threshold``,
+            ``pc_vt_inject_energy``, ``exp_delta_pc_threshold``, ``pc_cell_x_size``, ``vtrans_scaling``,
+            ``vtrans_max``): ``B`` values (a list, numpy array or tensor of the flattened batch or of the
+            batch shape) or one scalar; keys left out take ``config``'s value. Stream ``b`` then computes
+            exactly what ``RatSLAM(slam.stream_config(b))`` computes on its frames, so a population of
+            parameter sets (e.g. for automatic tuning) runs as the streams of one batched RatSLAM (also
+            :meth:`from_configs`). Checked before any state exists: an unknown key, a wrong length, NaN or
+            a value its :class:`RatSLAMConfig` field refuses raises ``ValueError`` naming the key. Map
+            files keep them (:meth:`save`, :meth:`load`); merging (:mod:`~torchrl_ratslam.ratslam.merge`)
+            refuses maps that have them.
 
     :meth:`step` takes ``image (*batch, H, W)`` grey or ``(*batch, H, W, 3)`` RGB, uint8 (0..255) or
     float (0..1), and optional odometry ``vtrans`` (m/s), ``vrot`` (rad/s), ``dt`` (s; default
@@ -100,6 +111,13 @@ class RatSLAM:
         >>> out = slam.step(torch.zeros(60, 80, dtype=torch.uint8), vtrans=1.0, vrot=0.0, dt=1.0)
         >>> int(out["exp_id"]), int(out["num_templates"])
         (0, 1)
+
+    Three match thresholds as three streams of one RatSLAM:
+
+        >>> thresholds = {"vt_match_threshold": [0.01, 0.03, 0.1]}
+        >>> pop = RatSLAM("openratslam", batch_size=3, stream_params=thresholds)
+        >>> pop.stream_config(2).vt_match_threshold, pop.stream_params["vt_match_threshold"].tolist()
+        (0.1, [0.01, 0.03, 0.1])
     """
 
     def __init__(
@@ -110,6 +128,7 @@ class RatSLAM:
         dtype: torch.dtype = torch.float32,
         pose_cell_method: str = "auto",
         backend: str = "auto",
+        stream_params: Mapping[str, Any] | None = None,
     ) -> None:
         if isinstance(config, str):
             config = RatSLAMConfig.from_preset(config)
@@ -124,23 +143,93 @@ class RatSLAM:
         batch_size = tuple(int(b) for b in batch_size)
         if any(b < 1 for b in batch_size):
             raise ValueError(f"RatSLAM: batch_size={batch_size}, expected positive sizes")
+        num_streams = int(np.prod(batch_size)) if batch_size else 1
+        sp = check_stream_params(config, stream_params, num_streams, "RatSLAM", batch_size)
         self.config = config
         self.batch_size = torch.Size(batch_size)
-        self.num_streams = int(np.prod(batch_size)) if batch_size else 1
+        self.num_streams = num_streams
+        self._stream_params = sp
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.pose_cell_method = pose_cell_method
         self.backend = resolve_backend(backend, self.device, "RatSLAM")
-        self.local_view = LocalViewCells(config, self.num_streams, self.device, dtype, backend=self.backend)
-        self.pose_cells = PoseCellNetwork(
-            config, self.num_streams, self.device, dtype, method=pose_cell_method, backend=self.backend
-        )
-        self.experience_map = ExperienceMap(
-            config, self.num_streams, self.device, dtype, backend=self.backend
-        )
-        self.visual_odometry = VisualOdometry(config, self.num_streams, self.device, dtype)
+        B, kw = self.num_streams, {"backend": self.backend, "stream_params": sp}
+        self.local_view = LocalViewCells(config, B, self.device, dtype, **kw)
+        self.pose_cells = PoseCellNetwork(config, B, self.device, dtype, method=pose_cell_method, **kw)
+        self.experience_map = ExperienceMap(config, B, self.device, dtype, **kw)
+        self.visual_odometry = VisualOdometry(config, B, self.device, dtype, stream_params=sp)
         self.image_shape: tuple[int, ...] | None = None
         self.state = STATE_SPEC.allocate(self.num_streams, device=self.device)
+
+    # ------------------------------------------------------------------------- per-stream parameters
+    @classmethod
+    def from_configs(cls, configs: Sequence[RatSLAMConfig], **kwargs: Any) -> RatSLAM:
+        """One RatSLAM whose ``B = len(configs)`` streams run the ``B`` configs: they may differ only in
+        :data:`~torchrl_ratslam.ratslam.PER_STREAM_KEYS`; the RatSLAM gets ``configs[0]`` as its
+        :attr:`config` and, for each of those keys on which the configs differ, their values as
+        ``stream_params``. ``kwargs`` go to the constructor (``batch_size`` defaults to ``(B,)``; another
+        shape must hold ``B`` streams). A config that differs in any other field raises ``ValueError``
+        naming the field.
+
+        Example:
+            >>> from torchrl_ratslam.ratslam import RatSLAMConfig
+            >>> base = RatSLAMConfig.from_preset("irat")
+            >>> pop = RatSLAM.from_configs([base.replace(exp_delta_pc_threshold=t) for t in (1.0, 2.0, 4.0)])
+            >>> pop.num_streams, pop.stream_config(1) == base.replace(exp_delta_pc_threshold=2.0)
+            (3, True)
+            >>> sorted(pop.stream_params)
+            ['exp_delta_pc_threshold']
+        """
+        where = "RatSLAM.from_configs"
+        if isinstance(configs, (str, RatSLAMConfig)) or not isinstance(configs, Sequence) or not configs:
+            raise ValueError(f"{where}: configs must be a non-empty sequence of RatSLAMConfig")
+        for i, c in enumerate(configs):
+            if not isinstance(c, RatSLAMConfig):
+                raise ValueError(f"{where}: configs[{i}] is a {type(c).__name__}, expected a RatSLAMConfig")
+        if "stream_params" in kwargs:
+            raise ValueError(f"{where}: stream_params come from the configs; do not pass them as well")
+        base = configs[0].to_dict()
+        for i, c in enumerate(configs[1:], start=1):
+            for name, value in c.to_dict().items():
+                if name not in PER_STREAM_KEYS and value != base[name]:
+                    raise ValueError(
+                        f"{where}: configs[{i}].{name} = {value!r} but configs[0].{name} = {base[name]!r}: "
+                        f"{name} cannot vary per stream (only {list(PER_STREAM_KEYS)} can)"
+                    )
+        n = len(configs)
+        batch_size = kwargs.pop("batch_size", (n,))
+        shape = (batch_size,) if isinstance(batch_size, int) else tuple(batch_size)
+        if int(np.prod(shape)) != n:
+            raise ValueError(f"{where}: batch_size={batch_size} does not hold the {n} configs' streams")
+        params = {
+            key: [float(getattr(c, key)) for c in configs]
+            for key in PER_STREAM_KEYS
+            if any(getattr(c, key) != base[key] for c in configs)
+        }
+        return cls(configs[0], batch_size=batch_size, stream_params=params or None, **kwargs)
+
+    @property
+    def stream_params(self) -> dict[str, torch.Tensor]:
+        """The per-stream parameters (``{key: (B,) float64 tensor}`` over the flattened streams; ``{}``
+        when every stream runs :attr:`config`), copies."""
+        return {k: torch.from_numpy(v.copy()) for k, v in self._stream_params.items()}
+
+    def stream_config(self, b: int) -> RatSLAMConfig:
+        """The config stream ``b`` (an index into the flattened streams) runs: :attr:`config` with that
+        stream's :attr:`stream_params`. A separate ``RatSLAM(slam.stream_config(b))`` fed stream ``b``'s
+        frames computes exactly what stream ``b`` computes.
+
+        Example:
+            >>> slam = RatSLAM("irat", batch_size=2, stream_params={"vtrans_max": [1.0, 2.0]})
+            >>> slam.stream_config(1).vtrans_max
+            2.0
+        """
+        n = self.num_streams
+        if isinstance(b, bool) or not isinstance(b, (int, np.integer)) or not 0 <= int(b) < n:
+            raise ValueError(f"RatSLAM.stream_config: b = {b!r}: expected a stream index in [0, {n})")
+        if not self._stream_params:
+            return self.config
+        return self.config.replace(**{k: float(v[int(b)]) for k, v in self._stream_params.items()})
 
     # ----------------------------------------------------------------------------------- checks
     def _flat_image(self, image: Any) -> torch.Tensor:
@@ -520,8 +609,9 @@ class RatSLAM:
                 f"RatSLAM.load_state_dict: expected a dict of tensors, got {type(state).__name__}"
             )
         scratch = RatSLAM(
-            self.config, self.batch_size, self.device, self.dtype, self.pose_cell_method, self.backend
-        )
+            self.config, self.batch_size, self.device, self.dtype, self.pose_cell_method, self.backend,
+            stream_params=self._stream_params or None,
+        )  # fmt: skip
         states = scratch._states()
         unknown = [k for k in state if k.split(".", 1)[0] not in states]
         if unknown:
@@ -585,7 +675,8 @@ class RatSLAM:
 
     def save(self, path: str | Path) -> Path:
         """Write the whole state to a safetensors map file (atomic: temporary file, then rename), with
-        the config, the frame shape and the backend (:mod:`~torchrl_ratslam.ratslam.io`)."""
+        the config, the per-stream parameters (if any), the frame shape and the backend
+        (:mod:`~torchrl_ratslam.ratslam.io`)."""
         return save_ratslam(self, path)
 
     @classmethod
@@ -619,6 +710,7 @@ class RatSLAM:
             slam = cls(
                 f["config"], batch_size=f["batch_size"], device=device, dtype=f["dtype"],
                 pose_cell_method=f["pose_cell_method"], backend=chosen,
+                stream_params=f["stream_params"],
             )  # fmt: skip
         except ValueError as e:
             raise ValueError(f"{where}: {e}") from None

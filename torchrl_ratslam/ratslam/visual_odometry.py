@@ -28,7 +28,7 @@ from collections.abc import Mapping
 
 import torch
 
-from torchrl_ratslam.ratslam.config import RatSLAMConfig
+from torchrl_ratslam.ratslam.config import RatSLAMConfig, check_stream_params
 from torchrl_ratslam.ratslam.local_view import image_to_grey
 from torchrl_ratslam.state import Field, StateSpec, StreamState, state_fields
 
@@ -56,7 +56,9 @@ class VisualOdometry:
     State (:data:`STATE_SPEC`, in :attr:`state`, each field also an attribute): ``prev_trans
     (B, Wt)``, ``prev_rot (B, Wr)`` and ``has_prev (B,)``. The profile widths ``Wt``, ``Wr`` are those of
     the crops, known from the first frame: 0 (empty profiles) until then; a frame of other widths
-    starts afresh (zero odometry).
+    starts afresh (zero odometry). ``stream_params`` (optional, ``{key: B values}``, see
+    :func:`~torchrl_ratslam.ratslam.config.check_stream_params`) gives streams their own
+    ``vtrans_scaling`` and ``vtrans_max``.
 
     Example:
         >>> import torch
@@ -73,12 +75,23 @@ class VisualOdometry:
         batch_size: int = 1,
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
+        stream_params: dict | None = None,
     ) -> None:
         self.config = config
         self.num_streams = int(batch_size)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
+        self.stream_params = check_stream_params(config, stream_params, self.num_streams, "VisualOdometry")
+        # the config's floats, or (B,) per stream in the profile dtype (a float is rounded to it by the
+        # product and the clamp, so one stream's entry acts exactly as its float)
+        self._scaling, self._vmax = (self._per_stream(k) for k in ("vtrans_scaling", "vtrans_max"))
         self.state = self._allocate(0, 0)
+
+    def _per_stream(self, key: str) -> float | torch.Tensor:
+        """``key``'s value: the config's float, or its ``(B,)`` per-stream values as a tensor."""
+        if key not in self.stream_params:
+            return getattr(self.config, key)
+        return torch.from_numpy(self.stream_params[key].copy()).to(self.device, self.dtype)
 
     def _allocate(self, w_trans: int, w_rot: int) -> StreamState:
         """Fresh state (no previous frame) for profiles of widths ``w_trans``, ``w_rot``."""
@@ -157,7 +170,7 @@ class VisualOdometry:
             return zero, zero.clone()
         _, terr = self._compare(pt, self.prev_trans)
         rshift, _ = self._compare(pr, self.prev_rot)
-        vtrans = torch.clamp(terr * c.vtrans_scaling, max=c.vtrans_max)
+        vtrans = torch.clamp(terr * self._scaling, max=self._vmax)
         vrot = rshift.to(self.dtype) * (c.camera_fov_deg / pr.shape[1]) * c.camera_hz * (math.pi / 180.0)
         vtrans = torch.where(self.has_prev & act, vtrans, zero)
         vrot = torch.where(self.has_prev & act, vrot, zero)

@@ -62,10 +62,11 @@ ExperienceArrays = namedtuple(
 #: relative angle (map geometry), ``pc_rad (B,)`` the angle that corrects the packet's theta,
 #: ``allow`` / ``act (B,)`` bool.
 FrameArrays = namedtuple("FrameArrays", "pc vt vt_rad pc_rad allow act")
-#: ``dims (3,)`` the pose-cell grid, ``thr`` = ``exp_delta_pc_threshold``, ``initial_th`` the first
-#: experience's th, ``injection``: ``exp_view_angle == "injection"`` (``pc_rad`` also enters loop links
-#: and jumps; new experiences face the accumulated facing), ``first_by_odometry``:
-#: ``exp_first_experience == "odometry"`` (the first experience sits at the accumulated odometry, kept).
+#: ``dims (3,)`` the pose-cell grid, ``thr (B,)`` float64 each stream's ``exp_delta_pc_threshold``,
+#: ``initial_th`` the first experience's th, ``injection``: ``exp_view_angle == "injection"``
+#: (``pc_rad`` also enters loop links and jumps; new experiences face the accumulated facing),
+#: ``first_by_odometry``: ``exp_first_experience == "odometry"`` (the first experience sits at the
+#: accumulated odometry, kept).
 RuleConstants = namedtuple("RuleConstants", "dims thr initial_th injection first_by_odometry")
 #: The links relaxation reads: ``src, dst (B, L)`` int64, ``d, heading, facing (B, L)`` and the
 #: ``count (B,)`` of links to use per stream.
@@ -137,9 +138,10 @@ def decide(b, f, m, c):
         return (_CREATE, n) if allow else (_NOTHING, cur)
     if not has_tpl:
         return (_CREATE_LINKED, n) if allow else (_NOTHING, cur)
-    if not (delta_cur > c.thr or f.vt[b] != m.prev_vt[b]):
+    thr = c.thr[b]
+    if not (delta_cur > thr or f.vt[b] != m.prev_vt[b]):
         return _NOTHING, cur
-    if best_other_d < c.thr:
+    if best_other_d < thr:
         if allow and not _linked(b, m, cur, best_other):
             return _CLOSE_LOOP, best_other
         return _REVISIT, best_other

@@ -342,21 +342,23 @@ def best_matches(
     with the number of templates (:class:`MatchScratch`).
 
     For stream ``b``, over the templates ``t < counts[b]`` whose mean passes the pre-filter ``|means[b, t]
-    - cur_mean[b]| <= limits[0]`` (compared in the templates' dtype): an upper bound ``e1`` of the best
+    - cur_mean[b]| <= limits[b, 0]`` (compared in the templates' dtype): an upper bound ``e1`` of the best
     error comes from the exact errors of template ``hints[b]`` (the last one seen, when it passes the
     pre-filter) or, when that does not match, of the template holding the least column bound (pass 1,
     :func:`_least_bound_template`; that bound is what an unmatched stream reports). Pass 2: a template
     whose least column bound (:func:`_column_bounds`) exceeds ``min(e1, best so far, threshold) + slack``
     can neither win nor tie and is skipped; the others get their exact errors (:func:`_offset_sums`,
     stopped once every offset exceeds that limit). The best error (in the dtype; ties: lowest template,
-    then lowest offset) matches when ``<= limits[1]``; its ``vt_rad`` is computed in float64 in
+    then lowest offset) matches when ``<= limits[b, 1]``; its ``vt_rad`` is computed in float64 in
     OpenRatSLAM's order of operations.
 
-    ``geom`` is a :class:`MatchGeometry`, ``scratch`` a :class:`MatchScratch`, ``result`` a
-    :class:`MatchResult` (all as plain tuples); ``views (B, ty, tx)``, ``templates (B, T, ty, tx)``,
-    ``means (B, T)``, ``prof (B, T, R, w)`` (the lower-bound bank), ``cur_prof (B, tx)``, ``cur_mean (B,)``
-    and ``hints (B,)`` int64 (-1: none); ``slack`` absolute, ``near_rel`` relative (float64). Returns the
-    number of unmatched streams with a finite bound (their near-least pairs are listed when ``M > 0``).
+    ``limits (B, 2)``: each stream's pre-filter limit and match threshold (``vt_match_threshold +
+    0.005`` and ``vt_match_threshold`` of that stream). ``geom`` is a :class:`MatchGeometry`, ``scratch``
+    a :class:`MatchScratch`, ``result`` a :class:`MatchResult` (all as plain tuples); ``views (B, ty,
+    tx)``, ``templates (B, T, ty, tx)``, ``means (B, T)``, ``prof (B, T, R, w)`` (the lower-bound bank),
+    ``cur_prof (B, tx)``, ``cur_mean (B,)`` and ``hints (B,)`` int64 (-1: none); ``slack`` absolute,
+    ``near_rel`` relative (float64). Returns the number of unmatched streams with a finite bound (their
+    near-least pairs are listed when ``M > 0``).
     Only the streams listed in ``streams`` (int64 indices) are searched; the caller fills the results of
     the others."""
     geom = MatchGeometry(*geom)
@@ -367,10 +369,10 @@ def best_matches(
     ty, tx, w = templates.shape[2], templates.shape[3], geom.width
     size = float(ty * w)
     inv = cb.dtype.type(1.0 / w)
-    pre, thr = limits[0], limits[1]
     unmatched = 0
     for i in range(streams.shape[0]):
         b = streams[i]
+        pre, thr = limits[b, 0], limits[b, 1]
         _profile_table(cur_prof[b], geom, qt)
         if geom.panoramic:
             _view_table(views[b], geom, scratch.table)

@@ -67,7 +67,7 @@ class InjectionParams(NamedTuple):
 
     decay0: float  # vt_active_decay
     restore: float  # pc_vt_restore
-    energy0: float  # pc_vt_inject_energy
+    energy0: np.ndarray  # (B,) float64: pc_vt_inject_energy of each stream
     excl: int  # pc_vt_recent_exclusion
 
 
@@ -609,7 +609,7 @@ def _inject_known(cells, b, vt, slot, rad, params):
     if vt == cells.current_vt[b]:
         dec = dt.type(dec + dt.type(params.decay0))
     cells.vt_decay[b, slot] = dec
-    energy = dt.type(params.energy0 * (30.0 - math.exp(1.2 * dec)) / 30.0)
+    energy = dt.type(params.energy0[b] * (30.0 - math.exp(1.2 * dec)) / 30.0)
     if energy > 0:
         th = cells.vt_cell[b, slot, 2] + dt.type(rad) / dt.type(2 * math.pi) * dt.type(nt)
         th = th % nt
