@@ -61,17 +61,46 @@ from torchrl_ratslam.ratslam.icp import densify
 FIGURES = Path(__file__).resolve().parent.parent / "docs" / "figures"
 
 
-def drive(session, tour: Tour, label: str) -> None:
-    """Every frame of ``tour`` through ``session`` (a RatSLAM or a Multisession), with a progress bar."""
+def drive(session, tour: Tour, label: str, watch=None) -> None:
+    """Every frame of ``tour`` through ``session`` (a RatSLAM or a Multisession), with a progress bar;
+    ``watch(i, out)``, if given, after each frame ``i`` with that frame's output."""
     arr = tour.arrays()
     for i in tqdm(range(len(tour)), desc=label, unit="frame", leave=False):
         dt = float(arr["dt"][i])
-        session.step(
+        out = session.step(
             torch.from_numpy(arr["image"][i]),
             vtrans=float(arr["vtrans"][i]),
             vrot=float(arr["vrot"][i]),
             dt=dt if dt > 0 else 1.0 / 10.0,
         )
+        if watch is not None:
+            watch(i, out)
+
+
+def snapshot(slam: RatSLAM) -> dict:
+    """Stream 0's map (nodes, links) and the x-y max projection of its pose-cell activity, copied."""
+    em = slam.experience_map
+    n_l = int(em.num_links[0])
+    return {
+        "nodes": nodes(slam).copy(),
+        "edges": torch.stack([em.link_src[0, :n_l], em.link_dst[0, :n_l]], 1).numpy().copy(),
+        "activity": slam.pose_cells.activity[0].amax(2).T.double().numpy().copy(),
+        "templates": int(slam.num_templates),
+    }
+
+
+class Stages:
+    """A ``watch`` for :func:`drive` that keeps the snapshots of the frame before and the frame of the
+    first merge of a :class:`Multisession`."""
+
+    def __init__(self, session: Multisession) -> None:
+        self.session, self.last, self.before, self.after, self.frame = session, None, None, None, None
+
+    def __call__(self, i: int, out) -> None:
+        if self.after is None and bool(out["merged"]):
+            self.before, self.after, self.frame = self.last, snapshot(self.session.slam), i
+        elif self.after is None:
+            self.last = snapshot(self.session.slam)
 
 
 def nodes(slam: RatSLAM) -> np.ndarray:
@@ -126,8 +155,9 @@ def run_study(
         out["session1"] = s1
         for name, shift in (("multisession", True), ("ablation", False)):
             ms = Multisession(RatSLAM(preset), [path], shift_associations=shift)
-            drive(ms, second, f"session 2 ({name})")
-            out[name] = ms
+            stages = Stages(ms)
+            drive(ms, second, f"session 2 ({name})", watch=stages)
+            out[name], out[f"{name}_stages"] = ms, stages
         single = RatSLAM(preset)
         drive(single, whole, "single session")
         out["single"] = single
@@ -226,6 +256,49 @@ def report_sessions(out: dict, wall: float, fig_path: Path) -> None:
     print(f"figure: {fig_path}")
 
 
+def plot_stages(out: dict, path: Path, tour: str = "virtual") -> None:
+    """Thesis Figs. 18-19: the maps (top) and the x-y pose-cell activity (bottom) of the loaded map, of the
+    partial map on the frame before the merge, of the merged map on the merge frame, and at the end."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_ratslam.plotting import draw_experience_map
+
+    st = out["multisession_stages"]
+    if st.after is None:
+        print("no merge happened: no stage figure")
+        return
+    loaded = snapshot(out["session1"])
+    final = snapshot(out["multisession"].slam)
+    cols = (
+        (loaded, "loaded map (session 1)"),
+        (st.before, f"partial map, frame {st.frame - 1} (before the merge)"),
+        (st.after, f"merged map, frame {st.frame} (right after)"),
+        (final, "merged map at the end"),
+    )
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7.6))
+    for k, (snap, title) in enumerate(cols):
+        ax = axes[0, k]
+        draw_experience_map(ax, snap["nodes"], snap["edges"], node_kw={"s": 6, "label": None})
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.autoscale_view()
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"{title}\n{len(snap['nodes'])} experiences, {snap['templates']} templates", fontsize=9)
+        im = axes[1, k].imshow(snap["activity"], origin="lower", cmap="viridis")
+        axes[1, k].set_xlabel("pose cell x")
+        axes[1, k].set_ylabel("pose cell y")
+        axes[1, k].set_title("pose-cell activity (max over theta)", fontsize=9)
+        fig.colorbar(im, ax=axes[1, k], fraction=0.046, pad=0.04, label="activity")
+    fig.suptitle(f"{TITLES[tour]}: the merge, stage by stage")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 TITLES = {
     "virtual": "Virtual Tour: session 1 = 3/4 lap, session 2 = 3 laps from elsewhere, merged",
     "lab": "Lab Tour: session 1 = 2 small loops, session 2 = 2 large loops from elsewhere, merged",
@@ -305,7 +378,9 @@ def main() -> None:
     print(f"\ntour extent {out['extent']:.2f} m (1 % = {out['extent'] / 100:.3f} m)")
     fig_path = args.out / f"multisession_{args.tour}_tour.png"
     plot(out, fig_path, args.tour)
-    print(f"figure: {fig_path}")
+    stages_path = args.out / f"multisession_{args.tour}_stages.png"
+    plot_stages(out, stages_path, args.tour)
+    print(f"figures: {fig_path}, {stages_path}")
 
 
 if __name__ == "__main__":

@@ -121,7 +121,13 @@ def regularised_error(
 
 
 def map_error(
-    nodes, edges, truth, spacing: float = 0.05, rotations: int = 8, max_iterations: int = 100
+    nodes,
+    edges,
+    truth,
+    spacing: float = 0.05,
+    rotations: int = 8,
+    max_iterations: int = 100,
+    tolerance: float = 1e-7,
 ) -> float:
     """The symmetric ICP error (m) of a map against the true path (see the module docstring).
 
@@ -131,7 +137,9 @@ def map_error(
         truth: ``(M, 2|3)`` true positions along the tour, ``M >= 3`` (a frame's pose each).
         spacing: sampling step (m) of the links (:func:`densify`) and, by arc length, of the true path;
             each nearest-point query goes to the other curve sampled 10 times finer.
-        rotations: ICP starting rotations (:func:`~torchrl_ratslam.ratslam.icp.icp`).
+        rotations, max_iterations, tolerance: ICP's starts, iterations per start and stopping
+            improvement (m) (:func:`~torchrl_ratslam.ratslam.icp.icp`); a 0.1 um improvement is far below
+            what separates two parameter sets, and stops ICP long before 100 iterations.
 
     Example:
         >>> import numpy as np
@@ -155,7 +163,16 @@ def map_error(
     if tru.ndim != 2 or tru.shape[1] < 2 or tru.shape[0] < 3:
         raise ValueError(f"truth must have shape (M >= 3, 2) or (M, 3), got {tru.shape}")
     fine = spacing / _FINE
-    fit = icp(src, _resample(tru[:, :2], fine), rotations=rotations, max_iterations=max_iterations)
+    # the starts on the path sampled as the map is, then one descent on the fine path from the best
+    path = _resample(tru[:, :2], spacing)
+    coarse = icp(src, path, rotations=rotations, max_iterations=max_iterations, tolerance=tolerance)
+    fit = icp(
+        src,
+        _resample(tru[:, :2], fine),
+        initial=(coarse.rotation, coarse.translation),
+        max_iterations=max_iterations,
+        tolerance=tolerance,
+    )
     aligned_map = densify(fit.apply(pts), edges, fine)
     back, _ = cKDTree(aligned_map).query(_resample(tru[:, :2], spacing))
     return float(math.sqrt(0.5 * (fit.rmse**2 + float(np.mean(back**2)))))
