@@ -289,3 +289,61 @@ def test_an_invalid_sampled_value_is_a_failed_trial(tmp_path):
     with pytest.raises(ValueError, match="pc_vt_inject_energy"):
         run_trials([bad], [tmp_path / "1"], [[]], multirun=False)
     assert cfg.hydra.sweeper.sampler.seed == 0
+
+
+# ------------------------------------------------------------------------------ your own recordings
+def _write_recording(root: Path, data: dict, with_pose: bool) -> tuple[Path, Path]:
+    import cv2
+
+    img_dir = root / "frames"
+    img_dir.mkdir(parents=True)
+    for i, im in enumerate(data["image"]):
+        cv2.imwrite(str(img_dir / f"{i:04d}.png"), im)
+    t = np.cumsum(data["dt"])
+    cols = ["time", "vtrans", "vrot"] + (["x", "y", "th"] if with_pose else [])
+    rows = [t, data["vtrans"], data["vrot"]] + ([*data["truth"].T] if with_pose else [])
+    csv_path = root / "odometry.csv"
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for r in zip(*rows):
+            w.writerow([repr(float(v)) for v in r])
+    return img_dir, csv_path
+
+
+@pytest.mark.parametrize("with_pose", [True, False])
+def test_a_recording_scores_like_the_tour_it_records(tmp_path, with_pose):
+    built_in = TuneSettings(tours=("lab_small_ccw",), odometry="wheel", **SMALL)
+    data = built_in.data("lab_small_ccw")
+    src, odo = _write_recording(tmp_path, data, with_pose)
+    mine = TuneSettings(
+        tours=("mine",),
+        odometry="wheel",
+        datasets={"mine": {"source": str(src), "odometry": str(odo)}},
+        **SMALL,
+    )
+    rec = mine.data("mine")
+    np.testing.assert_array_equal(rec["image"], data["image"])  # PNG is lossless
+    if not with_pose:  # no true poses: the ground truth is the odometry integrated (exact here, up to frame)
+        def spread(p):
+            return np.linalg.norm(p[:, :2] - p[:1, :2], axis=1)
+
+        np.testing.assert_allclose(spread(rec["truth"]), spread(data["truth"]), atol=1e-6)
+    cfg = RatSLAMConfig.from_preset("virtual_tour", template_x_size=64, template_y_size=16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        a = evaluate([cfg], built_in)[0].tours["lab_small_ccw"]
+        b = evaluate([cfg], mine)[0].tours["mine"]
+    assert (a.templates, a.experiences) == (b.templates, b.experiences)
+    assert b.icp_error == pytest.approx(a.icp_error, abs=1e-4)
+
+
+def test_recordings_are_validated(tmp_path):
+    with pytest.raises(ValueError, match=r"tune\.datasets\.x\.source"):
+        TuneSettings(
+            tours=("x",), datasets={"x": {"source": str(tmp_path / "no"), "odometry": str(tmp_path)}}
+        )
+    with pytest.raises(ValueError, match=r"tune\.datasets\.x = "):
+        TuneSettings(tours=("x",), datasets={"x": {"video": "a.avi"}})
+    with pytest.raises(ValueError, match="built-in tour"):
+        TuneSettings(datasets={"lab_eight": {"source": str(tmp_path), "odometry": str(tmp_path)}})

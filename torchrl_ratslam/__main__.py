@@ -4,7 +4,8 @@
 simulations per arm, RatSLAM states) when the command line selects no experiment; any other
 ``+experiment=NAME`` and every hydra override work as with ``python -m torchrl_ratslam.train``, which
 without an experiment runs a plain rewarded training run. ``+experiment=tune`` is RatSLAM parameter tuning:
-the rest of the command line goes to ``python -m torchrl_ratslam.tune`` (``conf/tune.yaml``).
+the rest of the command line goes to ``python -m torchrl_ratslam.tune`` (``conf/tune.yaml``);
+``+experiment=multisession`` runs a multisession study (``python -m torchrl_ratslam.multisession``).
 """
 
 import sys
@@ -32,27 +33,35 @@ def with_default_experiment(argv: list[str]) -> list[str]:
     return [f"+experiment={DEFAULT_EXPERIMENT}", *argv]
 
 
-def tune_arguments(argv: list[str]) -> list[str] | None:
-    """The arguments for ``python -m torchrl_ratslam.tune`` when ``argv`` selects ``+experiment=tune``,
-    else None.
+#: experiments that are apps of their own (not RL training runs): name -> module with a hydra ``main``
+OTHER_APPS = {"tune": "torchrl_ratslam.tune", "multisession": "torchrl_ratslam.multisession"}
+
+
+def other_app(argv: list[str]) -> tuple[str, list[str]] | None:
+    """``(module, arguments)`` when ``argv`` selects ``+experiment=tune`` or ``+experiment=multisession``
+    (:data:`OTHER_APPS`), else None.
 
     Example:
-        >>> tune_arguments(["-m", "+experiment=tune", "tune.tours=[lab_eight]"])
-        ['-m', 'tune.tours=[lab_eight]']
-        >>> tune_arguments(["+experiment=doors"]) is None
+        >>> other_app(["-m", "+experiment=tune", "tune.tours=[lab_eight]"])
+        ('torchrl_ratslam.tune', ['-m', 'tune.tours=[lab_eight]'])
+        >>> other_app(["+experiment=doors"]) is None
         True
     """
-    picked = [a for a in argv if a.lstrip("+") == "experiment=tune"]
-    return [a for a in argv if a not in picked] if picked else None
+    for name, module in OTHER_APPS.items():
+        picked = [a for a in argv if a.lstrip("+") == f"experiment={name}"]
+        if picked:
+            return module, [a for a in argv if a not in picked]
+    return None
 
 
 def main() -> None:
-    tune_argv = tune_arguments(sys.argv[1:])
-    if tune_argv is not None:
-        from torchrl_ratslam.tune import main as tune_main
+    app = other_app(sys.argv[1:])
+    if app is not None:
+        import importlib
 
-        sys.argv = [sys.argv[0], *tune_argv]
-        tune_main()
+        module, argv = app
+        sys.argv = [sys.argv[0], *argv]
+        importlib.import_module(module).main()
         return
     sys.argv = [sys.argv[0], *with_default_experiment(sys.argv[1:])]
     train_main()

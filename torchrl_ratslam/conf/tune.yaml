@@ -23,6 +23,7 @@ tune:
   spacing: 0.05                       # ICP sampling (m) of maps and paths
   failure_score: 1.0e4                # a tour whose map failed (RatSLAM raised or diverged, < 3 experiences)
   progress: true
+  datasets: {}                        # your recordings as tours: {name: {source: video or image folder, odometry: CSV, fps: null}}
 
 hydra:
   job:

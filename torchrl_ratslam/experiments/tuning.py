@@ -93,7 +93,9 @@ class TuneSettings:
     ``R = templates / experiences``; ``penalty``: ``band`` or ``printed`` (see
     :mod:`torchrl_ratslam.ratslam.tuning`); ``objective``: ``regularised`` (Eq. 4.11, the default) or
     ``unregularised`` (Eq. 4.10), the value a trial returns to the sweeper; ``spacing``: ICP sampling (m);
-    ``failure_score``: a failed tour's score; ``progress``: progress bars.
+    ``failure_score``: a failed tour's score; ``progress``: progress bars; ``datasets``: your own
+    recordings as tours, ``{name: {source, odometry, fps}}`` (:func:`dataset_data`), usable by name in
+    ``tours`` and ``test_tours``.
 
     Example:
         >>> TuneSettings(tours=("lab_eight",)).odometry
@@ -119,16 +121,42 @@ class TuneSettings:
     spacing: float = 0.05
     failure_score: float = FAILURE_SCORE
     progress: bool = True
+    datasets: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.datasets, dict):
+            raise ValueError(
+                f"tune.datasets = {self.datasets!r}: expected a mapping {{name: {{source, odometry}}}}"
+            )
+        for name, spec in self.datasets.items():
+            if name in TOURS:
+                raise ValueError(f"tune.datasets.{name}: the name of a built-in tour; choose another")
+            if (
+                not isinstance(spec, dict)
+                or not {"source", "odometry"} <= set(spec)
+                or set(spec)
+                - {
+                    "source",
+                    "odometry",
+                    "fps",
+                }
+            ):
+                raise ValueError(
+                    f"tune.datasets.{name} = {spec!r}: expected keys source (a video or image folder), "
+                    "odometry (its CSV) and optionally fps"
+                )
+            for key in ("source", "odometry"):
+                if not Path(str(spec[key])).exists():
+                    raise ValueError(f"tune.datasets.{name}.{key}: {spec[key]} does not exist")
+        known = sorted(TOURS) + sorted(self.datasets)
         for key in ("tours", "test_tours"):
             names = getattr(self, key)
             if isinstance(names, str) or not isinstance(names, (tuple, list)):
                 raise ValueError(f"tune.{key} = {names!r}: expected a list of tour names")
             object.__setattr__(self, key, tuple(names))
             for n in names:
-                if n not in TOURS:
-                    raise ValueError(f"tune.{key}: unknown tour {n!r}; expected names from {sorted(TOURS)}")
+                if n not in known:
+                    raise ValueError(f"tune.{key}: unknown tour {n!r}; expected names from {known}")
         if not self.tours:
             raise ValueError("tune.tours is empty: expected at least one training tour")
         for key in ("laps", "fps", "spacing", "failure_score"):
@@ -159,6 +187,21 @@ class TuneSettings:
             raise ValueError(f"tune: unknown key(s) {extra}; expected keys from {sorted(known)}")
         return cls(**d)
 
+    def __hash__(self) -> int:  # datasets is a dict: hash its items
+        items = tuple((k, tuple(sorted(v.items()))) for k, v in sorted(self.datasets.items()))
+        return hash((self.tours, self.test_tours, self.laps, self.fps, self.odometry, items))
+
+    def data(self, name: str) -> dict[str, np.ndarray]:
+        """The tour ``name``: a built-in one (:func:`tour_data`) or one of :attr:`datasets`
+        (:func:`dataset_data`)."""
+        if name in self.datasets:
+            spec = self.datasets[name]
+            fps = spec.get("fps")
+            return dataset_data(
+                str(spec["source"]), str(spec["odometry"]), None if fps is None else float(fps)
+            )
+        return tour_data(name, self.laps, self.fps, self.height, self.width)
+
 
 @lru_cache(maxsize=16)
 def tour_data(
@@ -178,6 +221,48 @@ def tour_data(
     arr = tour.arrays()
     out = {k: np.ascontiguousarray(arr[k]) for k in ("image", "vtrans", "vrot", "dt")}
     out["truth"] = np.ascontiguousarray(tour.poses)
+    for v in out.values():
+        v.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=8)
+def dataset_data(source: str, odometry: str, fps: float | None = None) -> dict[str, np.ndarray]:
+    """A recording as a tour (:class:`~torchrl_ratslam.envs.datasets.VideoOdometryDataset`: a video or an
+    image folder and an odometry CSV with ``vtrans, vrot`` and optionally ``time``, ``x, y, th``), read
+    once per process, in the arrays of :func:`tour_data`. The ground truth is the CSV's true poses ``x, y,
+    th`` when it has them, else the odometry integrated (the thesis's ground truth for recorded data).
+    Frames must all have one size; colour frames are made grey.
+
+    Example:
+        >>> import os, tempfile, cv2
+        >>> d = tempfile.mkdtemp(); os.mkdir(os.path.join(d, "img"))
+        >>> for i in range(4):
+        ...     _ = cv2.imwrite(os.path.join(d, "img", f"{i:03d}.png"), np.full((8, 32), 20 * i, np.uint8))
+        >>> with open(os.path.join(d, "odo.csv"), "w") as f:
+        ...     _ = f.write("time,vtrans,vrot\n0,0,0\n1,1,0\n2,1,0\n3,1,0\n")
+        >>> data = dataset_data(os.path.join(d, "img"), os.path.join(d, "odo.csv"))
+        >>> data["image"].shape, data["truth"][:, 0].tolist()   # dead reckoning: 1 m a frame along x
+        ((4, 8, 32), [0.0, 1.0, 2.0, 3.0])
+    """
+    from torchrl_ratslam.envs.datasets import VideoOdometryDataset
+    from torchrl_ratslam.envs.tours import integrate_odometry
+
+    ds = VideoOdometryDataset(source, odometry, fps=fps, grayscale=True)
+    items = list(ds)
+    shapes = {it.image.shape for it in items}
+    if len(shapes) != 1:
+        raise ValueError(f"dataset {source}: frames of several sizes {sorted(shapes)}; expected one size")
+    out = {
+        "image": np.stack([it.image for it in items]),
+        "vtrans": np.array([it.vtrans for it in items]),
+        "vrot": np.array([it.vrot for it in items]),
+        "dt": np.array([it.dt for it in items]),
+    }
+    if ds.has_pose:
+        out["truth"] = np.array([it.pose for it in items], dtype=np.float64)
+    else:
+        out["truth"] = integrate_odometry(out["vtrans"], out["vrot"], out["dt"])
     for v in out.values():
         v.setflags(write=False)
     return out
@@ -304,7 +389,7 @@ def evaluate(
     per: list[dict[str, MapScore]] = [{} for _ in configs]
     maps: list[dict[str, Any]] = [{} for _ in configs]
     for name in names:
-        data = tour_data(name, settings.laps, settings.fps, settings.height, settings.width)
+        data = settings.data(name)
         for i, m in enumerate(run_population(configs, data, settings.odometry, settings.progress, name)):
             if m.failed is not None:
                 s = MapScore(float("nan"), 0, 0, float("nan"), settings.failure_score, m.failed)

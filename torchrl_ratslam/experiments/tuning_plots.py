@@ -59,13 +59,11 @@ def plot_maps(results: Sequence[Any], tours: Sequence[str], settings: Any, path:
     parameters) and ``results[1]`` (tuned), each ICP-aligned onto it, with their ICP errors."""
     import matplotlib.pyplot as plt
 
-    from torchrl_ratslam.experiments.tuning import tour_data
-
     n = len(tours)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.2), squeeze=False)
     styles = (("default", "tab:orange"), ("tuned", "tab:blue"))
     for ax, name in zip(axes[0], tours):
-        truth = tour_data(name, settings.laps, settings.fps, settings.height, settings.width)["truth"]
+        truth = settings.data(name)["truth"]
         ax.plot(truth[:, 0], truth[:, 1], color="0.75", lw=3, label="true path", zorder=0)
         for res, (label, colour) in zip(results, styles):
             m, s = res.maps[name], res.tours[name]
