@@ -277,3 +277,29 @@ def test_draw_experience_map_is_the_one_node_and_link_drawer():
     assert empty.nodes is None and empty.links is None and empty.current is None
     assert figure_and_axes(ax) == FigAx(fig, ax)
     plt.close(fig)
+
+
+def test_a_run_can_start_from_the_map_of_an_earlier_run(tmp_path):
+    from torchrl_ratslam.ratslam import RatSLAM
+
+    run(compose_config([*FAST, "trials=1", "simulations=1", "premap=true", "plots=false"]), tmp_path / "a")
+    saved = tmp_path / "a" / "map.safetensors"
+    first = RatSLAM.load(saved)
+    assert int(first.num_exps) >= 20  # pre-mapped: every Blodgett cell
+    cfg = compose_config(
+        [*FAST, "trials=1", "simulations=2", "plots=false", f"transform.initial_map={saved}"]
+    )
+    run(cfg, tmp_path / "b")
+    second = RatSLAM.load(tmp_path / "b" / "map.safetensors")
+    # both simulations started from the one saved map: it is in each stream's map, node for node
+    n = int(first.num_exps)
+    for b in range(2):
+        assert int(second.experience_map.num_exps[b]) >= n
+        torch.testing.assert_close(
+            second.local_view.templates[b, : first.local_view.templates.shape[1]],
+            first.local_view.templates[0],
+            rtol=0,
+            atol=0,
+        )
+    with pytest.raises(ValueError, match=r"transform\.initial_map='/no/such/map\.safetensors'"):
+        run(compose_config([*FAST, "transform.initial_map=/no/such/map.safetensors"]), tmp_path / "c")

@@ -107,6 +107,7 @@ def build_env(cfg: DictConfig, simulations: int | None = None) -> TransformedEnv
         min_move=float(t.min_move),
         view_frames=str(t.view_frames),
         clear_on_reset=bool(t.clear_on_reset),
+        initial_map=t.get("initial_map"),
     )
     # the agent learns from nodes: the panoramas end at the transform, so the collector does not stack and
     # clone 8 frames per stream twice per step (11 % of a step at B = 30, benchmarks/profile_training.py)
@@ -132,6 +133,7 @@ _TRANSFORM = {
     "min_move": (float, 0.0, None),
     "view_frames": (str, None, ("last", "all")),
     "clear_on_reset": (bool, None, None),
+    "initial_map": (str, None, None),  # null or a map file (checked in check_config)
 }
 
 
@@ -144,7 +146,12 @@ def check_config(cfg: DictConfig) -> None:
     unknown = sorted(set(t or {}) - set(_TRANSFORM))
     if unknown:
         raise ValueError(f"transform: unknown key(s) {unknown}; expected some of {sorted(_TRANSFORM)}")
+    initial = t.get("initial_map")
+    if initial is not None and not (isinstance(initial, str) and Path(initial).is_file()):
+        raise ValueError(f"transform.initial_map={initial!r}: expected null or an existing map file")
     for key, (kind, lo, choices) in _TRANSFORM.items():
+        if key == "initial_map":
+            continue
         v = t.get(key)
         ok = isinstance(v, kind) and not (kind is not bool and isinstance(v, bool))
         if kind is float and isinstance(v, int) and not isinstance(v, bool):

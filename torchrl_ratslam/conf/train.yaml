@@ -21,6 +21,7 @@ transform:
   min_move: 0.25
   view_frames: last     # last | all
   clear_on_reset: false
+  initial_map: null     # a map.safetensors of an earlier run: start from its map (one stream serves every simulation)
 checkpoint_every: 1     # trials
 resume: false           # true: continue the run in the run directory; auto: continue it if there is one, else start
 logger: csv             # csv | tensorboard (pip install tensorboard)

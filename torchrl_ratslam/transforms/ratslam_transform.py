@@ -118,6 +118,13 @@ class RatSLAMTransform(Transform):
             a teleport, no link is made across it and RatSLAM re-localises by view matching).
         frozen: localise only; the map never grows.
         device, dtype: of the RatSLAM state (dtype float32 or float64).
+        initial_map: a map file written by :meth:`save` (a training run's ``map.safetensors``): the run
+            starts from that map and topology graph instead of an empty one, and the first reset, a
+            teleport, re-localises each stream on it by view matching. A file of one stream serves every
+            stream (each simulation starts from the same map); a file of ``B`` streams continues them one
+            to one. The file is read and checked in the constructor (``ValueError`` naming
+            ``initial_map``: missing, damaged, no topology graph, another RatSLAM config than
+            ``config``; ``config="auto"`` takes the map's).
 
     Every input of a step (all F frames of the pixels, odometry and ``dt``, the ranges, the env mask
     and the action) is checked before any state changes: a bad value raises ``ValueError`` (wrong
@@ -163,6 +170,7 @@ class RatSLAMTransform(Transform):
         frozen: bool = False,
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
+        initial_map: str | Path | None = None,
     ) -> None:
         if isinstance(config, str) and config != "auto":
             config = RatSLAMConfig.from_preset(config)
@@ -232,6 +240,53 @@ class RatSLAMTransform(Transform):
         self._node: torch.Tensor | None = None
         self._last: dict[str, torch.Tensor] = {}
         self._active_streams: torch.Tensor | None = None  # set_active_streams (None: every stream)
+        self.initial_map = None if initial_map is None else Path(initial_map)
+        self._initial = None if initial_map is None else self._read_initial_map(self.initial_map)
+
+    def _read_initial_map(self, path: Path) -> tuple[RatSLAM, dict[str, torch.Tensor], dict[str, Any]]:
+        """The map file ``initial_map`` (:meth:`save` of an earlier run), read and checked now so that a
+        bad file fails before any work: a map without a topology graph, or made with another RatSLAM
+        config than ``config``, raises ``ValueError`` naming ``initial_map``."""
+        if not path.is_file():
+            raise ValueError(f"RatSLAMTransform: initial_map={str(path)!r} does not exist")
+        try:
+            slam, extra, meta = RatSLAM.load_with_extra(path, device=self.slam_device)
+        except ValueError as e:
+            raise ValueError(f"RatSLAMTransform: initial_map={str(path)!r}: {e}") from None
+        if meta.get("transform") != "RatSLAMTransform":
+            raise ValueError(
+                f"RatSLAMTransform: initial_map={str(path)!r} holds no topology graph: expected a file "
+                "written by RatSLAMTransform.save (a training run's map.safetensors)"
+            )
+        if isinstance(self.config, RatSLAMConfig) and self.config != slam.config:
+            diff = sorted(k for k, v in self.config.to_dict().items() if slam.config.to_dict()[k] != v)
+            raise ValueError(
+                f"RatSLAMTransform: initial_map={str(path)!r} was made with another RatSLAM config "
+                f"(differs in {diff}); pass that config, or config='auto' to take the map's"
+            )
+        self.config = slam.config
+        self._auto = False
+        return slam, extra, meta
+
+    def _start_from_initial_map(self, bs: torch.Size) -> None:
+        """Continue from :attr:`initial_map`: its streams one to one when it has ``bs``'s stream count,
+        or its one stream repeated for every stream (each simulation starts from the same map)."""
+        from torchrl_ratslam.ratslam.merge import _as_session_map
+
+        slam, extra, meta = self._initial
+        n = int(np.prod(tuple(bs))) if len(bs) else 1
+        source = f"initial_map {str(self.initial_map)!r}"
+        if slam.num_streams not in (1, n):
+            raise ValueError(
+                f"RatSLAMTransform: {source} has {slam.num_streams} streams; expected 1 (repeated for every "
+                f"stream) or {n} (one per stream)"
+            )
+        live = RatSLAM(slam.config, batch_size=tuple(bs), device=self.slam_device, dtype=self.slam_dtype)
+        slam = _as_session_map(live, slam)
+        if n > 1 and extra["extra.node"].shape[0] == 1:
+            extra = {k: v.expand(n, *v.shape[1:]).clone() for k, v in extra.items()}
+        self._bs = None
+        self._restore(slam, extra, {**meta, "batch_size": list(bs)}, source)
 
     def set_active_streams(self, mask) -> None:
         """Step only the streams where ``mask`` (the env's batch shape, bool) is True; the others keep
@@ -350,6 +405,9 @@ class RatSLAMTransform(Transform):
                 "RatSLAMTransform: config='auto' needs the env's first frame to size the templates; the "
                 f"reset output has no {self.pixels_key!r} tensor (pixels_key)"
             )
+        if self._initial is not None:
+            self._start_from_initial_map(bs)
+            return
         self._bs = bs
         if self.action_odometry is not None:
             self._motion = _motion_tensor(self.action_odometry, self.num_actions, self.slam_device)
