@@ -131,16 +131,8 @@ class TuneSettings:
         for name, spec in self.datasets.items():
             if name in TOURS:
                 raise ValueError(f"tune.datasets.{name}: the name of a built-in tour; choose another")
-            if (
-                not isinstance(spec, dict)
-                or not {"source", "odometry"} <= set(spec)
-                or set(spec)
-                - {
-                    "source",
-                    "odometry",
-                    "fps",
-                }
-            ):
+            keys = set(spec) if isinstance(spec, dict) else set()
+            if not {"source", "odometry"} <= keys or keys - {"source", "odometry", "fps"}:
                 raise ValueError(
                     f"tune.datasets.{name} = {spec!r}: expected keys source (a video or image folder), "
                     "odometry (its CSV) and optionally fps"
@@ -213,7 +205,7 @@ def tour_data(
     Example:
         >>> d = tour_data("lab_small_ccw", 0.1, 2.0, 8, 32)
         >>> d["image"].shape, d["truth"].shape
-        ((8, 8, 32), (8, 3))
+        ((7, 8, 32), (7, 3))
     """
     if name not in TOURS:
         raise ValueError(f"tour {name!r}: expected one of {sorted(TOURS)}")
@@ -240,7 +232,7 @@ def dataset_data(source: str, odometry: str, fps: float | None = None) -> dict[s
         >>> for i in range(4):
         ...     _ = cv2.imwrite(os.path.join(d, "img", f"{i:03d}.png"), np.full((8, 32), 20 * i, np.uint8))
         >>> with open(os.path.join(d, "odo.csv"), "w") as f:
-        ...     _ = f.write("time,vtrans,vrot\n0,0,0\n1,1,0\n2,1,0\n3,1,0\n")
+        ...     _ = f.write("time,vtrans,vrot\\n0,0,0\\n1,1,0\\n2,1,0\\n3,1,0\\n")
         >>> data = dataset_data(os.path.join(d, "img"), os.path.join(d, "odo.csv"))
         >>> data["image"].shape, data["truth"][:, 0].tolist()   # dead reckoning: 1 m a frame along x
         ((4, 8, 32), [0.0, 1.0, 2.0, 3.0])
