@@ -199,8 +199,20 @@ def _fmt(v: Any) -> str:
     return "failed" if v is None else f"{v:.4f}"
 
 
+def require_optuna() -> None:
+    """Exit with the install command when hydra's Optuna sweeper (the ``[tune]`` extra) is missing: hydra
+    would otherwise fail composing ``conf/tune.yaml`` with "Could not find 'hydra/sweeper/optuna'"."""
+    import importlib.util
+
+    if importlib.util.find_spec("hydra_plugins.hydra_optuna_sweeper") is None:
+        raise SystemExit(
+            "python -m torchrl_ratslam.tune needs hydra's Optuna sweeper: pip install -e \".[tune]\" "
+            "(or pip install hydra-optuna-sweeper)"
+        )
+
+
 @hydra.main(version_base=None, config_path="conf", config_name="tune")
-def main(cfg: DictConfig) -> float:
+def _main(cfg: DictConfig) -> float:
     """CLI entry point (hydra): ``python -m torchrl_ratslam.tune [-m] [overrides]``; returns the objective."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
@@ -212,6 +224,12 @@ def main(cfg: DictConfig) -> float:
     if not multirun:
         print(f"objective: {value:.6g}   outputs: {hc.runtime.output_dir}")
     return value
+
+
+def main() -> None:
+    """CLI entry point: :func:`require_optuna`, then the hydra app (``python -m torchrl_ratslam.tune``)."""
+    require_optuna()
+    _main()
 
 
 if __name__ == "__main__":

@@ -53,8 +53,9 @@ class BatchedMazeEnv(MazeFacts, EnvBase):
         self.core = MazeCore(self.config, batch_size=batch_size, rng_seed=seed)
         b, f, h, w = batch_size, self.config.frames_per_step, self.config.height, self.config.width
         dev = self.device
+        f_px = 1 if self.config.render_frames == "last" else f
         self.observation_spec = Composite(
-            pixels=Bounded(0, 255, shape=(b, f, h, w), dtype=torch.uint8, device=dev),
+            pixels=Bounded(0, 255, shape=(b, f_px, h, w), dtype=torch.uint8, device=dev),
             odometry=Unbounded(shape=(b, f, 2), dtype=torch.float32, device=dev),
             dt=Unbounded(shape=(b, f), dtype=torch.float32, device=dev),
             ranges=Bounded(0.0, self.core.max_range, shape=(b, 4), dtype=torch.float32, device=dev),

@@ -28,7 +28,9 @@ def observation_space(core: MazeCore) -> spaces.Dict:
     f, h, w = core.cfg.frames_per_step, core.cfg.height, core.cfg.width
     return spaces.Dict(
         {
-            "pixels": spaces.Box(0, 255, (f, h, w), dtype=np.uint8),
+            "pixels": spaces.Box(
+                0, 255, (1 if core.cfg.render_frames == "last" else f, h, w), dtype=np.uint8
+            ),
             "odometry": spaces.Box(-np.inf, np.inf, (f, 2), dtype=np.float32),
             "dt": spaces.Box(0.0, np.inf, (f,), dtype=np.float32),
             "ranges": spaces.Box(0.0, core.max_range, (4,), dtype=np.float32),

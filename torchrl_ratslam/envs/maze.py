@@ -189,6 +189,14 @@ class MazeConfig:
     doors: bool = _field(False, "switch the layout's one-way doors on")
     cell_size: float = _field(1.0, "metres per cell", lo=0.0, lo_open=True)
     frames_per_step: int = _field(8, "frames per step: the first F // 2 turn, the rest drive", lo=1)
+    render_frames: str = _choice(
+        "all",
+        "which frames of a step are rendered: 'all' (pixels (B, F, H, W)) or 'last' (pixels (B, 1, H, W), "
+        "the view after the move; odometry and dt keep their F frames). A RatSLAMTransform with "
+        "view_frames='last' and the env's odometry matches only the last frame, so its results are the "
+        "same either way (image noise draws the same numbers) and 'last' saves rendering F - 1 frames",
+        ("all", "last"),
+    )
     frame_dt: float = _field(0.1, "seconds per frame", lo=0.0, lo_open=True)
     height: int = _field(64, "panorama height (pixels)", lo=2)
     width: int = _field(256, "panorama width (pixels)", lo=1)
@@ -444,8 +452,12 @@ class MazeCore(RunState):
     def _observe(self, poses: np.ndarray, odo: np.ndarray, dt: np.ndarray, cell: np.ndarray) -> dict:
         b, f = poses.shape[:2]
         cfg = self.cfg
-        pix = self.render(poses.reshape(-1, 3)).reshape(b, f, cfg.height, cfg.width)
-        pix = cfg.noise.image(pix, self.rng)
+        if cfg.render_frames == "last":  # the noise of all F frames is drawn, the last frame's applied
+            pix = self.render(poses[:, -1]).reshape(b, 1, cfg.height, cfg.width)
+            pix = cfg.noise.image(pix, self.rng, draw_shape=(b, f, cfg.height, cfg.width))
+        else:
+            pix = self.render(poses.reshape(-1, 3)).reshape(b, f, cfg.height, cfg.width)
+            pix = cfg.noise.image(pix, self.rng)
         odo = cfg.noise.odometry(odo, self.rng)
         rng_ = cfg.noise.ranges(self.range_table[cell], self.max_range, self.rng)
         return {

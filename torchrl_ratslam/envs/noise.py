@@ -39,11 +39,19 @@ class SensorNoise:
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ValueError(f"noise.{name} must be a finite number >= 0, got {v!r}")
 
-    def image(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Noisy copy of ``img`` (any shape, uint8)."""
+    def image(
+        self, img: np.ndarray, rng: np.random.Generator, draw_shape: tuple[int, ...] | None = None
+    ) -> np.ndarray:
+        """Noisy copy of ``img`` (any shape, uint8). ``draw_shape``: draw the noise of that larger shape
+        ``(B, F, H, W)`` and add its last frames to ``img (B, 1, H, W)``, so that rendering only the last
+        frame of a step consumes ``rng`` and noises that frame exactly as rendering all ``F`` would."""
         if self.image_std == 0:
             return img
-        noisy = img.astype(np.float32) + rng.standard_normal(img.shape, dtype=np.float32) * self.image_std
+        if draw_shape is not None:
+            noise = rng.standard_normal(draw_shape, dtype=np.float32)[:, -img.shape[1] :]
+        else:
+            noise = rng.standard_normal(img.shape, dtype=np.float32)
+        noisy = img.astype(np.float32) + noise * self.image_std
         return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
 
     def ranges(self, r: np.ndarray, max_range: float, rng: np.random.Generator) -> np.ndarray:

@@ -460,7 +460,7 @@ class RatSLAMTransform(Transform):
         ``dt``, ranges and the env mask. Raises ``KeyError`` for missing pixels and ``ValueError`` naming
         the key otherwise; changes nothing."""
         frames = self._frames(td)
-        odo, dt = self._odometry(td, frames.shape[1])
+        odo, dt = self._odometry(td, self._odometry_frames(td, frames.shape[1]))
         if odo is not None and self._motion is not None:
             raise ValueError(
                 f"{self.odometry_key}: the env gives odometry and action_odometry was given too; use one "
@@ -549,6 +549,18 @@ class RatSLAMTransform(Transform):
         if t is not None and (t.dtype == torch.bool or t.dtype.is_complex):
             raise ValueError(f"{key}: dtype {t.dtype}, expected real numbers ({arg})")
         return t
+
+    def _odometry_frames(self, td: TensorDictBase, F: int) -> int:
+        """The frames the step's odometry covers: ``F`` (the pixels' frames), or, with
+        ``view_frames="last"`` and a single frame of pixels, the odometry's own frame count ``K``: an env
+        that renders only the last frame of a move (``MazeConfig.render_frames="last"``) still reports
+        its ``K`` motion frames, which are path-integrated before the view."""
+        odo = td.get(self.odometry_key, None)
+        nb = len(self._bs)
+        if F == 1 and self.view_frames == "last" and isinstance(odo, torch.Tensor) and odo.dim() == nb + 2:
+            if tuple(odo.shape[:nb]) == tuple(self._bs) and odo.shape[-1] == 2 and odo.shape[nb] >= 1:
+                return int(odo.shape[nb])
+        return F
 
     def _odometry(self, td: TensorDictBase, F: int) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """``(odometry (B, F, 2), dt (B, F))`` float64, finite, ``dt >= 0``; or ``(None, None)``."""
@@ -730,6 +742,7 @@ class RatSLAMTransform(Transform):
             for f in range(F):
                 out = full_step(f, vt[:, f], vr[:, f], dt[:, f])
             return out, dist
+        F = vt.shape[1]  # the odometry's frames (the pixels may hold only the last one)
         if F > 1:
             slam.step_odometry(
                 vt[:, :-1].reshape(*bs, F - 1),
@@ -737,7 +750,7 @@ class RatSLAMTransform(Transform):
                 dt[:, :-1].reshape(*bs, F - 1),
                 active=act,
             )
-        return full_step(F - 1, vt[:, -1], vr[:, -1], dt[:, -1]), dist
+        return full_step(frames.shape[1] - 1, vt[:, -1], vr[:, -1], dt[:, -1]), dist
 
     def _outputs(self, node: torch.Tensor, pose: torch.Tensor, ranges, env_mask) -> dict[str, torch.Tensor]:
         g = self.graph
