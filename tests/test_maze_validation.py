@@ -43,6 +43,7 @@ BAD_VALUE = {
     "doors": "nope",
     "cell_size": math.nan,
     "frames_per_step": 1.5,
+    "render_frames": "first",
     "frame_dt": 0.0,
     "height": True,
     "width": "256",

@@ -75,7 +75,8 @@ def build_env(cfg: DictConfig, simulations: int | None = None) -> TransformedEnv
 
     The env is ``hydra.utils.instantiate`` of ``conf/env`` (``_target_``, default
     :func:`~torchrl_ratslam.envs.make_maze_env`) with ``backend="torchrl"``, ``batch_size=simulations``,
-    the run's seed when the env's is null and ``max_steps`` when the run sets it; a ``_target_`` of your
+    the run's seed when the env's is null, ``max_steps`` when the run sets it and, for the maze,
+    ``render_frames`` from ``transform.view_frames`` unless the env config sets it; a ``_target_`` of your
     own receives the same keyword arguments and must return a TorchRL env of batch size
     ``(simulations,)``. ``simulations`` overrides ``cfg.simulations`` (an experiment runs its arms side by
     side: arms x simulations streams)."""
@@ -90,6 +91,9 @@ def build_env(cfg: DictConfig, simulations: int | None = None) -> TransformedEnv
         env_kw["seed"] = int(cfg.seed)
     if cfg.max_steps is not None:  # the maze truncates trials itself (keeps the transform un-cloned)
         env_kw["max_steps"] = int(cfg.max_steps)
+    if target == "torchrl_ratslam.envs.make_maze_env" and "render_frames" not in env_kw:
+        # the transform matches only the last frame of a move: render only it (same results, tested)
+        env_kw["render_frames"] = "last" if cfg.transform.view_frames == "last" else "all"
     try:
         base = instantiate({"_target_": target, **env_kw}, _convert_="all")
     except InstantiationException as e:  # a bad env value: say which, without hydra's wrapping

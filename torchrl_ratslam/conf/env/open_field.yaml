@@ -6,7 +6,6 @@ layout: open_field
 doors: false
 cell_size: 1.0
 frames_per_step: 8
-render_frames: ${transform.view_frames}   # last: render only the view after each move (the transform matches only it; same results)
 frame_dt: 0.1
 height: 64
 width: 256
