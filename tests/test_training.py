@@ -184,6 +184,41 @@ def test_finished_simulations_are_frozen():
     assert (res.escape_latency >= 4).all()
 
 
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_q_values_of_active_agents_only(backend):
+    """q_values(node, active): the active agents' rows are exactly their Q-values, the others are 0."""
+    agent = DynaDSR(6, seed=[3, 4, 5], batch_size=(3,), identical_init=False, backend=backend)
+    node = torch.tensor([[1, 2], [3, 4], [5, 0]])
+    full = agent.q_values(node)
+    assert bool(full.ne(0).any(-1).all())  # every row has a non-zero Q-value to lose
+    part = agent.q_values(node, torch.tensor([True, False, True]))
+    assert torch.equal(part[[0, 2]], full[[0, 2]]) and bool(part[1].eq(0).all())
+    agent.set_active_streams(torch.tensor([False, True, False]))
+    td = agent(TensorDict({"node": node[:, 0]}, [3]))
+    one = agent.q_values(node[:, 0])  # the same K = 1 call without the mask
+    assert torch.equal(td["action_value"][1], one[1]) and bool(td["action_value"][[0, 2]].eq(0).all())
+    agent.set_active_streams(torch.tensor([True, True, True]))  # all active: the plain path
+    assert agent.active_streams is None
+    with pytest.raises(ValueError, match="set_active_streams"):
+        agent.set_active_streams(torch.tensor([1, 0, 1]))
+
+
+def test_pausing_finished_simulations_changes_no_result():
+    """Finished simulations are left out of the agent's Q-values (pause_finished): the results of the
+    running ones equal those of a run that computes every agent, and the loop leaves no mask behind."""
+    kw = dict(trials=5, max_steps=30, progress=False, memory_seed=3)
+    runs = []
+    for pause in (True, False):
+        agent = DynaDSR(8, seed=0, batch_size=(3,))
+        loop = TrainingLoop(ChainGraphEnv(5, batch_size=(3,)), agent, EpsilonGreedy(0.3, seed=10),
+                            pause_finished=pause, **kw)  # fmt: skip
+        res = loop.run()
+        assert agent.active_streams is None
+        runs.append((res.escape_latency, agent.q_table()))
+    assert len(set(runs[0][0].sum(0).tolist())) > 1  # the simulations finish at different steps
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+
+
 def test_checkpoint_resume_continues_trials(tmp_path):
     """Resuming from a checkpoint restores the agent/memory/counters and runs only the missing trials."""
     env = ChainGraphEnv(5)

@@ -67,6 +67,7 @@ class NodeAgent(TensorDictModuleBase):
         self.policy = policy if policy is not None else Greedy()
         self.in_keys = [node_key]
         self.out_keys = [ACTION_VALUE_KEY, ACTION_KEY, "chosen_action_value"]
+        self._active_streams: torch.Tensor | None = None  # see set_active_streams
 
     # ------------------------------------------------------------------ batching helpers
     @property
@@ -161,11 +162,50 @@ class NodeAgent(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ public API
     @torch.no_grad()
-    def q_values(self, node: torch.Tensor) -> torch.Tensor:
-        """Q-values of nodes: node (*batch_size, ...) -> (*batch_size, ..., A)."""
+    def q_values(self, node: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+        """Q-values of nodes: node (*batch_size, ...) -> (*batch_size, ..., A).
+
+        ``active`` ((*batch_size,) bool, default: all): the agents whose Q-values are wanted; the others'
+        are 0 (the compiled Dyna-DSR path does not compute them at all)."""
         node = torch.as_tensor(node, device=self.device).long()
         self._check_nodes(node)
-        return self._from_bk(self._q(self._to_bk(node, "node")), node.shape)
+        node_bk = self._to_bk(node, "node")
+        if active is None:
+            return self._from_bk(self._q(node_bk), node.shape)
+        act = self._active(active)
+        return self._from_bk(self._q_active(node_bk, act), node.shape)
+
+    def set_active_streams(self, mask) -> None:
+        """:meth:`forward` computes Q-values only for the agents where ``mask`` ((*batch_size,) bool) is
+        True; the others get Q = 0 (``None``: every agent, the default). Their policy still draws an action
+        from its own random stream, so the active agents' actions are exactly those of a run without the
+        mask. A training loop leaves its finished simulations out this way (their actions are never used;
+        :class:`~torchrl_ratslam.experiments.training.TrainingLoop`). Not saved (the caller's schedule).
+
+        Example:
+            >>> import torch
+            >>> from torchrl_ratslam.agents import DynaDSR
+            >>> agent = DynaDSR(4, batch_size=(2,), seed=0)
+            >>> agent.set_active_streams(torch.tensor([True, False]))
+            >>> q = agent.q_values(torch.tensor([1, 2]), agent.active_streams)
+            >>> bool(q[1].eq(0).all()), torch.equal(q[0], agent.q_values(torch.tensor([1, 2]))[0])
+            (True, True)
+        """
+        if mask is None:
+            self._active_streams = None
+            return
+        m = torch.as_tensor(mask)
+        if m.dtype != torch.bool or tuple(m.shape) != tuple(self.batch_size):
+            raise ValueError(
+                f"set_active_streams: expected a bool mask of shape {tuple(self.batch_size)} (the agent "
+                f"batch), got {m.dtype} {tuple(m.shape)}"
+            )
+        self._active_streams = None if bool(m.all()) else m.to(self.device).clone()
+
+    @property
+    def active_streams(self) -> torch.Tensor | None:
+        """The mask of :meth:`set_active_streams` (``None``: every agent)."""
+        return self._active_streams
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         node = tensordict.get(self.node_key)
@@ -174,7 +214,7 @@ class NodeAgent(TensorDictModuleBase):
                 f"{self.node_key}: agent batch_size {tuple(self.batch_size)} needs node shape "
                 f"{tuple(self.batch_size)}, got {tuple(node.shape)} (env batch must match agents)"
             )
-        tensordict.set(ACTION_VALUE_KEY, self.q_values(node))
+        tensordict.set(ACTION_VALUE_KEY, self.q_values(node, self._active_streams))
         return self.policy(tensordict)
 
     def unpack(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
@@ -215,6 +255,11 @@ class NodeAgent(TensorDictModuleBase):
 
     def _q(self, node: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+    def _q_active(self, node: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        """:meth:`_q` for the agents where ``active`` (B,) is True, 0 for the others (this default computes
+        every agent; agents with a cheaper way override it)."""
+        return self._q(node).masked_fill(~active.view(-1, 1, 1), 0)
 
     def _grow(self, n_new: int) -> None:
         raise NotImplementedError

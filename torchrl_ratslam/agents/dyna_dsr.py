@@ -289,6 +289,11 @@ class DynaDSR(NodeAgent):
             return q_numba(self, node)
         return self.networks.q_nodes(node)
 
+    def _q_active(self, node: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+        if self.use_numba and node.device.type == "cpu":
+            return q_numba(self, node, active)  # the inactive agents are not computed
+        return super()._q_active(node, active)
+
     @torch.no_grad()
     def learn(self, node, action, reward, next_node, terminal, active=None):
         """One replay update from (B, K) transitions (online step, then soft target update).

@@ -627,15 +627,16 @@ def _replay_agents(batch, blocks, losses, lay, settings):
 
 
 @jit
-def _q_agents(node, sr, reward, lay, fast, out):
+def _q_agents(node, sr, reward, lay, fast, rows, out):
     """Q(s, a) = R(psi_a(s)) of the online networks ``sr`` (B, A, P_sr) and reward models ``reward``
-    (B, 1, P_rw): node (B, K) -> out (B, K, A); ``lay``: the :data:`KernelLayout` as a plain tuple."""
+    (B, 1, P_rw): node (B, K) -> out (B, K, A) for the agents ``rows`` (int64, the others' rows of ``out``
+    are left as they are); ``lay``: the :data:`KernelLayout` as a plain tuple."""
     lay = KernelLayout(*lay)
-    n_agents, k_n = node.shape
+    k_n = node.shape[1]
     n_actions = sr.shape[1]
     fwd = _forward_buffers(sr, n_actions, k_n, lay)
     values = fwd.values
-    for b in range(n_agents):
+    for b in rows:
         for a in range(n_actions):
             _sr_forward(sr[b, a], lay, node[b], k_n, fwd, a, k_n, fast)
         _reward_of_features(reward[b, 0], lay, fwd.psi, n_actions * k_n, fwd, fast)
@@ -726,16 +727,20 @@ def _agents(arrays: tuple, lo: int, hi: int) -> tuple:
     return tuple(_agents(x, lo, hi) if isinstance(x, tuple) else x[lo:hi] for x in arrays)
 
 
-def q_numba(agent, node: torch.Tensor) -> torch.Tensor:
-    """Q-values of the online networks through the numba kernel: node (B, K) int64 -> (B, K, A)."""
+def q_numba(agent, node: torch.Tensor, active: torch.Tensor | None = None) -> torch.Tensor:
+    """Q-values of the online networks through the numba kernel: node (B, K) int64 -> (B, K, A).
+    ``active`` (B,) bool: only those agents are computed, the others' Q-values are 0."""
     nets = agent.networks
     views = agent.kernel_views.refresh(agent)
     b, k = node.shape
-    out = torch.empty(b, k, nets.num_actions, dtype=nets.sr_flat.dtype)
+    if active is None:
+        out, rows = torch.empty(b, k, nets.num_actions, dtype=nets.sr_flat.dtype), np.arange(b)
+    else:
+        out = torch.zeros(b, k, nets.num_actions, dtype=nets.sr_flat.dtype)
+        rows = np.flatnonzero(active.reshape(b).numpy())
     fast = nets.sr_flat.dtype == torch.float32
-    _q_agents(
-        node.contiguous().numpy(), views.blocks.sr, views.blocks.reward, views.plain_layout, fast, out.numpy()
-    )
+    blocks, lay = views.blocks, views.plain_layout
+    _q_agents(node.contiguous().numpy(), blocks.sr, blocks.reward, lay, fast, rows, out.numpy())
     return out
 
 

@@ -136,8 +136,9 @@ class TrainingLoop:
             (``-1`` in the tables), e.g. direct agents next to latent ones whose first rows are unrewarded
             pre-exposure, so that row ``t`` is the same task for every simulation.
         pause_finished: finished simulations are also left out of the RatSLAM steps of the env's
-            :class:`~torchrl_ratslam.transforms.RatSLAMTransform` (``set_active_streams``), so a batch
-            whose simulations run different numbers of trials pays little for the finished ones.
+            :class:`~torchrl_ratslam.transforms.RatSLAMTransform` and of the agent's Q-values (both
+            ``set_active_streams``), so a batch whose simulations run different numbers of trials pays
+            little for the finished ones.
 
     Example:
         >>> from torchrl_ratslam.agents import EpsilonGreedy, TabularSR
@@ -241,6 +242,7 @@ class TrainingLoop:
             finally:
                 self.collector.shutdown()
                 self.bar.close()
+                self._resume_all_streams()
         return self.result()
 
     @property
@@ -263,15 +265,25 @@ class TrainingLoop:
         self._update_bar(int(active.sum()))
 
     def _pause_finished(self) -> None:
-        """Leave the finished simulations out of the transform's next RatSLAM step (``pause_finished``)."""
+        """Leave the finished simulations out of the transform's next RatSLAM step and of the agent's
+        Q-values (``pause_finished``; their actions are never used)."""
         if not self.pause_finished:
             return
         if self._transform is None:
             self._transform = _ratslam_transform(self.env) or False
+        running = self.stats.done < self.trials
+        mask = None if bool(running.all()) else running.reshape(self.batch)
         transform = self._transform
         if transform and hasattr(transform, "set_active_streams"):
-            running = self.stats.done < self.trials
-            transform.set_active_streams(None if bool(running.all()) else running.reshape(self.batch))
+            transform.set_active_streams(mask)
+        if hasattr(self.agent, "set_active_streams"):
+            self.agent.set_active_streams(mask)
+
+    def _resume_all_streams(self) -> None:
+        """After the run: the env's transform and the agent act on every stream again."""
+        for owner in (self._transform, self.agent):
+            if owner is not None and owner is not False and hasattr(owner, "set_active_streams"):
+                owner.set_active_streams(None)
 
     def learn(self, data: TensorDictBase, active: torch.Tensor) -> None:
         """Write the transitions of the ``active`` simulations to memory, observe them, then replay."""
