@@ -12,6 +12,7 @@ that finished ``trials`` trials is frozen (no more memory writes or updates) unt
 from __future__ import annotations
 
 import os
+import time
 import warnings
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -43,6 +44,7 @@ from torchrl_ratslam.experiments.checkpoint import (
     read_pointer,
     write_checkpoint,
 )
+from torchrl_ratslam.experiments.eta import StepTimeModel
 
 __all__ = [
     "TrainResult",
@@ -208,6 +210,9 @@ class TrainingLoop:
         self.logged = 0  # trials [0, logged) of every simulation are logged
         self.checkpointed = 0  # ... and saved in the checkpoint
         self.bar = None
+        self.eta = StepTimeModel()  # the progress bar's ETA (wall time per batched step vs running streams)
+        self._last_step_at: float | None = None
+        self._bar_refreshed_at = 0.0
         self.collector: Collector | None = None
 
     def _table_memory(self, replay_batch_size: int, memory_seed: int):
@@ -257,12 +262,17 @@ class TrainingLoop:
     def step(self, data: TensorDictBase) -> None:
         """One collector batch (one env step per simulation): learn from it, then account the trials."""
         active = self.stats.done < self.trials  # (n_env,): finished simulations are frozen
+        n_active = int(active.sum())
+        now = time.perf_counter()  # a loop iteration: the previous step's work and this collector batch
+        if self._last_step_at is not None:
+            self.eta.add(now - self._last_step_at, n_active)
+        self._last_step_at = now
         data = _agent_major(data, self.batch)  # (*batch, 1)
         self.learn(data, active)
         self.account_trials(data, active)
-        self.agent_steps += int(active.sum())
+        self.agent_steps += n_active
         self._pause_finished()
-        self._update_bar(int(active.sum()))
+        self._update_bar(n_active)
 
     def _pause_finished(self) -> None:
         """Leave the finished simulations out of the transform's next RatSLAM step and of the agent's
@@ -445,9 +455,10 @@ class TrainingLoop:
 
     def _progress_bar(self):
         """Agent-steps of the whole batch (every running simulation's env steps), with a total that is
-        re-estimated as trials end (:meth:`estimated_total_steps`), so the ETA is the time the remaining
-        trials will take at the latencies seen so far; the postfix shows the trials done by the slowest
-        simulation."""
+        re-estimated as trials end (:meth:`estimated_total_steps`). The ETA is the fitted
+        :class:`~torchrl_ratslam.experiments.eta.StepTimeModel` applied to each running simulation's
+        remaining steps (:meth:`remaining_steps`), so it counts the tail that the slowest simulation runs
+        alone; the postfix also shows the trials done by the slowest simulation."""
         bar = tqdm(
             total=self.estimated_total_steps(),
             initial=self.agent_steps,
@@ -456,36 +467,46 @@ class TrainingLoop:
             unit="step",
             unit_scale=True,
             dynamic_ncols=True,
+            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, {rate_fmt}{postfix}]",
         )
         bar.set_postfix_str(self._bar_postfix(), refresh=False)
         return bar
 
     def _bar_postfix(self) -> str:
-        return f"trials {self.completed_by_all()}/{self.trials} (slowest simulation)"
+        left = self.eta.remaining_seconds(self.remaining_steps().tolist())
+        eta = "ETA ?" if left is None else f"ETA {tqdm.format_interval(left)}"
+        return f"{eta}, trials {self.completed_by_all()}/{self.trials} (slowest simulation)"
 
-    def estimated_total_steps(self) -> int:
-        """Agent-steps of the whole run: those taken so far plus, per simulation, its remaining trials at
-        the mean latency of its last (up to 5) completed trials (the env's ``max_steps`` when it has none;
-        the running trial counts at least its steps so far)."""
+    def remaining_steps(self) -> torch.Tensor:
+        """``(n_env,)`` int64: the estimated env steps left to each simulation, its remaining trials at the
+        mean latency of its last (up to 5) completed trials (the env's ``max_steps`` when it has none) minus
+        the running trial's steps so far (0 for a finished simulation)."""
         st = self.stats
         base = _base_env(self.env)
         cap = getattr(getattr(base, "config", None), "max_steps", None) or getattr(base, "max_steps", None)
         cap = int(self.max_steps or cap or 1000)
         done = st.done.clamp(max=self.trials)
-        total = self.agent_steps
+        out = torch.zeros(self.n_env, dtype=torch.int64)
         for b in range(self.n_env):
             left = self.trials - int(done[b])
             if left <= 0:
                 continue
             rows = st.lat[max(int(self.start_trials[b]), int(done[b]) - 5) : int(done[b]), b]
             mean = float(rows.double().mean()) if len(rows) else float(cap)
-            total += max(0, int(round(mean * left)) - int(st.steps[b]))
-        return max(total, self.agent_steps)
+            out[b] = max(0, int(round(mean * left)) - int(st.steps[b]))
+        return out
+
+    def estimated_total_steps(self) -> int:
+        """Agent-steps of the whole run: those taken so far plus every simulation's
+        :meth:`remaining_steps`."""
+        return self.agent_steps + int(self.remaining_steps().sum())
 
     def _update_bar(self, steps: int) -> None:
         if self.bar is None or self.bar.disable:
             return
-        if self._ended_now or self.agent_steps % 5000 < steps:  # trials ended, and now and then
+        now = time.monotonic()
+        if self._ended_now or now - self._bar_refreshed_at >= 2.0:  # trials ended, and every 2 s
+            self._bar_refreshed_at = now
             self.bar.total = self.estimated_total_steps()
             self.bar.set_postfix_str(self._bar_postfix(), refresh=False)
         self.bar.update(steps)
