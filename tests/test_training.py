@@ -219,6 +219,23 @@ def test_pausing_finished_simulations_changes_no_result():
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
 
 
+def test_training_time_adds_up_over_a_resume(tmp_path):
+    """train_seconds: the checkpoint keeps the time spent so far, and a resumed run continues the count."""
+    kw = dict(trials=3, max_steps=30, progress=False, checkpoint_dir=tmp_path)
+    first = TrainingLoop(ChainGraphEnv(5), TabularSR(5, alpha=0.5), EpsilonGreedy(0.3, seed=4), **kw)
+    first.run()
+    spent = first.train_seconds
+    assert spent > 0 and first.train_seconds == spent  # frozen after the run
+    state, _ = read_checkpoint(tmp_path)
+    assert state["loop"]["train_seconds"] == pytest.approx(spent, abs=0.05)
+    kw["trials"] = 6
+    agent, policy = TabularSR(5, alpha=0.5), EpsilonGreedy(0.3, seed=4)
+    second = TrainingLoop(ChainGraphEnv(5), agent, policy, resume=True, **kw)
+    second.run()
+    assert second.train_seconds > state["loop"]["train_seconds"]
+    assert second.train_seconds - state["loop"]["train_seconds"] < 30
+
+
 def test_checkpoint_resume_continues_trials(tmp_path):
     """Resuming from a checkpoint restores the agent/memory/counters and runs only the missing trials."""
     env = ChainGraphEnv(5)

@@ -615,7 +615,8 @@ def report_markdown(
     lines = ["# Results against the thesis (chapter 5)", "", results_table(runs), "", "## Runs", ""]
     for r in runs:
         s = r["summary"]
-        wall = f", {_num(s['wall_s'], 4)} s" if s.get("wall_s") is not None else ""
+        seconds = s.get("train_s", s.get("wall_s"))  # train_s: over every invocation of a resumed run
+        wall = f", {_num(seconds, 4)} s of training" if seconds is not None else ""
         lines.append(
             f"- `{r['dir']}`: {s.get('experiment')} ({condition(r)}; {s.get('simulations', '?')} "
             f"simulations, seed {s.get('seed', '?')}, backend {s.get('backend', '?')}{wall})"

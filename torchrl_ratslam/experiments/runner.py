@@ -154,7 +154,11 @@ def run_experiment(
         "start": int(base.start_cells[0]),
         "num_cells": n_cells,
     }
-    info = _info(cfg, spec) | {"wall_s": round(wall, 1), "agent_steps": int(loop.agent_steps)}
+    info = _info(cfg, spec) | {
+        "wall_s": round(wall, 1),  # this invocation (a resumed run: since the resume)
+        "train_s": round(loop.train_seconds, 1),  # training time over every invocation (see TrainingLoop)
+        "agent_steps": int(loop.agent_steps),
+    }
     summary = summarize_run(spec, tables, maze, info)
     atomic_write_text(out / SUMMARY_NAME, json.dumps(summary, indent=1, default=_json_default) + "\n")
     if bool(cfg.plots):
@@ -176,9 +180,10 @@ def _json_default(x):
 def printed_summary(summary: dict) -> str:
     """A few lines for the terminal: per arm the mean rewarded latency and stabilisation trial, the
     tests, and each finding with its verdict."""
+    seconds = summary.get("train_s", summary.get("wall_s", 0))
     lines = [
         f"{summary['experiment']} on {summary['maze']} ({summary['agent']}, {summary['policy']}, "
-        f"{summary['simulations']} simulations per arm, {summary.get('wall_s', 0):.0f} s):"
+        f"{summary['simulations']} simulations per arm, {seconds:.0f} s of training):"
     ]
     for name, e in summary["arms"].items():
         lo, hi = e["stabilisation_ci"]

@@ -212,6 +212,9 @@ class TrainingLoop:
         self.bar = None
         self.eta = StepTimeModel()  # the progress bar's ETA (wall time per batched step vs running streams)
         self._last_step_at: float | None = None
+        self._seconds_before = 0.0  # training time of earlier invocations (from the checkpoint)
+        self._run_started: float | None = None
+        self._run_seconds = 0.0
         self._bar_refreshed_at = 0.0
         self.collector: Collector | None = None
 
@@ -238,6 +241,7 @@ class TrainingLoop:
                 _trim_logs(self.logger, self.logged)
             self._pause_finished()  # a resumed run leaves its finished simulations out from the start
             self.bar = self._progress_bar()
+            self._run_started = time.perf_counter()
             try:
                 batches = iter(self.collector)
                 while not self.finished:
@@ -245,10 +249,20 @@ class TrainingLoop:
                     self.log_trials()
                     self.checkpoint_if_due()
             finally:
+                self._run_seconds = self.train_seconds - self._seconds_before
+                self._run_started = None
                 self.collector.shutdown()
                 self.bar.close()
                 self._resume_all_streams()
         return self.result()
+
+    @property
+    def train_seconds(self) -> float:
+        """Wall seconds spent training this run, over every invocation that led to the current state: those
+        of the checkpoint it resumed from (work lost to a crash after that checkpoint is not counted) plus
+        this invocation's so far."""
+        now = self._run_seconds if self._run_started is None else time.perf_counter() - self._run_started
+        return self._seconds_before + now
 
     @property
     def finished(self) -> bool:
@@ -378,6 +392,7 @@ class TrainingLoop:
                 "logged": self.logged,
                 "checkpointed": self.checkpointed,
                 "agent_steps": self.agent_steps,
+                "train_seconds": self.train_seconds,
             },
             "rng": {"torch": torch.get_rng_state()},
             "env": _env_run_state(self.env),
@@ -412,6 +427,7 @@ class TrainingLoop:
         self.stats.load_state(state["stats"], self.trials, f"checkpoint in {str(self.checkpoint_dir)!r}")
         self.logged, self.checkpointed = int(state["loop"]["logged"]), int(state["loop"]["checkpointed"])
         self.agent_steps = int(state["loop"].get("agent_steps", 0))
+        self._seconds_before = float(state["loop"].get("train_seconds", 0.0))  # older checkpoints: unknown
         torch.set_rng_state(state["rng"]["torch"])
         transform = _ratslam_transform(self.env)
         if transform is not None and MAP_FILE in (files or {}):
