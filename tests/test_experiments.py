@@ -189,6 +189,7 @@ def test_small_run_writes_the_results_summary_and_figures(small_run):
         assert float(r["reward"]) == pytest.approx(want, abs=1e-4)
     saved = json.loads((out / "summary.json").read_text())
     assert saved["arms"]["latent"]["pre_trials"] == 2 and saved["simulations"] == 2
+    assert 0 < saved["train_s"] <= saved["wall_s"] + 0.1  # a fresh run: its one invocation's training loop
     assert saved["arms"]["direct"]["latency"]["trial"] == [0, 1, 2]
     mean0 = np.mean([int(r["escape_latency"]) for r in by_arm["direct"] if r["trial"] == "0"])
     assert saved["arms"]["direct"]["latency"]["mean"][0] == pytest.approx(mean0)

@@ -159,6 +159,10 @@ def run_experiment(
         "train_s": round(loop.train_seconds, 1),  # training time over every invocation (see TrainingLoop)
         "agent_steps": int(loop.agent_steps),
     }
+    fit = loop.eta.coefficients()  # the progress bar's step-time model, mostly the run's last 10,000 steps
+    if fit is not None:
+        fixed, per_simulation = round(1e3 * fit[0], 3), round(1e3 * fit[1], 4)
+        info["step_time_ms"] = {"fixed": fixed, "per_running_simulation": per_simulation}
     summary = summarize_run(spec, tables, maze, info)
     atomic_write_text(out / SUMMARY_NAME, json.dumps(summary, indent=1, default=_json_default) + "\n")
     if bool(cfg.plots):
