@@ -272,3 +272,16 @@ def test_the_two_backends_reach_the_same_conclusion(tmp_path):
     for arm in ("latent", "direct"):
         a, b = (summaries[k]["arms"][arm]["mean_rewarded_latency"] for k in ("numba", "torch"))
         assert a["ci_low"] <= b["ci_high"] and b["ci_low"] <= a["ci_high"], (arm, a, b)
+
+
+def test_snapshot_titles_name_untrained_arms():
+    """A direct arm has no trial -50: its panel at that snapshot is its untrained networks."""
+    from torchrl_ratslam.experiments.figures import _snap_title
+    from torchrl_ratslam.experiments.protocol import Arm, ExperimentSpec
+
+    spec = ExperimentSpec("latent_vs_direct", (Arm("latent", 50), Arm("direct")), trials=50, simulations=2)
+    latent, direct = spec.arms
+    titles = [_snap_title(latent, t, spec) for t in (-50, 0, 49, 50)]
+    assert titles == ["trial -50", "trial 0", "trial 49", "end"]
+    titles = [_snap_title(direct, t, spec) for t in (-50, -1, 0, 50)]
+    assert titles == ["initial", "initial", "trial 0", "end"]

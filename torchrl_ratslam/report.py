@@ -615,8 +615,12 @@ def report_markdown(
     lines = ["# Results against the thesis (chapter 5)", "", results_table(runs), "", "## Runs", ""]
     for r in runs:
         s = r["summary"]
-        seconds = s.get("train_s", s.get("wall_s"))  # train_s: over every invocation of a resumed run
-        wall = f", {_num(seconds, 4)} s of training" if seconds is not None else ""
+        if s.get("train_s") is not None:  # over every invocation of a resumed run
+            wall = f", {_num(s['train_s'], 4)} s of training"
+        elif s.get("wall_s") is not None:
+            wall = f", {_num(s['wall_s'], 4)} s (last invocation)"
+        else:
+            wall = ""
         lines.append(
             f"- `{r['dir']}`: {s.get('experiment')} ({condition(r)}; {s.get('simulations', '?')} "
             f"simulations, seed {s.get('seed', '?')}, backend {s.get('backend', '?')}{wall})"

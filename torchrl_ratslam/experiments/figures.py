@@ -134,6 +134,16 @@ def _arm_mean(key: str, k: int, spec: ExperimentSpec, arm: str, tables, cells, m
             return np.nanmean(np.stack(per), axis=0)
 
 
+def _snap_title(arm, t: int, spec) -> str:
+    """A snapshot's panel title: ``trial t``, ``end`` (after the last trial), or for an arm that starts
+    after trial ``t`` (direct agents at a pre-exposure trial) ``initial`` (its untrained networks)."""
+    if t >= spec.trials:
+        return "end"
+    if t < -arm.pre_trials:
+        return "initial"
+    return f"trial {t}"
+
+
 def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: dict, env, agent) -> list[str]:
     """Write the run's figures into ``out`` (module docstring); returns their file names."""
     import matplotlib
@@ -200,9 +210,7 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
             for j, t in enumerate(snaps):
                 m = _arm_mean("sr", j, spec, arm.name, tables, cells, maze, matrix=True)
                 im = axes[i, j].imshow(m, cmap="magma", interpolation="nearest")
-                axes[i, j].set_title(
-                    f"{arm.name}, trial {t}" if t < spec.trials else f"{arm.name}, end", fontsize=9
-                )
+                axes[i, j].set_title(f"{arm.name}, {_snap_title(arm, t, spec)}", fontsize=9)
                 axes[i, j].set_xlabel("successor state", fontsize=8)
                 axes[i, j].set_ylabel("state", fontsize=8)
                 cb = fig.colorbar(im, ax=axes[i, j], fraction=0.046)
@@ -226,8 +234,7 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
                     im = maze.draw(axes[i, jj], row, cmap="magma")
                     t = snaps[j]
                     axes[i, jj].set_title(
-                        f"{arm.name}: SR row of state {s}, " + (f"trial {t}" if t < spec.trials else "end"),
-                        fontsize=8,
+                        f"{arm.name}: SR row of state {s}, {_snap_title(arm, t, spec)}", fontsize=8
                     )
                     fig.colorbar(im, ax=axes[i, jj], fraction=0.046).set_label("SR value", fontsize=7)
             fig.suptitle(
@@ -263,7 +270,7 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
                     width=0.008,
                 )
                 t = snaps[j]
-                ax.set_title(f"{arm.name}: " + (f"trial {t}" if t < spec.trials else "end"), fontsize=9)
+                ax.set_title(f"{arm.name}: {_snap_title(arm, t, spec)}", fontsize=9)
                 fig.colorbar(im, ax=ax, fraction=0.046).set_label("max Q, normalised", fontsize=7)
         fig.suptitle(f"Q-values and greedy actions (mean over {S} simulations)", fontsize=10)
         fig.tight_layout()

@@ -156,7 +156,8 @@ def run_experiment(
     }
     info = _info(cfg, spec) | {
         "wall_s": round(wall, 1),  # this invocation (a resumed run: since the resume)
-        "train_s": round(loop.train_seconds, 1),  # training time over every invocation (see TrainingLoop)
+        # training time over every invocation (see TrainingLoop); None: resumed from an older checkpoint
+        "train_s": round(loop.train_seconds, 1) if loop.train_seconds_known else None,
         "agent_steps": int(loop.agent_steps),
     }
     fit = loop.eta.coefficients()  # the progress bar's step-time model, mostly the run's last 10,000 steps
@@ -184,10 +185,13 @@ def _json_default(x):
 def printed_summary(summary: dict) -> str:
     """A few lines for the terminal: per arm the mean rewarded latency and stabilisation trial, the
     tests, and each finding with its verdict."""
-    seconds = summary.get("train_s", summary.get("wall_s", 0))
+    if summary.get("train_s") is not None:
+        seconds = f"{summary['train_s']:.0f} s of training"
+    else:
+        seconds = f"{summary.get('wall_s', 0):.0f} s (last invocation)"
     lines = [
         f"{summary['experiment']} on {summary['maze']} ({summary['agent']}, {summary['policy']}, "
-        f"{summary['simulations']} simulations per arm, {seconds:.0f} s of training):"
+        f"{summary['simulations']} simulations per arm, {seconds}):"
     ]
     for name, e in summary["arms"].items():
         lo, hi = e["stabilisation_ci"]

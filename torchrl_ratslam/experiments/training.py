@@ -213,6 +213,7 @@ class TrainingLoop:
         self.eta = StepTimeModel()  # the progress bar's ETA (wall time per batched step vs running streams)
         self._last_step_at: float | None = None
         self._seconds_before = 0.0  # training time of earlier invocations (from the checkpoint)
+        self.train_seconds_known = True  # False: resumed from a checkpoint that did not keep it
         self._run_started: float | None = None
         self._run_seconds = 0.0
         self._bar_refreshed_at = 0.0
@@ -427,7 +428,9 @@ class TrainingLoop:
         self.stats.load_state(state["stats"], self.trials, f"checkpoint in {str(self.checkpoint_dir)!r}")
         self.logged, self.checkpointed = int(state["loop"]["logged"]), int(state["loop"]["checkpointed"])
         self.agent_steps = int(state["loop"].get("agent_steps", 0))
-        self._seconds_before = float(state["loop"].get("train_seconds", 0.0))  # older checkpoints: unknown
+        before = state["loop"].get("train_seconds")  # None: a checkpoint from before it was kept
+        self._seconds_before = float(before or 0.0)
+        self.train_seconds_known = before is not None
         torch.set_rng_state(state["rng"]["torch"])
         transform = _ratslam_transform(self.env)
         if transform is not None and MAP_FILE in (files or {}):
