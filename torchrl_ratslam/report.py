@@ -47,6 +47,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from torchrl_ratslam.experiments.sweep_findings import sweep_findings
+
 __all__ = [
     "SWEEP_COLUMNS",
     "TABLE_HEADER",
@@ -92,6 +94,13 @@ SWEEP_COLUMNS = (
     "cosine_to_target_sem",
 )
 _EXPERIMENT_KEYS = ("experiment", "+experiment", "++experiment")
+#: overrides that say how a point ran, not what it is (left out of its condition and legend label)
+_RUN_ONLY_KEYS = ("threads", "progress", "plots", "resume", "checkpoint_every", "logger")
+
+
+def _kept_overrides(run: dict[str, Any]) -> list[str]:
+    keys = _EXPERIMENT_KEYS + _RUN_ONLY_KEYS
+    return [o for o in run.get("overrides") or [] if o.split("=", 1)[0].lstrip("+~") not in keys]
 
 
 # --------------------------------------------------------------------------------------------- reading
@@ -220,12 +229,12 @@ def condition(run: dict[str, Any]) -> str:
     own column) when it has ``.hydra/overrides.yaml``, else its arms.
 
     Example:
-        >>> condition({"overrides": ["+experiment=tau_sweep", "policy.tau=0.5"], "summary": {"arms": {}}})
+        >>> condition({"overrides": ["+experiment=tau_sweep", "policy.tau=0.5", "threads=1"], "summary": {}})
         'policy.tau=0.5'
         >>> condition({"overrides": None, "summary": {"arms": {"latent": {}, "direct": {}}}})
         'latent, direct'
     """
-    kept = [o for o in run.get("overrides") or [] if o.split("=", 1)[0] not in _EXPERIMENT_KEYS]
+    kept = _kept_overrides(run)
     if kept:
         return " ".join(kept)
     return ", ".join(run["summary"].get("arms", {}))
@@ -306,7 +315,8 @@ TABLE_HEADER = ("experiment", "maze", "condition", "claim", "ours", "thesis", "t
 
 def table_rows(runs: Sequence[dict[str, Any]]) -> list[list[str]]:
     """The cells of :func:`results_table`, one list per finding (:data:`TABLE_HEADER`); a run without
-    findings gets one row saying so.
+    findings gets one row saying so. Then the findings that compare sweep points (``tau``, doors against no
+    doors, the policies; :func:`~torchrl_ratslam.experiments.sweep_findings.sweep_findings`).
 
     Example:
         >>> run = {"overrides": None, "summary": {"experiment": "e", "maze": "tolman", "arms": {"a": {}},
@@ -332,6 +342,14 @@ def table_rows(runs: Sequence[dict[str, Any]]) -> list[list[str]]:
                 + [_cell(f.get("claim")), _cell(f.get("ours")), _cell(f.get("thesis")), _cell(tests)]
                 + [_reproduced(f.get("reproduced")), _cell(note)]
             )
+    for f in sweep_findings(runs):  # the claims that compare sweep points (tau, doors, policies)
+        head = [_cell(f["experiment"]), _cell(f["maze"]), _cell(f["condition"])]
+        note = "not reproduced" if not f["reproduced"] else ""
+        rows.append(
+            head
+            + [_cell(f["claim"]), _cell(f["ours"]), _cell(f["thesis"]), _cell(comparison_text(f["test"]))]
+            + [_reproduced(f["reproduced"]), note]
+        )
     return rows
 
 
@@ -521,7 +539,7 @@ def latency_curves(run: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 def _point_label(run: dict[str, Any]) -> str:
     """A run's name in a legend: its overrides, else (a run started without any) its directory's name."""
-    kept = [o for o in run.get("overrides") or [] if o.split("=", 1)[0] not in _EXPERIMENT_KEYS]
+    kept = _kept_overrides(run)
     return " ".join(kept) if kept else Path(str(run.get("dir", "run"))).name
 
 

@@ -225,6 +225,11 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
     return summary
 
 
+def _known_mean(entry: dict) -> str:
+    """The mean trial at which all states were known, to one decimal ('none' when no simulation did)."""
+    return "none" if entry["mean"] is None else f"{entry['mean']:.1f}"
+
+
 def _cols_to_cells(rows_by_cell: np.ndarray, cells_of_nodes: torch.Tensor, num_cells: int) -> np.ndarray:
     """An SR ``(cells, nodes)`` (rows already per cell) with its successor columns moved to cells too."""
     return _per_cell(torch.from_numpy(np.nan_to_num(rows_by_cell.T, nan=0.0)), cells_of_nodes, num_cells).T
@@ -336,12 +341,13 @@ def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
             )
     if spec.name == "rewarded_tau":
         for name, e in arms.items():
+            known = e["all_states_known_trial"]
             out.append(
                 {
                     "claim": f"{name}: escape latency falls with training",
                     "thesis": thesis.get("claim", ""),
                     "ours": f"stabilises at {stab(name)}; all states known at trial "
-                    f"{e['all_states_known_trial']['mean']} ({e['all_states_known_trial']['never']} never)",
+                    f"{_known_mean(known)} ({known['never']} never)",
                     "reproduced": bool(e["latency"]["mean"][-1] < e["latency"]["mean"][0]),
                     "note": "",
                 }
