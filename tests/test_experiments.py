@@ -285,3 +285,38 @@ def test_snapshot_titles_name_untrained_arms():
     assert titles == ["trial -50", "trial 0", "trial 49", "end"]
     titles = [_snap_title(direct, t, spec) for t in (-50, -1, 0, 50)]
     assert titles == ["initial", "initial", "trial 0", "end"]
+
+
+def _readme_experiment_commands():
+    """The ``python -m torchrl_ratslam ...`` lines of the README's bash blocks, sweeps expanded into their
+    points (``a,b`` lists; hydra/launcher choices dropped: the launchers have their own tests)."""
+    import itertools
+    import re
+    import shlex
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        for line in block.splitlines():
+            line = line.split(" #")[0].strip()
+            if not re.match(r"python -m torchrl_ratslam( |$)", line) or line.endswith("\\"):
+                continue
+            args = [a for a in shlex.split(line)[3:] if a != "-m" and not a.startswith("hydra")]
+            choices = [[f"{a.split('=', 1)[0]}={v}" for v in a.split("=", 1)[1].split(",")]
+                       if "=" in a and "[" not in a else [a] for a in args]  # fmt: skip
+            for point in itertools.product(*choices):
+                yield line, list(point)
+
+
+def test_every_readme_experiment_command_composes_and_checks():
+    """Each documented command (each point of each documented sweep) composes and passes the config
+    checks, so a copy-pasted line never fails on its first point or its last."""
+    from torchrl_ratslam.train import check_config
+
+    seen = 0
+    for line, point in _readme_experiment_commands():
+        try:
+            check_config(compose_config(with_default_experiment(point)))
+        except Exception as e:  # noqa: BLE001 - the failing line is the message
+            raise AssertionError(f"README command {line!r}, point {point}: {e}") from e
+        seen += 1
+    assert seen >= 15  # the main job, the five experiments and their sweep points
