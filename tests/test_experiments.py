@@ -15,7 +15,13 @@ import torch
 from hydra.errors import HydraException
 
 from torchrl_ratslam.__main__ import with_default_experiment
-from torchrl_ratslam.experiments.analysis import cosine_to_target, greedy_run, summarize_run
+from torchrl_ratslam.experiments.analysis import (
+    cosine_to_target,
+    goal_run,
+    goal_run_path,
+    greedy_run,
+    summarize_run,
+)
 from torchrl_ratslam.experiments.protocol import EXPERIMENTS, Arm, ExperimentSpec, experiment_spec
 from torchrl_ratslam.train import compose_config, run
 
@@ -113,8 +119,19 @@ def test_greedy_run_and_cosine_hand_worked():
     dist = np.array([3, 2, 1, 0])
     q = np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 0]])
     assert greedy_run(q, nxt, dist, start=0) == 2
+    assert goal_run(q, nxt, dist) == 0  # cell 2 turns back: no greedy sequence reaches the goal
     q[2] = [1.0, 0, 0, 0]
     assert greedy_run(q, nxt, dist, start=0) == 3
+    assert goal_run(q, nxt, dist) == 3
+    q[0] = [0, 0, 1.0, 0]  # the start turns back: nothing from the start, 2 moves into the goal from 1
+    assert greedy_run(q, nxt, dist, start=0) == 0 and goal_run_path(q, nxt, dist) == [1, 2, 3]
+    # a branch: cell 4 hangs below cell 1 (down from 1 is 4, up from 4 is 1), goal 3
+    nxt = np.array([[1, 0, 0, 0], [2, 1, 0, 4], [3, 2, 1, 2], [3, 3, 2, 3], [4, 1, 4, 4]])
+    dist = np.array([3, 2, 1, 0, 3])
+    q = np.array([[0, 0, 1.0, 0], [1.0, 0, 0, 0], [1.0, 0, 0, 0], [0, 0, 0, 0], [0, 1.0, 0, 0]])
+    assert goal_run(q, nxt, dist) == 3 and goal_run_path(q, nxt, dist) == [4, 1, 2, 3]
+    q[4] = [np.nan] * 4  # a cell without a node makes no move
+    assert goal_run_path(q, nxt, dist) == [1, 2, 3]
     sr = np.array([[1.0, 0.0], [1.0, 1.0]])
     target = np.array([[1.0, 1.0], [0.0, 2.0]])
     np.testing.assert_allclose(cosine_to_target(sr, target), [1 / np.sqrt(2), 1 / np.sqrt(2)])
@@ -193,8 +210,11 @@ def test_small_run_writes_the_results_summary_and_figures(small_run):
     assert saved["arms"]["direct"]["latency"]["trial"] == [0, 1, 2]
     mean0 = np.mean([int(r["escape_latency"]) for r in by_arm["direct"] if r["trial"] == "0"])
     assert saved["arms"]["direct"]["latency"]["mean"][0] == pytest.approx(mean0)
+    goal = saved["arms"]["latent"]["goal_run"]
+    assert len(goal["values"]) == 2 and isinstance(goal["of_mean_q"], int) and 0 <= goal["of_mean_q"] <= 20
     for name in ("escape_latency.png", "success_rate.png", "sr_matrices.png", "sr_rows.png", "q_values.png",
-                 "experience_map.png", "train.log", "map.safetensors", "records.safetensors"):  # fmt: skip
+                 "goal_runs.png", "experience_map.png", "train.log", "map.safetensors",
+                 "records.safetensors"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     assert "mean escape latency over the rewarded trials" in (out / "train.log").read_text()
 

@@ -156,11 +156,15 @@ def test_run_without_findings_still_has_a_row(tmp_path):
 def test_sweep_csv_columns_and_values(tmp_path):
     sweep = tmp_path / "sweep"
     greedy = {"mean": 9.1, "sem": 0.8, "n": 30}
+    goal = {"mean": 6.5, "sem": 0.5, "of_mean_q": 9}
     make_run(
         sweep / "0",
         overrides=["+experiment=tau", "policy.tau=0.1"],
         comparisons=[COMPARISON],
-        arms={"latent": arm(12, [8, 17], 123.4, greedy_run=greedy), "direct": arm(31, [25, 38], 240.0)},
+        arms={
+            "latent": arm(12, [8, 17], 123.4, greedy_run=greedy, goal_run=goal),
+            "direct": arm(31, [25, 38], 240.0),
+        },
     )
     make_run(
         sweep / "1",
@@ -188,6 +192,7 @@ def test_sweep_csv_columns_and_values(tmp_path):
     )
     assert float(r0["mean_rewarded_latency"]) == 123.4 and float(r0["mean_rewarded_latency_ci_low"]) == 112.4
     assert (r0["greedy_run_mean"], r0["greedy_run_sem"]) == ("9.1", "0.8")
+    assert (r0["goal_run_mean"], r0["goal_run_sem"], r0["goal_run_of_mean_q"]) == ("6.5", "0.5", "9")
     assert r1["greedy_run_mean"] == "" and r1["cosine_to_target_mean"] == ""  # absent: empty
     assert (r0["p_latent_vs_direct"], r1["p_latent_vs_direct"], r2["p_latent_vs_direct"]) == (
         "0.0004",

@@ -88,6 +88,9 @@ SWEEP_COLUMNS = (
     "mean_rewarded_latency_ci_low",
     "mean_rewarded_latency_ci_high",
     "mean_rewarded_latency_n",
+    "goal_run_mean",
+    "goal_run_sem",
+    "goal_run_of_mean_q",
     "greedy_run_mean",
     "greedy_run_sem",
     "cosine_to_target_mean",
@@ -436,6 +439,7 @@ def sweep_rows(runs: Sequence[dict[str, Any]]) -> tuple[list[str], list[dict[str
             ci = a.get("stabilisation_ci") or [None, None]
             lat = a.get("mean_rewarded_latency") or {}
             greedy = a.get("greedy_run") or {}
+            goal = a.get("goal_run") or {}
             cos = a.get("cosine_to_target") or {}
             row = {
                 "run": str(run["dir"]),
@@ -452,6 +456,9 @@ def sweep_rows(runs: Sequence[dict[str, Any]]) -> tuple[list[str], list[dict[str
                 "mean_rewarded_latency_ci_low": lat.get("ci_low"),
                 "mean_rewarded_latency_ci_high": lat.get("ci_high"),
                 "mean_rewarded_latency_n": lat.get("n"),
+                "goal_run_mean": goal.get("mean"),
+                "goal_run_sem": goal.get("sem"),
+                "goal_run_of_mean_q": goal.get("of_mean_q"),
                 "greedy_run_mean": greedy.get("mean"),
                 "greedy_run_sem": greedy.get("sem"),
                 "cosine_to_target_mean": cos.get("mean"),

@@ -9,9 +9,12 @@ Definitions (docs/experiments.md):
 * **mean rewarded latency** of a simulation: its mean escape latency over the rewarded trials; two arms
   are compared with a two-sided Mann-Whitney U test on it;
 * **all states known**: the first trial (from the reward onset) at whose end the map holds every state;
-* **greedy run** (thesis Fig. 39): from the start, follow the greedy action of the SR's Q-values for the
-  true reward (``q_true``) at the reward onset; the run is the number of moves along a shortest path to
-  the goal before the first move that is not;
+* **goal run** (thesis Fig. 39, its "sequence of correct actions"): the Q-values the SR gives for the
+  true reward (``q_true``) at the reward onset; the longest sequence of greedy moves that ends at the
+  goal with every move one step closer to it (:func:`goal_run`), per simulation and on the Q map averaged
+  over the arm's simulations (the thesis's one map, Fig. 38);
+* **greedy run from the start**: the same greedy moves from the start state, counted up to the first move
+  that is not one step closer (:func:`greedy_run`);
 * **cosine similarity to the target** (Fig. 37): per state, the cosine between an agent's SR row at the
   reward onset and the target arm's mean SR row after its last trial, averaged over the states.
 
@@ -25,6 +28,8 @@ Example:
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -33,7 +38,7 @@ from torchrl_ratslam.experiments import stats
 from torchrl_ratslam.experiments.protocol import ExperimentSpec
 from torchrl_ratslam.experiments.thesis import THESIS
 
-__all__ = ["greedy_run", "node_cells", "summarize_run", "cosine_to_target"]
+__all__ = ["goal_run", "goal_run_path", "greedy_run", "node_cells", "summarize_run", "cosine_to_target"]
 
 
 def greedy_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray, start: int) -> int:
@@ -51,6 +56,44 @@ def greedy_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray, sta
         run += 1
         c = nxt
     return run
+
+
+def goal_run_path(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray) -> list[int]:
+    """The cells of the longest sequence of greedy moves (``argmax_a q_cells[c]``, ``(n, A)`` per cell; a
+    NaN row makes no move) that reaches the goal with every move one step closer to it (``dist``: moves to
+    the goal, -1 unreachable), from its first cell to the goal; ``[]`` when no cell's greedy move does.
+    Ties between equally long sequences go to the lowest cell index."""
+    dist = np.asarray(dist)
+    ok = dist == 0  # cells whose greedy moves reach the goal along shortest moves
+    best, best_d = -1, 0
+    for c in np.argsort(dist, kind="stable"):
+        d = int(dist[c])
+        if d <= 0 or not np.all(np.isfinite(q_cells[c])):
+            continue
+        nxt = int(next_cell[c, int(np.argmax(q_cells[c]))])
+        if nxt != c and dist[nxt] == d - 1 and ok[nxt]:
+            ok[c] = True
+            if d > best_d:
+                best, best_d = int(c), d
+    path = [best] if best >= 0 else []
+    while path and dist[path[-1]] > 0:
+        path.append(int(next_cell[path[-1], int(np.argmax(q_cells[path[-1]]))]))
+    return path
+
+
+def goal_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray) -> int:
+    """The moves of :func:`goal_run_path`: the longest sequence of greedy moves that reaches the goal, every
+    move one step closer to it (thesis Fig. 39); 0 when no cell's greedy move does.
+
+    Example:
+        >>> nxt = np.array([[1, 0, 0, 0], [2, 0, 1, 1], [3, 1, 2, 2], [3, 2, 3, 3]])   # a corridor 0-1-2-3
+        >>> dist = goal_distances(nxt, [3])
+        >>> q = np.array([[0, 1.0, 0, 0], [1.0, 0, 0, 0], [1.0, 0, 0, 0], [0, 0, 0, 0]])  # cell 0 turns back
+        >>> goal_run(q, nxt, dist), goal_run_path(q, nxt, dist), greedy_run(q, nxt, dist, start=0)
+        (2, [1, 2, 3], 0)
+    """
+    path = goal_run_path(q_cells, next_cell, dist)
+    return max(len(path) - 1, 0)
 
 
 def node_cells(visits: torch.Tensor) -> torch.Tensor:
@@ -167,11 +210,20 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
             "never": first.count(None),
         }
         if k_onset is not None and "q_true" in tables:
-            runs = []
+            runs, to_goal, maps = [], [], []
             for b in range(sl.start, sl.stop):
                 qc = _per_cell(tables["q_true"][k_onset, b], cells[b], num_cells)
                 runs.append(greedy_run(qc, maze["next_cell"], dist, int(maze["start"])))
+                to_goal.append(goal_run(qc, maze["next_cell"], dist))
+                maps.append(qc)
             entry["greedy_run"] = _summary(runs) | {"values": runs}
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # a cell no simulation mapped: NaN row
+                mean_q = np.nanmean(np.stack(maps), axis=0)
+            entry["goal_run"] = _summary(to_goal) | {
+                "values": to_goal,
+                "of_mean_q": goal_run(mean_q, maze["next_cell"], dist),
+            }
         if target is not None and k_onset is not None and arm.name != spec.target_arm:
             cos, per_state = [], []
             for b in range(sl.start, sl.stop):
@@ -204,7 +256,7 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
                     "n_b": t.n_b,
                 }
             )
-            for key in ("greedy_run", "cosine_to_target"):
+            for key in ("goal_run", "greedy_run", "cosine_to_target"):
                 va, vb = arms[a].get(key, {}).get("values"), arms[b].get(key, {}).get("values")
                 if va and vb and np.isfinite(va).all() and np.isfinite(vb).all():
                     t = stats.mann_whitney(va, vb)
@@ -301,17 +353,19 @@ def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
             )
     if {"latent_st", "latent_tf"} <= set(arms):
         g = thesis.get("greedy_run", {})
-        gs, gt = arms["latent_st"].get("greedy_run"), arms["latent_tf"].get("greedy_run")
+        gs, gt = arms["latent_st"].get("goal_run"), arms["latent_tf"].get("goal_run")
         if gs and gt:
+            longer = (gs["mean"] or 0) > (gt["mean"] or 0) and gs["of_mean_q"] > gt["of_mean_q"]
             out.append(
                 {
-                    "claim": "greedy runs from the start are longer after single-trial than time-fixed "
-                    "pre-exposure",
+                    "claim": "the greedy sequence that reaches the goal is longer after single-trial than "
+                    "time-fixed pre-exposure (Fig. 39)",
                     "thesis": f"{g.get('latent_st', '?')} vs {g.get('latent_tf', '?')} moves",
-                    "ours": f"{_fmt(gs)} vs {_fmt(gt)} moves",
-                    "reproduced": bool((gs["mean"] or 0) > (gt["mean"] or 0)),
+                    "ours": f"mean Q map {gs['of_mean_q']} vs {gt['of_mean_q']} moves; per simulation "
+                    f"{_fmt(gs)} vs {_fmt(gt)}",
+                    "reproduced": bool(longer),
                     "note": "",
-                    "comparison": _index(comps, "latent_st", "latent_tf", "greedy run"),
+                    "comparison": _index(comps, "latent_st", "latent_tf", "goal run"),
                 }
             )
         cs, ct = arms["latent_st"].get("cosine_to_target"), arms["latent_tf"].get("cosine_to_target")

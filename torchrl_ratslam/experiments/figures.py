@@ -8,8 +8,11 @@
 * ``sr_rows.png``: SR rows of the chosen states drawn on the maze, optimal path dashed (Fig. 34);
 * ``q_values.png``: Q-values normalised to [0, 1] and the greedy action of every state on the maze
   (Fig. 35), at the reward onset and after the last trial;
-* ``greedy_runs.png`` / ``cosine_similarity.png``: greedy-run lengths and SR cosine similarities to the
-  target per arm (Figs. 37, 39), when the experiment computes them;
+* ``goal_runs.png``: for the pre-exposed arms, the Q-values the SR gives for the true reward at the reward
+  onset (mean over simulations), greedy arrows and the longest greedy sequence that reaches the goal
+  (Figs. 38-39);
+* ``greedy_runs.png`` / ``cosine_similarity.png``: goal-run lengths per simulation and SR cosine
+  similarities to the target per arm (Figs. 37, 39), when the experiment computes them;
 * ``experience_map.png``: the final experience map of the first arm's simulation 0 over the true maze.
 
 Agents without an SR (Dyna-Q, DQN) get no SR figures; the runner logs that instead of skipping silently.
@@ -30,7 +33,7 @@ import numpy as np
 import torch
 
 from torchrl_ratslam.envs.exploration import goal_distances
-from torchrl_ratslam.experiments.analysis import node_cells
+from torchrl_ratslam.experiments.analysis import goal_run_path, node_cells
 from torchrl_ratslam.experiments.protocol import ExperimentSpec
 
 __all__ = ["experiment_figures", "cells_on_grid"]
@@ -275,8 +278,39 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
         fig.suptitle(f"Q-values and greedy actions (mean over {S} simulations)", fontsize=10)
         fig.tight_layout()
         save(fig, "q_values.png")
+    pre_arms = [a for a in spec.arms if a.pre_trials and "goal_run" in summary["arms"].get(a.name, {})]
+    if "q_true" in tables and 0 in snaps and pre_arms:
+        # ---- Q from the SR and the true reward at the reward onset, greedy arrows, goal run (Figs. 38-39)
+        j = snaps.index(0)
+        fig, axes = plt.subplots(1, len(pre_arms), figsize=(3.8 * len(pre_arms), 3.2), squeeze=False)
+        for ax, arm in zip(axes[0], pre_arms, strict=True):
+            q = _arm_mean("q_true", j, spec, arm.name, tables, cells, maze, matrix=False)  # (states, A)
+            lo, hi = np.nanmin(q), np.nanmax(q)
+            qn = (q - lo) / (hi - lo) if hi > lo else np.zeros_like(q)
+            im = maze.draw(ax, np.nanmax(qn, axis=1)[maze.state_of_cell], cmap="viridis", vmin=0, vmax=1)
+            ok = np.isfinite(qn).all(1)
+            best = np.nan_to_num(qn, nan=-1).argmax(1)
+            ctr = maze.centres[maze.order[ok]]
+            vec = _ARROW[best[ok]] * 0.35 * maze.world.cell_size
+            ax.quiver(ctr[:, 0], ctr[:, 1], vec[:, 0], vec[:, 1], color="w", angles="xy", scale_units="xy",
+                      scale=1, width=0.008)  # fmt: skip
+            path = goal_run_path(qn[maze.state_of_cell], maze.next_cell, maze.dist)
+            if path:
+                pts = maze.centres[path]
+                ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:red", lw=2.0, alpha=0.9)
+                ax.plot(*pts[0], "o", ms=11, mfc="none", mec="tab:red", mew=2.0)
+            ax.set_title(f"{arm.name}: goal run {max(len(path) - 1, 0)} moves (mean Q)", fontsize=9)
+            cb = fig.colorbar(im, ax=ax, fraction=0.046)
+            cb.set_label("max Q (SR x true reward), normalised", fontsize=7)
+        fig.suptitle(
+            f"Q from the SR and the true reward at the reward onset, mean over {S} simulations; red: the "
+            "longest greedy sequence that reaches the goal, circle at its start",
+            fontsize=9,
+        )
+        fig.tight_layout()
+        save(fig, "goal_runs.png")
     for key, fname, ylabel in (
-        ("greedy_run", "greedy_runs.png", "greedy run from the start (moves)"),
+        ("goal_run", "greedy_runs.png", "greedy moves that reach the goal"),
         ("cosine_to_target", "cosine_similarity.png", "cosine similarity to the target SR"),
     ):
         arms = [
