@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from hydra.errors import HydraException
+from scipy.stats import mannwhitneyu
 
 from torchrl_ratslam.__main__ import with_default_experiment
 from torchrl_ratslam.experiments.analysis import (
@@ -171,6 +172,35 @@ def test_summary_statistics_hand_worked():
     assert (
         claims["latent agents escape faster than direct agents over the rewarded trials"] is False
     )  # p > 0.05
+
+
+def test_single_vs_timefixed_goal_run_hand_worked():
+    """Corridor 0-1-2-3 (goal 3), 4 simulations per arm. At the reward onset the ST agents' Q (from the SR
+    and the true reward) points right everywhere: goal run 3; the TF agents' points left at cell 0: 2."""
+    arms = (Arm("latent_st", 2), Arm("latent_tf", 2, "time_fixed"), Arm("direct"))
+    spec = ExperimentSpec("single_vs_timefixed", arms, trials=3, simulations=4, snapshot_trials=(0,))
+    rows, streams = spec.rows, spec.num_streams
+    lat = torch.full((rows, streams), 20, dtype=torch.int64)
+    lat[:2, 8:] = -1  # direct agents run no pre-exposure
+    visits = torch.zeros(streams, 4, 4, dtype=torch.int32)
+    visits[:, torch.arange(4), torch.arange(4)] = 1  # node i is cell i
+    right = torch.tensor([[1.0, 0, 0, 0]] * 4)
+    q = right.expand(1, streams, 4, 4).clone()
+    q[0, 4:8, 0] = torch.tensor([0, 0, 1.0, 0])  # TF: cell 0 turns back
+    tables = {"lat": lat, "success": (lat > 0).long(), "known": torch.full((rows, streams), 4),
+              "visits": visits, "q_true": q}  # fmt: skip
+    nxt = np.array([[1, 0, 0, 0], [2, 1, 0, 1], [3, 2, 1, 2], [3, 3, 2, 3]])
+    maze = {"next_cell": nxt, "goals": [3], "start": 0, "num_cells": 4}
+    s = summarize_run(spec, tables, maze, {"experiment": "single_vs_timefixed", "maze": "blodgett"})
+    st, tf = s["arms"]["latent_st"], s["arms"]["latent_tf"]
+    assert (st["goal_run"]["values"], tf["goal_run"]["values"]) == ([3] * 4, [2] * 4)
+    assert (st["goal_run"]["of_mean_q"], tf["goal_run"]["of_mean_q"]) == (3, 2)
+    assert (st["greedy_run"]["mean"], tf["greedy_run"]["mean"]) == (3.0, 0.0)  # from the start
+    (c,) = [c for c in s["comparisons"] if c["quantity"] == "goal run" and c["b"] == "latent_tf"]
+    assert c["U"] == 16.0 and c["p"] == pytest.approx(mannwhitneyu([3] * 4, [2] * 4).pvalue)
+    (f,) = [f for f in s["findings"] if f["claim"].startswith("the greedy sequence that reaches the goal")]
+    assert f["reproduced"] is True and f["thesis"] == "9 vs 6 moves" and f["note"] == ""
+    assert "mean Q map 3 vs 2" in f["ours"]
 
 
 @pytest.fixture(scope="module")

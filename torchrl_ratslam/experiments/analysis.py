@@ -294,6 +294,12 @@ def _p(comparisons, a, b, quantity="mean escape latency over the rewarded trials
     return None
 
 
+def _significant(comparisons, a, b, quantity) -> bool:
+    """The comparison of ``a`` and ``b`` on ``quantity`` exists and gives p < 0.05."""
+    c = _p(comparisons, a, b, quantity)
+    return c is not None and c["p"] < 0.05
+
+
 def _index(comparisons, a, b, quantity="mean escape latency over the rewarded trials") -> int | None:
     """Index of the comparison of ``a`` and ``b`` on ``quantity`` (a finding's ``comparison``)."""
     c = _p(comparisons, a, b, quantity)
@@ -355,16 +361,22 @@ def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
         g = thesis.get("greedy_run", {})
         gs, gt = arms["latent_st"].get("goal_run"), arms["latent_tf"].get("goal_run")
         if gs and gt:
-            longer = (gs["mean"] or 0) > (gt["mean"] or 0) and gs["of_mean_q"] > gt["of_mean_q"]
+            c = _p(comps, "latent_st", "latent_tf", "goal run")
+            longer = c is not None and c["p"] < 0.05 and (gs["mean"] or 0) > (gt["mean"] or 0)
+            map_longer = gs["of_mean_q"] > gt["of_mean_q"]
+            note = ""
+            if map_longer != longer:  # the one-map reading (the thesis's figure) disagrees with the test
+                note = f"on the mean Q map ST is {'' if map_longer else 'not '}longer: {gs['of_mean_q']} vs "
+                note += f"{gt['of_mean_q']} moves"
             out.append(
                 {
                     "claim": "the greedy sequence that reaches the goal is longer after single-trial than "
                     "time-fixed pre-exposure (Fig. 39)",
                     "thesis": f"{g.get('latent_st', '?')} vs {g.get('latent_tf', '?')} moves",
-                    "ours": f"mean Q map {gs['of_mean_q']} vs {gt['of_mean_q']} moves; per simulation "
-                    f"{_fmt(gs)} vs {_fmt(gt)}",
+                    "ours": f"per simulation {_fmt(gs)} vs {_fmt(gt)} moves; mean Q map {gs['of_mean_q']} vs "
+                    f"{gt['of_mean_q']}",
                     "reproduced": bool(longer),
-                    "note": "",
+                    "note": note,
                     "comparison": _index(comps, "latent_st", "latent_tf", "goal run"),
                 }
             )
@@ -375,7 +387,8 @@ def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
                     "claim": "single-trial SR rows are closer to the target SR than time-fixed ones",
                     "thesis": "higher cosine similarity for ST (Fig. 37)",
                     "ours": f"{cs['mean']:.3f} vs {ct['mean']:.3f}",
-                    "reproduced": bool((cs["mean"] or 0) > (ct["mean"] or 0)),
+                    "reproduced": _significant(comps, "latent_st", "latent_tf", "cosine to target")
+                    and bool((cs["mean"] or 0) > (ct["mean"] or 0)),
                     "note": "",
                     "comparison": _index(comps, "latent_st", "latent_tf", "cosine to target"),
                 }
@@ -388,7 +401,7 @@ def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
                     "claim": "single-trial pre-exposure learns faster than time-fixed",
                     "thesis": "ST drops and stabilises faster",
                     "ours": f"mean latency ST {_fmt(st)} vs TF {_fmt(tf)} steps",
-                    "reproduced": bool((st["mean"] or 0) < (tf["mean"] or 0)),
+                    "reproduced": c["p"] < 0.05 and bool((st["mean"] or 0) < (tf["mean"] or 0)),
                     "note": "",
                     "comparison": _index(comps, "latent_st", "latent_tf"),
                 }
