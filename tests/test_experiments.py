@@ -120,19 +120,21 @@ def test_greedy_run_and_cosine_hand_worked():
     dist = np.array([3, 2, 1, 0])
     q = np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 0]])
     assert greedy_run(q, nxt, dist, start=0) == 2
-    assert goal_run(q, nxt, dist) == 0  # cell 2 turns back: no greedy sequence reaches the goal
+    assert goal_run(q, nxt, dist, 0) == 0  # cell 2 turns back: not even the last move is greedy
     q[2] = [1.0, 0, 0, 0]
     assert greedy_run(q, nxt, dist, start=0) == 3
-    assert goal_run(q, nxt, dist) == 3
+    assert goal_run(q, nxt, dist, 0) == 3
     q[0] = [0, 0, 1.0, 0]  # the start turns back: nothing from the start, 2 moves into the goal from 1
-    assert greedy_run(q, nxt, dist, start=0) == 0 and goal_run_path(q, nxt, dist) == [1, 2, 3]
-    # a branch: cell 4 hangs below cell 1 (down from 1 is 4, up from 4 is 1), goal 3
+    assert greedy_run(q, nxt, dist, start=0) == 0 and goal_run_path(q, nxt, dist, 0) == [1, 2, 3]
+    # a branch: cell 4 hangs below cell 1 (down from 1 is 4, up from 4 is 1), goal 3, start 0. Its greedy
+    # move leads into the goal in 3 moves, but it is off the optimal path 0-1-2-3: it does not count
     nxt = np.array([[1, 0, 0, 0], [2, 1, 0, 4], [3, 2, 1, 2], [3, 3, 2, 3], [4, 1, 4, 4]])
     dist = np.array([3, 2, 1, 0, 3])
     q = np.array([[0, 0, 1.0, 0], [1.0, 0, 0, 0], [1.0, 0, 0, 0], [0, 0, 0, 0], [0, 1.0, 0, 0]])
-    assert goal_run(q, nxt, dist) == 3 and goal_run_path(q, nxt, dist) == [4, 1, 2, 3]
-    q[4] = [np.nan] * 4  # a cell without a node makes no move
-    assert goal_run_path(q, nxt, dist) == [1, 2, 3]
+    assert goal_run_path(q, nxt, dist, 0) == [1, 2, 3] and goal_run(q, nxt, dist, 0) == 2
+    assert goal_run_path(q, nxt, dist, 4) == [4, 1, 2, 3]  # from cell 4 it is the optimal path
+    q[1] = [np.nan] * 4  # a cell without a node makes no move: the run stops at it
+    assert goal_run_path(q, nxt, dist, 0) == [2, 3]
     sr = np.array([[1.0, 0.0], [1.0, 1.0]])
     target = np.array([[1.0, 1.0], [0.0, 2.0]])
     np.testing.assert_allclose(cosine_to_target(sr, target), [1 / np.sqrt(2), 1 / np.sqrt(2)])

@@ -9,10 +9,11 @@ Definitions (docs/experiments.md):
 * **mean rewarded latency** of a simulation: its mean escape latency over the rewarded trials; two arms
   are compared with a two-sided Mann-Whitney U test on it;
 * **all states known**: the first trial (from the reward onset) at whose end the map holds every state;
-* **goal run** (thesis Fig. 39, its "sequence of correct actions"): the Q-values the SR gives for the
-  true reward (``q_true``) at the reward onset; the longest sequence of greedy moves that ends at the
-  goal with every move one step closer to it (:func:`goal_run`), per simulation and on the Q map averaged
-  over the arm's simulations (the thesis's one map, Fig. 38);
+* **goal run** (thesis Fig. 39, "the longest optimal action sequence associated with the optimal path"):
+  the Q-values the SR gives for the true reward (``q_true``) at the reward onset; the longest stretch of
+  the optimal path, ending at the goal, along which every greedy move is the path's move
+  (:func:`goal_run`), per simulation and on the Q map averaged over the arm's simulations (the thesis's
+  one map, Fig. 38);
 * **greedy run from the start**: the same greedy moves from the start state, counted up to the first move
   that is not one step closer (:func:`greedy_run`);
 * **cosine similarity to the target** (Fig. 37): per state, the cosine between an agent's SR row at the
@@ -38,7 +39,15 @@ from torchrl_ratslam.experiments import stats
 from torchrl_ratslam.experiments.protocol import ExperimentSpec
 from torchrl_ratslam.experiments.thesis import THESIS
 
-__all__ = ["goal_run", "goal_run_path", "greedy_run", "node_cells", "summarize_run", "cosine_to_target"]
+__all__ = [
+    "goal_run",
+    "goal_run_path",
+    "greedy_run",
+    "optimal_path",
+    "node_cells",
+    "summarize_run",
+    "cosine_to_target",
+]
 
 
 def greedy_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray, start: int) -> int:
@@ -58,42 +67,45 @@ def greedy_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray, sta
     return run
 
 
-def goal_run_path(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray) -> list[int]:
-    """The cells of the longest sequence of greedy moves (``argmax_a q_cells[c]``, ``(n, A)`` per cell; a
-    NaN row makes no move) that reaches the goal with every move one step closer to it (``dist``: moves to
-    the goal, -1 unreachable), from its first cell to the goal; ``[]`` when no cell's greedy move does.
-    Ties between equally long sequences go to the lowest cell index."""
-    dist = np.asarray(dist)
-    ok = dist == 0  # cells whose greedy moves reach the goal along shortest moves
-    best, best_d = -1, 0
-    for c in np.argsort(dist, kind="stable"):
-        d = int(dist[c])
-        if d <= 0 or not np.all(np.isfinite(q_cells[c])):
-            continue
-        nxt = int(next_cell[c, int(np.argmax(q_cells[c]))])
-        if nxt != c and dist[nxt] == d - 1 and ok[nxt]:
-            ok[c] = True
-            if d > best_d:
-                best, best_d = int(c), d
-    path = [best] if best >= 0 else []
-    while path and dist[path[-1]] > 0:
-        path.append(int(next_cell[path[-1], int(np.argmax(q_cells[path[-1]]))]))
+def optimal_path(next_cell: np.ndarray, dist: np.ndarray, start: int) -> list[int]:
+    """The cells of a shortest path from ``start`` to the goal (each move the first action that gets one
+    step closer; in the thesis's T-mazes the only one), ``start`` first; ``[start]`` when no goal is
+    reachable."""
+    path, c = [int(start)], int(start)
+    while dist[c] > 0:
+        c = next(int(d) for d in next_cell[c] if dist[int(d)] == dist[c] - 1)
+        path.append(c)
     return path
 
 
-def goal_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray) -> int:
-    """The moves of :func:`goal_run_path`: the longest sequence of greedy moves that reaches the goal, every
-    move one step closer to it (thesis Fig. 39); 0 when no cell's greedy move does.
+def goal_run_path(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray, start: int) -> list[int]:
+    """The cells of the longest sequence of greedy moves (``argmax_a q_cells[c]``, ``(n, A)`` per cell; a
+    NaN row makes no move) along the optimal path from ``start`` that reaches the goal, every move one step
+    closer to it (``dist``: moves to the goal, -1 unreachable): from its first cell to the goal; ``[]``
+    when not even the last move into the goal is greedy."""
+    path = optimal_path(next_cell, dist, start)
+    tail = [path[-1]]  # the goal; walk back while the greedy move of the previous cell is the path's move
+    for c, nxt in zip(path[-2::-1], path[:0:-1], strict=True):
+        q = q_cells[c]
+        if not np.all(np.isfinite(q)) or int(next_cell[c, int(np.argmax(q))]) != nxt:
+            break
+        tail.append(c)
+    return tail[::-1] if len(tail) > 1 else []
+
+
+def goal_run(q_cells: np.ndarray, next_cell: np.ndarray, dist: np.ndarray, start: int) -> int:
+    """The moves of :func:`goal_run_path`: the longest sequence of greedy moves along the optimal path that
+    reaches the goal (thesis Fig. 39, "the longest optimal action sequence associated with the optimal
+    path"); 0 when not even the last move into the goal is greedy.
 
     Example:
         >>> nxt = np.array([[1, 0, 0, 0], [2, 0, 1, 1], [3, 1, 2, 2], [3, 2, 3, 3]])   # a corridor 0-1-2-3
         >>> dist = goal_distances(nxt, [3])
         >>> q = np.array([[0, 1.0, 0, 0], [1.0, 0, 0, 0], [1.0, 0, 0, 0], [0, 0, 0, 0]])  # cell 0 turns back
-        >>> goal_run(q, nxt, dist), goal_run_path(q, nxt, dist), greedy_run(q, nxt, dist, start=0)
+        >>> goal_run(q, nxt, dist, 0), goal_run_path(q, nxt, dist, 0), greedy_run(q, nxt, dist, start=0)
         (2, [1, 2, 3], 0)
     """
-    path = goal_run_path(q_cells, next_cell, dist)
-    return max(len(path) - 1, 0)
+    return max(len(goal_run_path(q_cells, next_cell, dist, start)) - 1, 0)
 
 
 def node_cells(visits: torch.Tensor) -> torch.Tensor:
@@ -214,7 +226,7 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
             for b in range(sl.start, sl.stop):
                 qc = _per_cell(tables["q_true"][k_onset, b], cells[b], num_cells)
                 runs.append(greedy_run(qc, maze["next_cell"], dist, int(maze["start"])))
-                to_goal.append(goal_run(qc, maze["next_cell"], dist))
+                to_goal.append(goal_run(qc, maze["next_cell"], dist, int(maze["start"])))
                 maps.append(qc)
             entry["greedy_run"] = _summary(runs) | {"values": runs}
             with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -222,7 +234,7 @@ def summarize_run(spec: ExperimentSpec, tables: dict[str, torch.Tensor], maze: d
                 mean_q = np.nanmean(np.stack(maps), axis=0)
             entry["goal_run"] = _summary(to_goal) | {
                 "values": to_goal,
-                "of_mean_q": goal_run(mean_q, maze["next_cell"], dist),
+                "of_mean_q": goal_run(mean_q, maze["next_cell"], dist, int(maze["start"])),
             }
         if target is not None and k_onset is not None and arm.name != spec.target_arm:
             cos, per_state = [], []

@@ -9,8 +9,8 @@
 * ``q_values.png``: Q-values normalised to [0, 1] and the greedy action of every state on the maze
   (Fig. 35), at the reward onset and after the last trial;
 * ``goal_runs.png``: for the pre-exposed arms, the Q-values the SR gives for the true reward at the reward
-  onset (mean over simulations), greedy arrows and the longest greedy sequence that reaches the goal
-  (Figs. 38-39);
+  onset (mean over simulations), greedy arrows and the goal run: the longest greedy stretch of the optimal
+  path into the goal (Figs. 38-39);
 * ``greedy_runs.png`` / ``cosine_similarity.png``: goal-run lengths per simulation and SR cosine
   similarities to the target per arm (Figs. 37, 39), when the experiment computes them;
 * ``experience_map.png``: the final experience map of the first arm's simulation 0 over the true maze.
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from torchrl_ratslam.envs.exploration import goal_distances
-from torchrl_ratslam.experiments.analysis import goal_run_path, node_cells
+from torchrl_ratslam.experiments.analysis import goal_run_path, node_cells, optimal_path
 from torchrl_ratslam.experiments.protocol import ExperimentSpec
 
 __all__ = ["experiment_figures", "cells_on_grid"]
@@ -72,11 +72,7 @@ class _Maze:
         self.centres = self.world.cell_center(self.free[:, 0], self.free[:, 1])
 
     def optimal_path(self) -> list[int]:
-        path, c = [self.start], self.start
-        while self.dist[c] > 0:
-            c = next(int(d) for d in self.next_cell[c] if self.dist[int(d)] == self.dist[c] - 1)
-            path.append(c)
-        return path
+        return optimal_path(self.next_cell, self.dist, self.start)
 
     def draw(self, ax, values: np.ndarray, cmap: str = "viridis", vmin=None, vmax=None):
         """Cell ``values (n,)`` as an image over the maze; returns the image (for a colour bar)."""
@@ -294,7 +290,7 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
             vec = _ARROW[best[ok]] * 0.35 * maze.world.cell_size
             ax.quiver(ctr[:, 0], ctr[:, 1], vec[:, 0], vec[:, 1], color="w", angles="xy", scale_units="xy",
                       scale=1, width=0.008)  # fmt: skip
-            path = goal_run_path(qn[maze.state_of_cell], maze.next_cell, maze.dist)
+            path = goal_run_path(qn[maze.state_of_cell], maze.next_cell, maze.dist, maze.start)
             if path:
                 pts = maze.centres[path]
                 ax.plot(pts[:, 0], pts[:, 1], "-", color="tab:red", lw=2.0, alpha=0.9)
@@ -303,8 +299,8 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
             cb = fig.colorbar(im, ax=ax, fraction=0.046)
             cb.set_label("max Q (SR x true reward), normalised", fontsize=7)
         fig.suptitle(
-            f"Q from the SR and the true reward at the reward onset, mean over {S} simulations; red: the "
-            "longest greedy sequence that reaches the goal, circle at its start",
+            f"Q from the SR and the true reward at the reward onset, mean over {S} simulations\n"
+            "red: the longest greedy stretch of the optimal path into the goal, circle at its start",
             fontsize=9,
         )
         fig.tight_layout()
