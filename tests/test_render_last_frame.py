@@ -62,3 +62,24 @@ def test_the_last_rendered_frame_is_the_last_of_all_frames():
 def test_render_frames_is_validated():
     with pytest.raises(ValueError, match="render_frames"):
         BatchedMazeEnv(batch_size=1, layout="blodgett", render_frames="some")
+
+
+def test_a_run_recorded_before_render_frames_resumes_exactly(tmp_path):
+    """A run recorded by an earlier version (its run.json has neither env.render_frames, rendering all F
+    frames, nor transform.initial_map) resumes under today's defaults (render_frames="last") and gives the
+    results of an uninterrupted run."""
+    import json
+
+    from torchrl_ratslam.train import compose_config, run
+
+    fast = ["env=blodgett", "env.frames_per_step=3", "max_steps=30", "progress=false", "simulations=2"]
+    whole = run(compose_config([*fast, "trials=3"]), tmp_path / "whole")
+    old = tmp_path / "old"
+    run(compose_config([*fast, "trials=2", "+env.render_frames=all"]), old)  # 3 frames per move rendered
+    record = json.loads((old / "run.json").read_text())
+    del record["config"]["env"]["render_frames"], record["config"]["transform"]["initial_map"]
+    record["overrides"] = [o for o in record["overrides"] if "render_frames" not in o]
+    (old / "run.json").write_text(json.dumps(record))
+    more = run(compose_config([*fast, "trials=3", "resume=true"]), old)
+    assert torch.equal(more.escape_latency, whole.escape_latency)
+    assert (old / "results.csv").read_bytes() == (tmp_path / "whole" / "results.csv").read_bytes()

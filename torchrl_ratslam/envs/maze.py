@@ -312,6 +312,22 @@ class MazeCore(RunState):
         "rewarded", "time_fixed", "schedule", "pre_starts",
     )  # fmt: skip
 
+    def load_run_state(self, state: dict) -> None:
+        """:meth:`RunState.load_run_state`, also for a run saved while the maze rendered all ``F`` frames
+        of a move (before ``render_frames="last"`` became the default): its saved last panoramas
+        ``(B, F, H, W)`` keep their last frame, the one ``"last"`` renders (the same pixels, noise
+        included), so such a run resumes and continues exactly."""
+        obs = state.get("last_obs") if isinstance(state, dict) else None
+        pix = obs.get("pixels") if isinstance(obs, dict) else None
+        cur = (self.last_obs or {}).get("pixels")
+        if (
+            pix is not None and cur is not None and self.cfg.render_frames == "last" and pix.ndim == 4
+            and cur.shape[1] == 1 and pix.shape[1] == self.cfg.frames_per_step and pix.shape[1] > 1
+            and tuple(pix.shape[2:]) == tuple(cur.shape[2:])
+        ):  # fmt: skip
+            state = dict(state, last_obs=dict(obs, pixels=pix[:, -1:]))
+        super().load_run_state(state)
+
     def __init__(self, config: MazeConfig, batch_size: int = 1, rng_seed: int | None = None) -> None:
         if not isinstance(config, MazeConfig):
             raise TypeError(f"config: expected a MazeConfig, got {type(config).__name__}")

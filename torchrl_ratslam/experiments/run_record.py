@@ -105,15 +105,22 @@ def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: d}
 
 
+#: keys added to the run config after runs were recorded, with the value their absence meant: a record
+#: without the key matches a config that has that value
+ADDED_KEYS = {"transform.initial_map": None}
+
+
 def config_differences(saved: dict, config: dict) -> list[str]:
-    """``"key: run has A, now B"`` for every key outside :data:`RESUMABLE_CHANGES` that differs."""
+    """``"key: run has A, now B"`` for every key outside :data:`RESUMABLE_CHANGES` that differs (a key of
+    :data:`ADDED_KEYS` missing from ``saved`` counts as its value there)."""
     now, before = _flat(config), _flat(saved)
     missing = "<absent>"
     keys = sorted((set(now) | set(before)) - set(RESUMABLE_CHANGES))
+    before = {k: before.get(k, ADDED_KEYS.get(k, missing)) for k in keys}
     return [
-        f"{k}: run has {before.get(k, missing)!r}, now {now.get(k, missing)!r}"
+        f"{k}: run has {before[k]!r}, now {now.get(k, missing)!r}"
         for k in keys
-        if now.get(k, missing) != before.get(k, missing)
+        if now.get(k, missing) != before[k]
     ]
 
 
