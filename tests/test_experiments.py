@@ -176,6 +176,24 @@ def test_summary_statistics_hand_worked():
     )  # p > 0.05
 
 
+@pytest.mark.parametrize("policy, claimed", [("epsilon_greedy", True), ("softmax", False)])
+def test_pre_exposure_claim_only_where_the_thesis_makes_it(policy, claimed):
+    """'No visible learning during pre-exposure' is the thesis's claim for epsilon-greedy latent agents; of
+    softmax (and inhibition-greedy) pre-exposure it claims only that they reach the goal sooner."""
+    spec = ExperimentSpec("policies", (Arm("latent", 20), Arm("direct")), trials=4, simulations=2)
+    lat = torch.full((24, 4), 30, dtype=torch.int64)
+    lat[:20, 2:] = -1
+    lat[:20, :2] = torch.linspace(400, 200, 20).long()[:, None]  # pre-exposure latency halves
+    tables = {"lat": lat, "success": (lat > 0).long(), "known": torch.full((24, 4), 5),
+              "visits": torch.zeros(4, 8, 5, dtype=torch.int32)}  # fmt: skip
+    maze = {"next_cell": np.tile(np.arange(5)[:, None], (1, 4)), "goals": [4], "start": 0, "num_cells": 5}
+    s = summarize_run(spec, tables, maze, {"experiment": "policies", "maze": "blodgett", "policy": policy})
+    found = {f["claim"]: f["reproduced"] for f in s["findings"]}
+    assert ("no visible learning during pre-exposure" in found) is claimed
+    if claimed:
+        assert found["no visible learning during pre-exposure"] is False  # 400 -> 200 steps is learning
+
+
 def test_single_vs_timefixed_goal_run_hand_worked():
     """Corridor 0-1-2-3 (goal 3), 4 simulations per arm. At the reward onset the ST agents' Q (from the SR
     and the true reward) points right everywhere: goal run 3; the TF agents' points left at cell 0: 2."""

@@ -357,7 +357,10 @@ def _findings(spec: ExperimentSpec, summary: dict, maze: str) -> list[dict]:
             }
         )
         pre = arms["latent"].get("pre_latency")
-        if pre and len(pre["mean"]) >= 20:
+        # the thesis claims no pre-exposure learning for epsilon-greedy latent agents (5.3, 5.5 doors); of
+        # softmax and inhibition-greedy it only says that they reach the goal sooner (a sweep finding)
+        claimed = spec.name != "policies" or summary.get("policy") == "epsilon_greedy"
+        if pre and len(pre["mean"]) >= 20 and claimed:
             first, last = float(np.mean(pre["mean"][:10])), float(np.mean(pre["mean"][-10:]))
             flat = abs(last - first) <= 0.1 * max(first, 1.0)
             out.append(

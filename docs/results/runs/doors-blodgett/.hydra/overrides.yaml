@@ -1,0 +1,4 @@
+- +experiment=doors
+- env=blodgett
+- threads=1
+- progress=false

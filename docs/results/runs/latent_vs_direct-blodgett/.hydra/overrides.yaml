@@ -1,0 +1,4 @@
+- +experiment=latent_vs_direct
+- env=blodgett
+- threads=1
+- progress=false

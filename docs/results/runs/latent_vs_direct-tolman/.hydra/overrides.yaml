@@ -1,0 +1,2 @@
+- +experiment=latent_vs_direct
+- progress=false

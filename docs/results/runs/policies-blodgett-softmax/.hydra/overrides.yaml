@@ -1,0 +1,4 @@
+- +experiment=policies
+- env=blodgett
+- policy=softmax
+- threads=1

@@ -1,0 +1,5 @@
+- +experiment=rewarded_tau
+- env=blodgett
+- policy.tau=1.0
+- threads=1
+- progress=false

@@ -1,0 +1,4 @@
+- +experiment=single_vs_timefixed
+- env=blodgett
+- threads=1
+- progress=false
