@@ -357,3 +357,15 @@ def test_legend_names_the_point_when_a_panel_has_several(tmp_path):
         "plain_run · latent (N = 30)",
         "reward onset",
     ]
+
+
+def test_committed_results_are_the_report_of_the_committed_runs(monkeypatch):
+    """docs/results/results.md (whose numbers the README quotes) is exactly what the report writes for the
+    runs kept in docs/results/runs, and every one of them is a 30-simulation run."""
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(root)
+    runs = report.gather(["docs/results/runs"])
+    assert len(runs) >= 8 and {r["summary"]["simulations"] for r in runs} == {30}
+    figures = sorted(p.name for p in (root / "docs" / "results").glob("report_*.png"))
+    text = report.report_markdown(runs, figures, [])
+    assert text == (root / "docs" / "results" / "results.md").read_text()

@@ -2,3 +2,4 @@
 - env=blodgett
 - policy=softmax
 - threads=1
+- progress=false

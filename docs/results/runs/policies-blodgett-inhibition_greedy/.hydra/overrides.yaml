@@ -1,0 +1,5 @@
+- +experiment=policies
+- env=blodgett
+- policy=inhibition_greedy
+- threads=1
+- progress=false
