@@ -220,37 +220,35 @@ def _policy_findings(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     eps = data["epsilon_greedy"]
     out = []
     for p in [q for q in _ORDER[1:] if q in by] + sorted(set(by) - set(_ORDER)):
-        d = data[p]
-        if "latent" in d and "latent" in eps and len(d["latent"]["pre"]) and len(eps["latent"]["pre"]):
-            x, y = d["latent"]["pre"], eps["latent"]["pre"]
-            test = _test(f"latent {p}", "latent epsilon_greedy", _PRE, x, y)
-            out.append(_finding(
-                by[p], f"{p} vs epsilon_greedy (latent, pre-exposure)",
-                f"in pre-exposure, {p} reaches the goal sooner than epsilon-greedy",
-                f"mean pre-exposure latency {p} {_mean_ci(x)} vs epsilon-greedy {_mean_ci(y)} steps",
-                "softmax and inhibition-greedy reach the goal in fewer steps (Fig. 41)", test,
-                _slower(y, x, test),
-            ))  # fmt: skip
-        if "direct" in d and "direct" in eps:
-            x, y = d["direct"]["rewarded"], eps["direct"]["rewarded"]
-            test = _test(f"direct {p}", "direct epsilon_greedy", _LATENCY, x, y)
-            out.append(_finding(
-                by[p], f"{p} vs epsilon_greedy (direct)", f"direct {p} agents beat direct epsilon-greedy",
-                f"mean latency {p} {_mean_ci(x)} vs epsilon-greedy {_mean_ci(y)} steps",
-                "direct softmax / inhibition-greedy beat direct epsilon-greedy (Fig. 41)", test,
-                _slower(y, x, test),
-            ))  # fmt: skip
-        if "latent" in d and "latent" in eps:
-            x, y = eps["latent"]["rewarded"], d["latent"]["rewarded"]
-            test = _test("latent epsilon_greedy", f"latent {p}", _LATENCY, x, y)
-            out.append(_finding(
-                by["epsilon_greedy"], f"epsilon_greedy vs {p} (latent)",
-                f"latent epsilon-greedy agents escape faster than latent {p} agents",
-                f"mean latency epsilon-greedy {_mean_ci(x)} vs {p} {_mean_ci(y)} steps",
-                "the latent epsilon-greedy agent drops and stabilises fastest (Fig. 41)", test,
-                _slower(y, x, test),
-            ))  # fmt: skip
+        for arm, key, eps_first, quantity, label, cond, claim, thesis in _POLICY_CLAIMS:
+            if arm not in data[p] or arm not in eps:
+                continue
+            mine, base = (data[p][arm][key], p), (eps[arm][key], "epsilon-greedy")
+            if not len(mine[0]) or not len(base[0]):
+                continue
+            (x, nx), (y, ny) = (base, mine) if eps_first else (mine, base)
+            test = _test(f"{arm} {nx.replace('-', '_')}", f"{arm} {ny.replace('-', '_')}", quantity, x, y)
+            ours = f"{label} {nx} {_mean_ci(x)} vs {ny} {_mean_ci(y)} steps"
+            run = by["epsilon_greedy"] if eps_first else by[p]
+            ok = _slower(y, x, test)
+            out.append(_finding(run, cond.format(p=p), claim.format(p=p), ours, thesis, test, ok))
     return out
+
+
+#: the policy claims of Fig. 41: (arm, per-simulation value, epsilon-greedy expected lower, test quantity,
+#: label, condition, claim, thesis); the first of the two compared is the one the thesis expects lower
+_POLICY_CLAIMS = (
+    ("latent", "pre", False, _PRE, "mean pre-exposure latency",
+     "{p} vs epsilon_greedy (latent, pre-exposure)",
+     "in pre-exposure, {p} reaches the goal sooner than epsilon-greedy",
+     "softmax and inhibition-greedy reach the goal in fewer steps (Fig. 41)"),
+    ("direct", "rewarded", False, _LATENCY, "mean latency", "{p} vs epsilon_greedy (direct)",
+     "direct {p} agents beat direct epsilon-greedy",
+     "direct softmax / inhibition-greedy beat direct epsilon-greedy (Fig. 41)"),
+    ("latent", "rewarded", True, _LATENCY, "mean latency", "epsilon_greedy vs {p} (latent)",
+     "latent epsilon-greedy agents escape faster than latent {p} agents",
+     "the latent epsilon-greedy agent drops and stabilises fastest (Fig. 41)"),
+)  # fmt: skip
 
 
 def sweep_findings(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
