@@ -1,0 +1,4 @@
+- +experiment=single_vs_timefixed
+- env=tolman
+- threads=1
+- progress=false
