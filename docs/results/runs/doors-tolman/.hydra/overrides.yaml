@@ -1,0 +1,3 @@
+- +experiment=doors
+- env=tolman
+- threads=1
