@@ -101,6 +101,20 @@ class _Maze:
         ax.set_yticks([])
         return im
 
+    def draw_q(self, ax, q: np.ndarray):
+        """Q-values ``(states, A)`` (thesis state order; NaN rows: no node) normalised to [0, 1]: the max
+        per cell as an image, the greedy action as an arrow; returns ``(image, normalised q)``."""
+        lo, hi = np.nanmin(q), np.nanmax(q)
+        qn = (q - lo) / (hi - lo) if hi > lo else np.zeros_like(q)
+        im = self.draw(ax, np.nanmax(qn, axis=1)[self.state_of_cell], cmap="viridis", vmin=0, vmax=1)
+        ok = np.isfinite(qn).all(1)
+        best = np.nan_to_num(qn, nan=-1).argmax(1)
+        ctr = self.centres[self.order[ok]]
+        vec = _ARROW[best[ok]] * 0.35 * self.world.cell_size
+        ax.quiver(ctr[:, 0], ctr[:, 1], vec[:, 0], vec[:, 1], color="w", angles="xy", scale_units="xy",
+                  scale=1, width=0.008)  # fmt: skip
+        return im, qn
+
 
 def _per_state(tables_value: torch.Tensor, cells: torch.Tensor, maze: _Maze, matrix: bool) -> np.ndarray:
     """One stream's per-node read-out ``(nodes, ...)`` in the thesis's state order: ``(states, ...)``
@@ -249,25 +263,8 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
         for i, arm in enumerate(spec.arms):
             for jj, j in enumerate(picks):
                 q = _arm_mean("q", j, spec, arm.name, tables, cells, maze, matrix=False)  # (states, A)
-                lo, hi = np.nanmin(q), np.nanmax(q)
-                qn = (q - lo) / (hi - lo) if hi > lo else np.zeros_like(q)
-                best = np.nan_to_num(qn, nan=-1).argmax(1)
                 ax = axes[i, jj]
-                im = maze.draw(ax, np.nanmax(qn, axis=1)[maze.state_of_cell], cmap="viridis", vmin=0, vmax=1)
-                ok = np.isfinite(qn).all(1)
-                ctr = maze.centres[maze.order[ok]]
-                vec = _ARROW[best[ok]] * 0.35 * maze.world.cell_size
-                ax.quiver(
-                    ctr[:, 0],
-                    ctr[:, 1],
-                    vec[:, 0],
-                    vec[:, 1],
-                    color="w",
-                    angles="xy",
-                    scale_units="xy",
-                    scale=1,
-                    width=0.008,
-                )
+                im, _ = maze.draw_q(ax, q)
                 t = snaps[j]
                 ax.set_title(f"{arm.name}: {_snap_title(arm, t, spec)}", fontsize=9)
                 fig.colorbar(im, ax=ax, fraction=0.046).set_label("max Q, normalised", fontsize=7)
@@ -281,15 +278,7 @@ def experiment_figures(out: Path, spec: ExperimentSpec, tables: dict, summary: d
         fig, axes = plt.subplots(1, len(pre_arms), figsize=(3.8 * len(pre_arms), 3.2), squeeze=False)
         for ax, arm in zip(axes[0], pre_arms, strict=True):
             q = _arm_mean("q_true", j, spec, arm.name, tables, cells, maze, matrix=False)  # (states, A)
-            lo, hi = np.nanmin(q), np.nanmax(q)
-            qn = (q - lo) / (hi - lo) if hi > lo else np.zeros_like(q)
-            im = maze.draw(ax, np.nanmax(qn, axis=1)[maze.state_of_cell], cmap="viridis", vmin=0, vmax=1)
-            ok = np.isfinite(qn).all(1)
-            best = np.nan_to_num(qn, nan=-1).argmax(1)
-            ctr = maze.centres[maze.order[ok]]
-            vec = _ARROW[best[ok]] * 0.35 * maze.world.cell_size
-            ax.quiver(ctr[:, 0], ctr[:, 1], vec[:, 0], vec[:, 1], color="w", angles="xy", scale_units="xy",
-                      scale=1, width=0.008)  # fmt: skip
+            im, qn = maze.draw_q(ax, q)
             path = goal_run_path(qn[maze.state_of_cell], maze.next_cell, maze.dist, maze.start)
             if path:
                 pts = maze.centres[path]
