@@ -360,9 +360,12 @@ def test_snapshot_titles_name_untrained_arms():
 def _readme_experiment_commands():
     """The ``python -m torchrl_ratslam ...`` lines of the README's bash blocks, sweeps expanded into their
     points (``a,b`` lists; hydra/launcher choices dropped: the launchers have their own tests)."""
+    import fnmatch
     import itertools
     import re
     import shlex
+
+    from torchrl_ratslam.train import CONF_DIR
 
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
@@ -371,10 +374,19 @@ def _readme_experiment_commands():
             if not re.match(r"python -m torchrl_ratslam( |$)", line) or line.endswith("\\"):
                 continue
             args = [a for a in shlex.split(line)[3:] if a != "-m" and not a.startswith("hydra")]
+            config = "train"
+            if "+experiment=suite" in args:  # the suite's own config; its points: +chapter5=, default glob(*)
+                config, args = "suite", [a for a in args if a != "+experiment=suite"]
+                pick = next((a for a in args if a.startswith("+chapter5=")), "+chapter5=glob(*)")
+                names = sorted(p.stem for p in (Path(CONF_DIR) / "chapter5").glob("*.yaml"))
+                glob = re.fullmatch(r"\+chapter5=glob\((.*)\)", pick)
+                picked = fnmatch.filter(names, glob[1]) if glob else pick.split("=", 1)[1].split(",")
+                assert picked, line
+                args = [a for a in args if a != pick] + ["+chapter5=" + ",".join(picked)]
             choices = [[f"{a.split('=', 1)[0]}={v}" for v in a.split("=", 1)[1].split(",")]
                        if "=" in a and "[" not in a else [a] for a in args]  # fmt: skip
             for point in itertools.product(*choices):
-                yield line, list(point)
+                yield line, list(point), config
 
 
 def test_every_readme_experiment_command_composes_and_checks():
@@ -383,9 +395,10 @@ def test_every_readme_experiment_command_composes_and_checks():
     from torchrl_ratslam.train import check_config
 
     seen = 0
-    for line, point in _readme_experiment_commands():
+    for line, point, config in _readme_experiment_commands():
         try:
-            check_config(compose_config(with_default_experiment(point)))
+            args = with_default_experiment(point) if config == "train" else point
+            check_config(compose_config(args, config_name=config))
         except Exception as e:  # noqa: BLE001 - the failing line is the message
             raise AssertionError(f"README command {line!r}, point {point}: {e}") from e
         seen += 1

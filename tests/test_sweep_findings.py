@@ -99,6 +99,28 @@ def test_policy_claims(tmp_path):
     }
 
 
+def test_policies_without_an_epsilon_greedy_point_use_the_identical_latent_vs_direct_run(tmp_path):
+    """The chapter-5 suite runs epsilon-greedy once, as latent_vs_direct: that run stands in for the
+    policies sweep's epsilon-greedy point when it ran the same arms, simulations, trials and seed, and
+    only then."""
+    soft = _run(tmp_path, "soft", {"experiment": "policies", "policy": "softmax", "seed": 0},
+                {"latent": _sims(40, pre=[200, 200]), "direct": _sims(30)})  # fmt: skip
+    ref = _run(tmp_path, "latent_vs_direct-blodgett", {"experiment": "latent_vs_direct", "seed": 0},
+               {"latent": _sims(20, pre=[400, 400]), "direct": _sims(60)})  # fmt: skip
+    rows = [f for f in sweep_findings(gather([soft, ref])) if f["experiment"] == "policies"]
+    assert len(rows) == 3 and all(f["reproduced"] for f in rows)
+    assert all("identical latent_vs_direct run (latent_vs_direct-blodgett)" in f["note"] for f in rows)
+    pre = next(f for f in rows if "pre-exposure" in f["claim"])
+    x, y = [200.0] * 8, [400.0] * 8  # softmax's and epsilon-greedy's mean pre-exposure latencies
+    assert pre["test"]["p"] == pytest.approx(mannwhitneyu(x, y).pvalue)
+    for i, other in enumerate(({"seed": 1}, {"trials": 5}, {"policy": "softmax"})):  # another config: none
+        d = _run(tmp_path, f"ref{i}", {"experiment": "latent_vs_direct", "seed": 0} | other,
+                 {"latent": _sims(20, pre=[400, 400]), "direct": _sims(60)})  # fmt: skip
+        assert [f for f in sweep_findings(gather([soft, d])) if f["experiment"] == "policies"] == []
+    one_arm = _run(tmp_path, "one_arm", {"experiment": "latent_vs_direct", "seed": 0}, {"latent": _sims(20)})
+    assert [f for f in sweep_findings(gather([soft, one_arm])) if f["experiment"] == "policies"] == []
+
+
 def test_report_table_has_the_sweep_rows_and_runs_without_results_are_left_out(tmp_path):
     dirs = [_run(tmp_path, f"t{t}", {"experiment": "rewarded_tau", "tau": t}, {"direct": _sims(lv)})
             for t, lv in ((0.1, 90), (0.5, 20))]  # fmt: skip

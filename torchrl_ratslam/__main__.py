@@ -6,6 +6,8 @@ simulations per arm, RatSLAM states) when the command line selects no experiment
 without an experiment runs a plain rewarded training run. ``+experiment=tune`` is RatSLAM parameter tuning:
 the rest of the command line goes to ``python -m torchrl_ratslam.tune`` (``conf/tune.yaml``);
 ``+experiment=multisession`` runs a multisession study (``python -m torchrl_ratslam.multisession``).
+``+experiment=suite`` runs the whole of chapter 5, all five experiments on both mazes, as one hydra
+multirun (``conf/suite.yaml``: one sweep point per file of ``conf/chapter5/``, all in ``multirun/suite/``).
 """
 
 import sys
@@ -26,9 +28,8 @@ def with_default_experiment(argv: list[str]) -> list[str]:
         ['+experiment=doors']
     """
     keys = [a.split("=", 1)[0].lstrip("+~") for a in argv]
-    if "experiment" in keys or any(
-        a in ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c") for a in argv
-    ):
+    own = ("--help", "-h", "--hydra-help", "--info", "--cfg", "-c", "--config-name", "-cn")
+    if "experiment" in keys or any(a.split("=", 1)[0] in own for a in argv):
         return list(argv)
     return [f"+experiment={DEFAULT_EXPERIMENT}", *argv]
 
@@ -54,7 +55,32 @@ def other_app(argv: list[str]) -> tuple[str, list[str]] | None:
     return None
 
 
+#: experiments that are hydra configs of their own (a primary config in ``conf/``): name -> config name
+OTHER_CONFIGS = {"suite": "suite"}
+
+
+def other_config(argv: list[str]) -> list[str] | None:
+    """``argv`` for the primary config of ``+experiment=suite`` (:data:`OTHER_CONFIGS`), else None.
+
+    Example:
+        >>> other_config(["+experiment=suite", "hydra/launcher=joblib"])
+        ['--config-name', 'suite', 'hydra/launcher=joblib']
+        >>> other_config(["+experiment=doors"]) is None
+        True
+    """
+    for name, config in OTHER_CONFIGS.items():
+        picked = [a for a in argv if a.lstrip("+") == f"experiment={name}"]
+        if picked:
+            return ["--config-name", config, *(a for a in argv if a not in picked)]
+    return None
+
+
 def main() -> None:
+    suite = other_config(sys.argv[1:])
+    if suite is not None:
+        sys.argv = [sys.argv[0], *suite]
+        train_main()
+        return
     app = other_app(sys.argv[1:])
     if app is not None:
         import importlib

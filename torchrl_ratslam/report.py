@@ -99,11 +99,22 @@ SWEEP_COLUMNS = (
 _EXPERIMENT_KEYS = ("experiment", "+experiment", "++experiment")
 #: overrides that say how a point ran, not what it is (left out of its condition and legend label)
 _RUN_ONLY_KEYS = ("threads", "progress", "plots", "resume", "checkpoint_every", "logger")
+#: the override that picks a point of the chapter-5 suite (``+experiment=suite``); its value names the point
+_SUITE_POINT_KEY = "chapter5"
 
 
 def _kept_overrides(run: dict[str, Any]) -> list[str]:
+    """A run's overrides without the experiment choice and the run-only keys; a suite point's
+    ``+chapter5=NAME`` is kept as ``NAME``."""
     keys = _EXPERIMENT_KEYS + _RUN_ONLY_KEYS
-    return [o for o in run.get("overrides") or [] if o.split("=", 1)[0].lstrip("+~") not in keys]
+    kept = []
+    for o in run.get("overrides") or []:
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key == _SUITE_POINT_KEY:
+            kept.append(o.split("=", 1)[1])
+        elif key not in keys:
+            kept.append(o)
+    return kept
 
 
 # --------------------------------------------------------------------------------------------- reading
@@ -234,6 +245,8 @@ def condition(run: dict[str, Any]) -> str:
     Example:
         >>> condition({"overrides": ["+experiment=tau_sweep", "policy.tau=0.5", "threads=1"], "summary": {}})
         'policy.tau=0.5'
+        >>> condition({"overrides": ["+chapter5=doors-tolman", "threads=1"], "summary": {}})
+        'doors-tolman'
         >>> condition({"overrides": None, "summary": {"arms": {"latent": {}, "direct": {}}}})
         'latent, direct'
     """

@@ -14,7 +14,9 @@ two-sided Mann-Whitney U test on one value per simulation, read from each run's 
 * **policies**: softmax and inhibition-greedy against epsilon-greedy, the latent agents' mean pre-exposure
   latency (they reach the goal sooner) and the direct agents' mean rewarded latency (they beat direct
   epsilon-greedy), and the latent epsilon-greedy agents' mean rewarded latency against the others' (they
-  drop and stabilise fastest).
+  drop and stabilise fastest). Without an epsilon-greedy ``policies`` point, the maze's epsilon-greedy
+  ``latent_vs_direct`` run stands in when it ran the same arms, agent, simulations, trials and seed: its
+  config is the same, so is its ``results.csv`` (the chapter-5 suite runs it once).
 
 A claim is reproduced when the difference has the thesis's sign and ``p < 0.05`` ("alike": ``p >= 0.05``).
 Each finding is a dict with the keys of a run's findings (``claim``, ``ours``, ``thesis``, ``reproduced``,
@@ -210,10 +212,42 @@ def _doors_findings(doors: list[dict[str, Any]], plain: list[dict[str, Any]]) ->
     return out
 
 
-def _policy_findings(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+#: what a ``latent_vs_direct`` run must share with a ``policies`` sweep to stand in for its epsilon-greedy
+#: point (the two configs are then identical and give the same ``results.csv``)
+_SAME_RUN_KEYS = ("agent", "simulations", "trials", "seed", "design", "tau", "doors", "backend")
+
+
+def _arms(run: dict[str, Any]) -> dict[str, Any]:
+    return {a: v.get("pre_trials") for a, v in run["summary"].get("arms", {}).items()}
+
+
+def _epsilon_greedy_reference(runs: list[dict[str, Any]], plain: list[dict[str, Any]]) -> dict | None:
+    """The ``latent_vs_direct`` epsilon-greedy run of ``plain`` that matches the ``policies`` ``runs``
+    in every key of :data:`_SAME_RUN_KEYS` and in its arms, else None."""
+    s0 = runs[0]["summary"]
+    for r in plain:
+        s = r["summary"]
+        if (
+            s.get("experiment") == "latent_vs_direct"
+            and s.get("policy") == "epsilon_greedy"
+            and all(s.get(k) == s0.get(k) for k in _SAME_RUN_KEYS)
+            and _arms(r) == _arms(runs[0])
+        ):
+            return r
+    return None
+
+
+def _policy_findings(runs: list[dict[str, Any]], plain: list[dict[str, Any]]) -> list[dict[str, Any]]:
     by: dict[str, dict[str, Any]] = {}
     for r in runs:
         by.setdefault(str(r["summary"].get("policy")), r)
+    note = ""
+    if by and "epsilon_greedy" not in by:  # the suite runs it once, as latent_vs_direct
+        ref = _epsilon_greedy_reference(list(by.values()), plain)
+        if ref is not None:
+            by["epsilon_greedy"] = ref
+            name = Path(str(ref.get("dir", ""))).name
+            note = f"epsilon-greedy: the identical latent_vs_direct run ({name})"
     if "epsilon_greedy" not in by or len(by) < 2:
         return []
     data = {p: per_simulation(r) for p, r in by.items()}
@@ -229,9 +263,10 @@ def _policy_findings(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
             (x, nx), (y, ny) = (base, mine) if eps_first else (mine, base)
             test = _test(f"{arm} {nx.replace('-', '_')}", f"{arm} {ny.replace('-', '_')}", quantity, x, y)
             ours = f"{label} {nx} {_mean_ci(x)} vs {ny} {_mean_ci(y)} steps"
-            run = by["epsilon_greedy"] if eps_first else by[p]
             ok = _slower(y, x, test)
-            out.append(_finding(run, cond.format(p=p), claim.format(p=p), ours, thesis, test, ok))
+            found = _finding(by[p], cond.format(p=p), claim.format(p=p), ours, thesis, test, ok)
+            found["note"] = note
+            out.append(found)
     return out
 
 
@@ -266,5 +301,5 @@ def sweep_findings(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         out += _tau_findings(of("rewarded_tau"))
         plain = [r for r in of("latent_vs_direct") + of("policies") if not r["summary"].get("doors")]
         out += _doors_findings([r for r in of("doors") if r["summary"].get("doors")], plain)
-        out += _policy_findings(of("policies"))
+        out += _policy_findings(of("policies"), plain)
     return out

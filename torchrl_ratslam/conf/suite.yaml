@@ -1,0 +1,24 @@
+# The chapter-5 suite: all five experiments on both mazes, one sweep point per file of conf/chapter5/
+# (17 points: rewarded tau 3 + 4, latent vs direct 2, single vs time-fixed 2, doors 2, softmax and
+# inhibition-greedy policies 2 + 2; the epsilon-greedy policies points are the latent_vs_direct runs).
+#   python -m torchrl_ratslam +experiment=suite                               # one point after another
+#   python -m torchrl_ratslam +experiment=suite hydra/launcher=joblib threads=1   # two at once (2 cores)
+#   python -m torchrl_ratslam +experiment=suite '+chapter5=glob(rewarded_tau-*)'      # a subset
+#   python -m torchrl_ratslam +experiment=suite +chapter5=doors-blodgett,doors-tolman
+# Every point lands in multirun/suite/<point>/ and resumes after a crash (resume: auto); the sweep ends
+# with results.md, sweep_summary.csv and report_<experiment>.png across all points in multirun/suite/.
+defaults:
+  - train
+  - _self_
+
+hydra:
+  mode: MULTIRUN
+  sweep:
+    dir: multirun/suite
+    subdir: ${hydra:runtime.choices.chapter5}
+  sweeper:
+    params:
+      +chapter5: glob(*)   # every point; +chapter5=... on the command line picks others
+  callbacks:
+    sweep_summary:
+      _target_: torchrl_ratslam.experiments.sweep_summary.SweepSummary
