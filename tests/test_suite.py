@@ -61,7 +61,13 @@ def test_suite_is_its_own_primary_config():
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         base = compose(config_name="suite", return_hydra_config=True)
     assert str(base.hydra.mode) == "RunMode.MULTIRUN"
-    assert base.hydra.sweeper.params["+chapter5"] == "glob(*)"  # every file of conf/chapter5/
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    sweep = OverridesParser.create().parse_overrides([f"+chapter5={base.hydra.sweeper.params['+chapter5']}"])
+    order = list(sweep[0].sweep_string_iterator())
+    assert sorted(order) == sorted(THESIS_POINTS)  # every point once, the longest first
+    longest = ["single_vs_timefixed-tolman", "policies-tolman-inhibition_greedy", "latent_vs_direct-tolman"]
+    assert order[:3] == longest
     assert "sweep_summary" in base.hydra.callbacks
 
 

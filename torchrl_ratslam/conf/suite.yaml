@@ -5,8 +5,9 @@
 #   python -m torchrl_ratslam +experiment=suite hydra/launcher=joblib threads=1   # two at once (2 cores)
 #   python -m torchrl_ratslam +experiment=suite '+chapter5=glob(rewarded_tau-*)'      # a subset
 #   python -m torchrl_ratslam +experiment=suite +chapter5=doors-blodgett,doors-tolman
-# Every point lands in multirun/suite/<point>/ and resumes after a crash (resume: auto); the sweep ends
-# with results.md, sweep_summary.csv and report_<experiment>.png across all points in multirun/suite/.
+# Points run longest first. Every point lands in multirun/suite/<point>/ and resumes after a crash
+# (resume: auto); the sweep ends with results.md, sweep_summary.csv and report_<experiment>.png across all
+# points in multirun/suite/.
 defaults:
   - train
   - _self_
@@ -18,7 +19,15 @@ hydra:
     subdir: ${hydra:runtime.choices.chapter5}
   sweeper:
     params:
-      +chapter5: glob(*)   # every point; +chapter5=... on the command line picks others
+      # every point, longest first (agent-steps measured at 30 simulations), so that a parallel launcher
+      # does not end on a long point alone; +chapter5=... on the command line picks others
+      +chapter5: >-
+        single_vs_timefixed-tolman, policies-tolman-inhibition_greedy, latent_vs_direct-tolman,
+        policies-tolman-softmax, single_vs_timefixed-blodgett, latent_vs_direct-blodgett,
+        policies-blodgett-inhibition_greedy, doors-tolman, policies-blodgett-softmax,
+        rewarded_tau-tolman-tau0.1, rewarded_tau-tolman-tau0.5, rewarded_tau-tolman-tau0.8,
+        rewarded_tau-tolman-tau1.0, rewarded_tau-blodgett-tau0.1, doors-blodgett,
+        rewarded_tau-blodgett-tau1.0, rewarded_tau-blodgett-tau0.5
   callbacks:
     sweep_summary:
       _target_: torchrl_ratslam.experiments.sweep_summary.SweepSummary
