@@ -113,6 +113,8 @@ def test_policies_without_an_epsilon_greedy_point_use_the_identical_latent_vs_di
     pre = next(f for f in rows if "pre-exposure" in f["claim"])
     x, y = [200.0] * 8, [400.0] * 8  # softmax's and epsilon-greedy's mean pre-exposure latencies
     assert pre["test"]["p"] == pytest.approx(mannwhitneyu(x, y).pvalue)
+    table = results_table(gather([soft, ref]))
+    assert "| yes | epsilon-greedy: the identical latent_vs_direct run (latent_vs_direct-blodgett) |" in table
     for i, other in enumerate(({"seed": 1}, {"trials": 5}, {"policy": "softmax"})):  # another config: none
         d = _run(tmp_path, f"ref{i}", {"experiment": "latent_vs_direct", "seed": 0} | other,
                  {"latent": _sims(20, pre=[400, 400]), "direct": _sims(60)})  # fmt: skip

@@ -360,11 +360,11 @@ def table_rows(runs: Sequence[dict[str, Any]]) -> list[list[str]]:
             )
     for f in sweep_findings(runs):  # the claims that compare sweep points (tau, doors, policies)
         head = [_cell(f["experiment"]), _cell(f["maze"]), _cell(f["condition"])]
-        note = "not reproduced" if not f["reproduced"] else ""
+        note = "; ".join(n for n in ("" if f["reproduced"] else "not reproduced", f.get("note") or "") if n)
         rows.append(
             head
             + [_cell(f["claim"]), _cell(f["ours"]), _cell(f["thesis"]), _cell(comparison_text(f["test"]))]
-            + [_reproduced(f["reproduced"]), note]
+            + [_reproduced(f["reproduced"]), _cell(note)]
         )
     return rows
 

@@ -1,0 +1,5 @@
+- +experiment=policies
+- env=tolman
+- policy=softmax
+- ++policy.beta=10
+- threads=1
