@@ -15,8 +15,8 @@ two-sided Mann-Whitney U test on one value per simulation, read from each run's 
   latency (they reach the goal sooner) and the direct agents' mean rewarded latency (they beat direct
   epsilon-greedy), and the latent epsilon-greedy agents' mean rewarded latency against the others' (they
   drop and stabilise fastest). Without an epsilon-greedy ``policies`` point, the maze's epsilon-greedy
-  ``latent_vs_direct`` run stands in when it ran the same arms, agent, simulations, trials and seed: its
-  config is the same, so is its ``results.csv`` (the chapter-5 suite runs it once).
+  ``latent_vs_direct`` run stands in when it ran the same arms, agent, simulations, trials, seed, design,
+  tau and backend: its config is the same, so is its ``results.csv`` (the chapter-5 suite runs it once).
 
 A claim is reproduced when the difference has the thesis's sign and ``p < 0.05`` ("alike": ``p >= 0.05``).
 Each finding is a dict with the keys of a run's findings (``claim``, ``ours``, ``thesis``, ``reproduced``,
