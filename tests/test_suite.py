@@ -66,7 +66,7 @@ def test_suite_is_its_own_primary_config():
     sweep = OverridesParser.create().parse_overrides([f"+chapter5={base.hydra.sweeper.params['+chapter5']}"])
     order = list(sweep[0].sweep_string_iterator())
     assert sorted(order) == sorted(THESIS_POINTS)  # every point once, the longest first
-    longest = ["single_vs_timefixed-tolman", "policies-tolman-inhibition_greedy", "latent_vs_direct-tolman"]
+    longest = ["single_vs_timefixed-tolman", "latent_vs_direct-tolman", "policies-tolman-inhibition_greedy"]
     assert order[:3] == longest
     assert "sweep_summary" in base.hydra.callbacks
 

@@ -19,15 +19,15 @@ hydra:
     subdir: ${hydra:runtime.choices.chapter5}
   sweeper:
     params:
-      # every point, longest first (agent-steps measured at 30 simulations), so that a parallel launcher
-      # does not end on a long point alone; +chapter5=... on the command line picks others
+      # every point, longest first (one-core training times measured at 30 simulations), so that a
+      # parallel launcher does not end on a long point alone; +chapter5=... on the command line picks others
       +chapter5: >-
-        single_vs_timefixed-tolman, policies-tolman-inhibition_greedy, latent_vs_direct-tolman,
-        policies-tolman-softmax, single_vs_timefixed-blodgett, latent_vs_direct-blodgett,
-        policies-blodgett-inhibition_greedy, doors-tolman, policies-blodgett-softmax,
-        rewarded_tau-tolman-tau0.1, rewarded_tau-tolman-tau0.5, rewarded_tau-tolman-tau0.8,
-        rewarded_tau-tolman-tau1.0, rewarded_tau-blodgett-tau0.1, doors-blodgett,
-        rewarded_tau-blodgett-tau1.0, rewarded_tau-blodgett-tau0.5
+        single_vs_timefixed-tolman, latent_vs_direct-tolman, policies-tolman-inhibition_greedy,
+        policies-tolman-softmax, single_vs_timefixed-blodgett, rewarded_tau-tolman-tau0.1,
+        rewarded_tau-tolman-tau0.5, rewarded_tau-tolman-tau0.8, rewarded_tau-tolman-tau1.0,
+        policies-blodgett-inhibition_greedy, latent_vs_direct-blodgett, policies-blodgett-softmax,
+        doors-tolman, rewarded_tau-blodgett-tau0.1, rewarded_tau-blodgett-tau1.0, doors-blodgett,
+        rewarded_tau-blodgett-tau0.5
   callbacks:
     sweep_summary:
       _target_: torchrl_ratslam.experiments.sweep_summary.SweepSummary

@@ -1,0 +1,5 @@
+- +experiment=policies
+- env=tolman
+- policy=inhibition_greedy
+- ++policy.beta=10
+- threads=1

@@ -1,0 +1,5 @@
+- +experiment=rewarded_tau
+- env=tolman
+- policy.tau=0.1
+- threads=1
+- progress=False
