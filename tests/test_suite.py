@@ -89,3 +89,9 @@ def test_a_small_suite_runs_its_points_into_one_dir_with_the_report(tmp_path):
     assert f"| rewarded_tau | blodgett | {condition} |" in table
     assert "| rewarded_tau | blodgett | tau 0.1 vs 0.5 | tau 0.1 escapes more slowly than tau 0.5 |" in table
     assert (sweep / "sweep_summary.csv").is_file()
+    # the same command again resumes every point (finished: outputs only) and changes no result
+    before = {p: (sweep / p / "results.csv").read_bytes() for p in points}
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert {p: (sweep / p / "results.csv").read_bytes() for p in points} == before
+    assert "already holds a run" not in again.stderr

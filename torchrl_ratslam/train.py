@@ -202,16 +202,19 @@ def _finished_result(out: Path, trials: int, simulations: int) -> TrainResult | 
     )
 
 
-def resume_config(out: Path, overrides: list[str]) -> tuple[DictConfig, list[str]]:
-    """The config of the run in ``out`` (its recorded overrides, updated by ``overrides``) and the merged
-    overrides; for ``resume=true`` from the command line."""
+def resume_config(
+    out: Path, overrides: list[str], config_name: str = "train"
+) -> tuple[DictConfig, list[str]]:
+    """The config of the run in ``out`` (its recorded overrides, updated by ``overrides``, on the primary
+    config ``config_name`` it was started from: ``train``, or ``suite`` for a point of the chapter-5
+    suite) and the merged overrides; for ``resume=true`` from the command line."""
     from hydra import compose
     from hydra.core.global_hydra import GlobalHydra
 
     merged = merged_overrides(read_run_record(out), overrides)
     if GlobalHydra.instance().is_initialized():  # inside the hydra app (the CLI)
-        return compose(config_name="train", overrides=[*merged, "resume=true"]), merged
-    return compose_config([*merged, "resume=true"]), merged
+        return compose(config_name=config_name, overrides=[*merged, "resume=true"]), merged
+    return compose_config([*merged, "resume=true"], config_name=config_name), merged
 
 
 def _group_seed(group_seed: Any, run_seed: int) -> int:
@@ -403,7 +406,7 @@ def main(cfg: DictConfig) -> None:
     overrides = [o for o in hc.overrides.task if o.split("=", 1)[0].lstrip("+~") != "resume"]
     resuming = cfg.get("resume") is True or (cfg.get("resume") == "auto" and (out / RUN_RECORD).exists())
     if resuming:  # the run's own overrides first, then today's
-        cfg, overrides = resume_config(out, overrides)
+        cfg, overrides = resume_config(out, overrides, hc.job.config_name or "train")
     result = run(cfg, out, overrides=overrides)
     if isinstance(result, dict):  # an experiment: its summary was logged (console and train.log)
         print(f"outputs: {out}")
