@@ -1,0 +1,5 @@
+- +experiment=rewarded_tau
+- env=tolman
+- policy.tau=0.8
+- threads=1
+- progress=False

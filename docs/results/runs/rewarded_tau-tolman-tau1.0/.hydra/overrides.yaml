@@ -1,0 +1,5 @@
+- +experiment=rewarded_tau
+- env=tolman
+- policy.tau=1.0
+- threads=1
+- progress=False
