@@ -61,6 +61,7 @@ def test_suite_is_its_own_primary_config():
     with initialize_config_dir(config_dir=CONF_DIR, version_base=None):
         base = compose(config_name="suite", return_hydra_config=True)
     assert str(base.hydra.mode) == "RunMode.MULTIRUN"
+    assert base.hydra.sweep.dir == "multirun/suite"  # where the launcher and the sweep summary look
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     sweep = OverridesParser.create().parse_overrides([f"+chapter5={base.hydra.sweeper.params['+chapter5']}"])

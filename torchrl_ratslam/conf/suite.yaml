@@ -10,13 +10,11 @@
 # points in multirun/suite/.
 defaults:
   - train
+  - suite_dirs     # multirun/suite/<point>/ (each point includes it again, after its experiment's own)
   - _self_
 
 hydra:
   mode: MULTIRUN
-  sweep:
-    dir: multirun/suite
-    subdir: ${hydra:runtime.choices.chapter5}
   sweeper:
     params:
       # every point, longest first (one-core training times measured at 30 simulations), so that a
